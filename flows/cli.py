@@ -1,0 +1,212 @@
+"""``reefmap``: the command line. Thin: parses, validates, calls flows, prints.
+
+    reefmap demo     [--workdir DIR]
+    reefmap simulate --preset NAME --out DIR [--seed N] [--set k=v ...]
+    reefmap run      --survey DIR --workdir DIR [--config FILE] [--set k=v ...]
+    reefmap status   --workdir DIR [--json] [--run ID]
+    reefmap bench    render|pipeline [...]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+from storage.errors import ReefMapError
+
+logger = logging.getLogger("reefmap")
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+def _setup_logging(level: str = "INFO") -> None:
+    root = logging.getLogger()
+    if not any(getattr(h, "_reefmap", False) for h in root.handlers):
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s", "%H:%M:%S"))
+        h._reefmap = True  # type: ignore[attr-defined]
+        root.addHandler(h)
+    root.setLevel(logging.WARNING)
+    for name in ("reefmap", "flows", "stages", "storage"):
+        logging.getLogger(name).setLevel(level)
+
+
+def _configure_prefect(workdir: Path) -> None:
+    from flows import _prefect
+
+    _prefect.configure(os.environ.get("REEFMAP_PREFECT_HOME") or Path(workdir).resolve() / ".prefect")
+
+
+def cmd_run(args) -> int:
+    from flows.config import load_config
+
+    cfg = load_config(args.config, args.set or [])          # fails before anything is written
+    _setup_logging(cfg.run.log_level)
+    from storage.survey import read_survey
+
+    read_survey(args.survey)                                 # every survey problem at once
+    workdir = Path(args.workdir)
+    _configure_prefect(workdir)
+    from flows import progress
+    from flows.reconstruct import run_reconstruction
+
+    progress.set_mode(cfg.run.progress)
+    summary = run_reconstruction(Path(args.survey).resolve(), workdir, cfg, sys.argv[1:])
+    print_summary(summary, sys.stdout)
+    if summary.get("state") != "done":
+        tb = summary.get("traceback")
+        if tb and cfg.run.log_level == "DEBUG":
+            print(tb, file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def cmd_status(args) -> int:
+    from flows.runs import run_status
+
+    st = run_status(args.workdir, args.run)
+    if args.json:
+        print(json.dumps(st, indent=1, default=str))
+    else:
+        print_status(st, sys.stdout)
+    return EXIT_OK
+
+
+def cmd_simulate(args) -> int:
+    _setup_logging()
+    try:
+        from stages.simulate import load_preset, simulate
+    except ImportError as e:
+        raise ReefMapError(f"the simulator is not available in this build ({e})") from e
+    from flows.config import apply_overrides
+    from flows.progress import Progress
+
+    overrides = _flatten(apply_overrides({}, args.set or []))
+    cfg = load_preset(args.preset, overrides)
+    with Progress(0, f"simulate {args.preset}") as p:
+        def cb(done, total):
+            p.total = total
+            if p._bar is not None:
+                p._bar.total = total
+            p.update(done - p.n)
+
+        summary = simulate(cfg, Path(args.out), seed=args.seed, progress=cb)
+    print(f"wrote survey {args.out}: {summary}")
+    return EXIT_OK
+
+
+def _flatten(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}.{k}" if prefix else k
+        if isinstance(v, dict):
+            out.update(_flatten(v, key))
+        else:
+            out[key] = v
+    return out
+
+
+def cmd_demo(args) -> int:
+    workdir = Path(args.workdir)
+    survey = workdir / "survey"
+    if not (survey / "survey.yaml").is_file():
+        ns = argparse.Namespace(preset="demo", out=str(survey), seed=args.seed, set=[])
+        rc = cmd_simulate(ns)
+        if rc:
+            return rc
+    else:
+        logging.getLogger("reefmap").info("demo survey already at %s (cached)", survey)
+    config = args.config or str(Path(__file__).resolve().parents[1] / "configs" / "demo.yaml")
+    ns = argparse.Namespace(survey=str(survey), workdir=str(workdir), config=config, set=args.set)
+    return cmd_run(ns)
+
+
+def cmd_bench(args) -> int:
+    root = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(root))
+    name = {"render": "bench_render", "pipeline": "bench_pipeline", "simulate": "bench_simulate"}[args.what]
+    mod = __import__(name)
+    return int(mod.main(args.rest) or 0)
+
+
+def print_summary(summary: dict, out) -> None:
+    stages = summary.get("stages", {})
+    by = {}
+    for s in stages.values():
+        by[s["state"]] = by.get(s["state"], 0) + 1
+    counts = ", ".join(f"{n} {k}" for k, n in sorted(by.items()))
+    out.write(f"run {summary.get('run_id')}: {summary.get('state')} in {summary.get('wall_s', 0):.1f} s ({counts})\n")
+    for name, s in stages.items():
+        figs = " ".join(f"{k}={v}" for k, v in list(s.get("figures", {}).items())[:6])
+        err = f"  ERROR {s['error']}" if s.get("error") else ""
+        out.write(f"  {name:<12} {s['state']:<11} {s.get('wall_s', 0):8.2f} s  {figs}{err}\n")
+    if summary.get("error"):
+        out.write(f"error: {summary['error']}\n")
+
+
+def print_status(st: dict, out) -> None:
+    if st.get("run_id") is None:
+        out.write("no run in this workdir yet\n")
+        return
+    print_summary(st, out)
+    for name, s in st["stages"].items():
+        if "items" in s:
+            out.write(f"    {name} frames: {s['items']}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="reefmap", description="ReefMapGS: reef survey -> metric trajectory + 3D Gaussian map")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    d = sub.add_parser("demo", help="simulate the built-in demo survey (cached) and run the pipeline on it")
+    d.add_argument("--workdir", default="work/demo")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--config", default=None, help="default: configs/demo.yaml")
+    d.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
+    d.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("simulate", help="write a synthetic rosette survey folder")
+    s.add_argument("--preset", required=True)
+    s.add_argument("--out", required=True)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--set", action="append", metavar="KEY=VALUE")
+    s.set_defaults(func=cmd_simulate)
+
+    r = sub.add_parser("run", help="run (or resume) the pipeline on a survey folder")
+    r.add_argument("--survey", required=True)
+    r.add_argument("--workdir", required=True)
+    r.add_argument("--config", default=None)
+    r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
+    r.set_defaults(func=cmd_run)
+
+    st = sub.add_parser("status", help="state, wall time and figures of every stage of the latest run")
+    st.add_argument("--workdir", required=True)
+    st.add_argument("--run", default=None, help="a run id (default: the latest)")
+    st.add_argument("--json", action="store_true")
+    st.set_defaults(func=cmd_status)
+
+    b = sub.add_parser("bench", help="benchmarks that print figures")
+    b.add_argument("what", choices=["render", "pipeline", "simulate"])
+    b.add_argument("rest", nargs=argparse.REMAINDER)
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _setup_logging()
+    try:
+        return args.func(args)
+    except ReefMapError as e:
+        print(f"reefmap: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("reefmap: interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""The run configuration: one typed, frozen section per stage (STYLE.md rule 5).
+
+Sources, later wins: the section defaults (which ``configs/default.yaml`` repeats with
+comments), an optional ``--config FILE``, then ``--set section.key=value`` overrides.
+Every problem (unknown key, wrong type, out-of-range value) is reported before any
+stage runs, naming the key, the value and what is allowed.
+"""
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any, Iterable, Literal
+
+import yaml
+from pydantic import Field, ValidationError
+
+from storage.config_base import Section, format_validation_error
+from storage.errors import ConfigError
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+
+
+class RunSection(Section):
+    """How the run is executed (does not change any result, so no stage keys on it)."""
+
+    task_runner: Literal["threads", "dask"] = "threads"   # Prefect task runner for per-frame stages
+    max_workers: int = Field(2, ge=1, le=512)             # threads (or Dask workers) for mapped stages
+    on_bad_frame: Literal["skip", "fail"] = "skip"        # unreadable frame: record and go on, or stop
+    progress: Literal["auto", "bar", "log", "off"] = "auto"  # auto: bar on a terminal, log lines when piped
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    verify_artifacts: bool = True                         # re-hash artifact files on every cache hit
+
+
+class IngestSection(Section):
+    """Reading the survey folder into sensor tables."""
+
+    max_gap_warn_s: float = Field(1.0, gt=0)   # [s] warn about gaps longer than this in IMU/DVL/pressure
+
+
+class ReefMapConfig(Section):
+    run: RunSection = RunSection()
+    ingest: IngestSection = IngestSection()
+
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> ReefMapConfig:
+    """Load and validate; raise ConfigError naming every bad key before anything runs."""
+    data: dict[str, Any] = {}
+    source = "defaults"
+    if path is not None:
+        path = Path(path)
+        source = str(path)
+        if not path.is_file():
+            raise ConfigError(f"config file {path} not found (see configs/default.yaml for every knob)")
+        try:
+            loaded = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {path} is not valid YAML: {e}") from e
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"config file {path} must be a mapping of sections, got {type(loaded).__name__}")
+        data = loaded
+    data = apply_overrides(data, overrides)
+    try:
+        return ReefMapConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, source=source)) from None
+
+
+def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """``section.key=value`` strings (value parsed as YAML) merged into ``data``."""
+    out = copy.deepcopy(data)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
+        dotted, raw = item.split("=", 1)
+        keys = [k for k in dotted.strip().split(".") if k]
+        if len(keys) < 2:
+            raise ConfigError(f"--set {item!r}: the key must name a section and a field, e.g. run.max_workers=4")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            value = raw
+        node = out
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item!r}: {k} is not a section")
+        node[keys[-1]] = value
+    return out
+
+
+def dump_config(cfg: ReefMapConfig) -> str:
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)

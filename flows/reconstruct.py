@@ -1,0 +1,68 @@
+"""The reconstruction DAG (DESIGN.md "The stages and their artifacts").
+
+Flows only wire nodes; each stage plugs in here as its issue lands. Stages not yet
+built are absent, not stubbed.
+"""
+from __future__ import annotations
+
+import logging
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+from flows import _prefect
+
+_prefect.configure()
+from prefect import flow  # noqa: E402
+from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
+
+from flows.config import ReefMapConfig, dump_config  # noqa: E402
+from flows.nodes.ingest import ingest  # noqa: E402
+from flows.runs import RunContext, finish_run, mark_pid, new_run  # noqa: E402
+from storage.store import ArtifactStore, Manifest  # noqa: E402
+
+logger = logging.getLogger("reefmap.flow")
+
+# The stages this flow executes, in order (status lists them as pending until they run).
+PLAN = ("ingest",)
+
+
+def task_runner(cfg: ReefMapConfig):
+    if cfg.run.task_runner == "dask":
+        try:
+            from prefect_dask import DaskTaskRunner
+        except ImportError as e:
+            from storage.errors import ConfigError
+
+            raise ConfigError("run.task_runner=dask needs the dask extra: pip install 'reefmapgs[dask]'") from e
+        return DaskTaskRunner(cluster_kwargs={"n_workers": cfg.run.max_workers, "processes": False})
+    return ThreadPoolTaskRunner(max_workers=cfg.run.max_workers)
+
+
+@flow(name="reconstruct", validate_parameters=False, log_prints=False)
+def reconstruct_flow(ctx: RunContext, cfg: ReefMapConfig, survey: str) -> dict[str, Manifest]:
+    arts: dict[str, Manifest] = {}
+    arts["ingest"] = ingest.task(ctx, cfg.ingest, survey=Path(survey))
+    return arts
+
+
+def run_reconstruction(survey: Path, workdir: Path, cfg: ReefMapConfig, command: list[str]) -> dict[str, Any]:
+    """Start a run record, execute the flow, write the summary. Returns the summary."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    ArtifactStore(workdir).clean_stale_tmp()
+    ctx = new_run(workdir, dump_config(cfg), PLAN, command, cfg.run.verify_artifacts)
+    mark_pid(ctx)
+    logger.info("run %s: survey %s, workdir %s", ctx.run_id, survey, workdir)
+    t0 = time.perf_counter()
+    flow_fn = reconstruct_flow.with_options(task_runner=task_runner(cfg))
+    try:
+        flow_fn(ctx, cfg, str(survey))
+    except BaseException as e:
+        summary = finish_run(ctx, "failed", time.perf_counter() - t0, error=f"{type(e).__name__}: {e}")
+        if not isinstance(e, Exception):
+            raise
+        summary["exception"] = e
+        summary["traceback"] = traceback.format_exc()
+        return summary
+    return finish_run(ctx, "done", time.perf_counter() - t0)

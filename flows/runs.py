@@ -1,0 +1,196 @@
+"""Run records: the journal every stage appends to, the per-run summary, and the
+status view that ``reefmap status`` prints (DESIGN.md "Caching and resume").
+
+Layout::
+
+    runs/<run-id>/config.yaml     the resolved config
+    runs/<run-id>/plan.json       the stages this run intends to execute, in order
+    runs/<run-id>/events.jsonl    one JSON line per stage event (start/done/cached/failed)
+    runs/<run-id>/summary.json    written at the end: status + config + dependency versions
+    runs/latest                   the id of the newest run
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Iterable
+
+_lock = threading.Lock()
+
+DEPENDENCIES = (
+    "prefect", "torch", "gtsam", "filterpy", "opencv-python-headless", "rawpy", "colour-science",
+    "pycolmap", "pandas", "pyarrow", "OpenEXR", "ahrs", "evo", "transformers", "pytorch-msssim",
+    "plyfile", "pidng", "rosbags", "numpy", "pydantic",
+)
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """What every stage task receives: where to read and write, and which run it is."""
+
+    workdir: str
+    run_id: str
+    verify_artifacts: bool = True
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.workdir) / "runs" / self.run_id
+
+    def log_event(self, **event: Any) -> None:
+        event.setdefault("t", time.time())
+        line = json.dumps(event, default=str, sort_keys=True) + "\n"
+        with _lock:
+            # O_APPEND: whole lines from threads and processes never interleave.
+            fd = os.open(self.run_dir / "events.jsonl", os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            try:
+                os.write(fd, line.encode())
+            finally:
+                os.close(fd)
+
+
+def new_run(workdir: str | Path, config_yaml: str, plan: Iterable[str], command: list[str],
+            verify_artifacts: bool = True) -> RunContext:
+    workdir = Path(workdir).resolve()
+    run_id = time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)
+    ctx = RunContext(str(workdir), run_id, verify_artifacts)
+    ctx.run_dir.mkdir(parents=True)
+    (ctx.run_dir / "config.yaml").write_text(config_yaml)
+    (ctx.run_dir / "plan.json").write_text(json.dumps({"stages": list(plan), "command": command,
+                                                       "started_s": time.time()}, indent=1))
+    (ctx.run_dir / "events.jsonl").touch()
+    tmp = workdir / "runs" / f".latest.{os.getpid()}"
+    tmp.write_text(run_id)
+    os.replace(tmp, workdir / "runs" / "latest")
+    return ctx
+
+
+def latest_run_id(workdir: str | Path) -> str | None:
+    p = Path(workdir) / "runs" / "latest"
+    return p.read_text().strip() if p.is_file() else None
+
+
+def read_events(run_dir: Path) -> list[dict]:
+    out = []
+    p = run_dir / "events.jsonl"
+    if not p.is_file():
+        return out
+    for line in p.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            continue  # a line cut by a kill -9
+    return out
+
+
+def run_status(workdir: str | Path, run_id: str | None = None) -> dict[str, Any]:
+    """{run_id, state, wall_s, stages: {name: {state, wall_s, figures, ...}}}.
+
+    Stage state: done (computed in this run) / cached (every artifact reused) /
+    failed (with the error) / interrupted (started, never finished: the process died) /
+    running / pending (planned, not started)."""
+    workdir = Path(workdir)
+    run_id = run_id or latest_run_id(workdir)
+    if run_id is None:
+        return {"run_id": None, "state": "none", "stages": {}}
+    run_dir = workdir / "runs" / run_id
+    plan = json.loads((run_dir / "plan.json").read_text()) if (run_dir / "plan.json").is_file() else {}
+    summary_p = run_dir / "summary.json"
+    finished = json.loads(summary_p.read_text()) if summary_p.is_file() else None
+    stages: dict[str, dict[str, Any]] = {n: {"state": "pending", "wall_s": 0.0, "figures": {}} for n in plan.get("stages", [])}
+    open_: dict[tuple, dict] = {}
+    for ev in read_events(run_dir):
+        name = ev.get("stage")
+        s = stages.setdefault(name, {"state": "pending", "wall_s": 0.0, "figures": {}})
+        item = ev.get("item")
+        k = (name, item)
+        kind = ev.get("event")
+        if kind == "start":
+            open_[k] = ev
+            continue
+        open_.pop(k, None)
+        if item is not None:
+            c = s.setdefault("items", {"done": 0, "cached": 0, "failed": 0})
+            c[kind] = c.get(kind, 0) + 1
+        else:
+            s["figures"] = ev.get("figures", {})
+            s["key"] = ev.get("key")
+        s["wall_s"] = round(s["wall_s"] + float(ev.get("wall_s", 0.0)), 4)
+        if kind == "failed":
+            s["state"] = "failed"
+            s["error"] = ev.get("error")
+        elif s["state"] != "failed":
+            if kind == "done" or s["state"] == "done":
+                s["state"] = "done"
+            else:
+                s["state"] = "cached"
+    alive = finished is None and _pid_alive(plan.get("pid", -1))
+    for (name, _item) in open_:
+        s = stages[name]
+        if s["state"] != "failed":
+            s["state"] = "running" if alive else "interrupted"
+    if finished is not None:
+        state = finished.get("state", "done")
+    elif alive:
+        state = "running"
+    else:
+        state = "interrupted"
+    return {
+        "run_id": run_id,
+        "state": state,
+        "wall_s": finished.get("wall_s") if finished else None,
+        "stages": stages,
+        **({"error": finished["error"]} if finished and finished.get("error") else {}),
+    }
+
+
+def finish_run(ctx: RunContext, state: str, wall_s: float, error: str | None = None,
+               extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Write runs/<id>/summary.json: status + resolved config + dependency versions."""
+    import yaml
+
+    summary_path = ctx.run_dir / "summary.json"
+    status = run_status(ctx.workdir, ctx.run_id)
+    status.update(state=state, wall_s=round(wall_s, 3))
+    if error:
+        status["error"] = error
+    status["config"] = yaml.safe_load((ctx.run_dir / "config.yaml").read_text())
+    status["versions"] = dependency_versions()
+    status.update(extra or {})
+    tmp = summary_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(status, indent=1, default=str))
+    os.replace(tmp, summary_path)
+    return status
+
+
+def dependency_versions() -> dict[str, str]:
+    out = {"python": platform.python_version(), "reefmapgs": _version("reefmapgs")}
+    for d in DEPENDENCIES:
+        out[d] = _version(d)
+    return out
+
+
+def _version(dist: str) -> str:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def mark_pid(ctx: RunContext) -> None:
+    p = ctx.run_dir / "plan.json"
+    plan = json.loads(p.read_text())
+    plan["pid"] = os.getpid()
+    p.write_text(json.dumps(plan, indent=1))
+
+
+def _pid_alive(pid: int) -> bool:
+    from storage.store import _pid_alive as alive
+
+    return alive(pid)

@@ -1,0 +1,153 @@
+"""The one mechanism that turns a stage function into a cached Prefect task.
+
+A *stage function* has the signature ``fn(out: Path, cfg, **inputs) -> dict`` : it
+writes its files into ``out`` (a fresh temporary folder) and returns its figures. It
+reads its inputs from the manifests / paths it is given and touches nothing else.
+
+``@stage("name", version="1")`` wraps it into a Prefect task ``(ctx, cfg, **inputs)
+-> Manifest``. The cache key (DESIGN.md "Caching and resume") is
+
+    sha256(stage name, stage version, code fingerprint of the stage's module and every
+           project module it reaches, the config section as JSON,
+           the content digest of every input)
+
+where an input Manifest contributes the digest of its files, a Path the digest of its
+bytes (a folder: of its tree), and plain values their canonical JSON. Prefect's own
+cache is off for these tasks (``NO_CACHE``): the store is the single source of truth,
+because only it can tell that a cached artifact's files are still intact. Prefect
+still orchestrates: the DAG, mapping over frames, task runners, retries, states, logs.
+"""
+from __future__ import annotations
+
+import functools
+import logging
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+from storage.hashing import canonical_json, code_fingerprint, digest_path, sha256_bytes
+from storage.store import ArtifactStore, Manifest
+
+from flows import _prefect
+
+_prefect.configure()
+from prefect import task  # noqa: E402
+from prefect.cache_policies import NO_CACHE  # noqa: E402
+
+from flows.runs import RunContext  # noqa: E402
+
+logger = logging.getLogger("reefmap.stage")
+
+
+def input_digest(value: Any) -> Any:
+    """What an input contributes to a cache key (never a path string)."""
+    if isinstance(value, Manifest):
+        return value.digest
+    if isinstance(value, Path):
+        return digest_path(value)
+    if isinstance(value, (list, tuple)):
+        return [input_digest(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): input_digest(v) for k, v in sorted(value.items())}
+    if hasattr(value, "model_dump"):
+        return value.model_dump(mode="json")
+    return value
+
+
+def config_payload(cfg: Any) -> Any:
+    if cfg is None:
+        return None
+    if hasattr(cfg, "model_dump"):
+        return cfg.model_dump(mode="json")
+    if isinstance(cfg, dict):
+        return {k: config_payload(v) for k, v in cfg.items()}
+    return cfg
+
+
+def cache_key(name: str, version: str, code: str, cfg: Any, inputs: dict[str, Any]) -> tuple[str, dict]:
+    digests = {k: input_digest(v) for k, v in inputs.items()}
+    body = canonical_json({"stage": name, "version": version, "code": code,
+                           "config": config_payload(cfg), "inputs": digests})
+    return sha256_bytes(body.encode())[:24], digests
+
+
+class StageSpec:
+    """A stage function plus its name and version; call ``.task`` from flows."""
+
+    def __init__(self, fn: Callable[..., dict], name: str, version: str, extra_roots: tuple[str, ...],
+                 retries: int):
+        self.fn = fn
+        self.name = name
+        self.version = version
+        self.extra_roots = extra_roots
+        functools.update_wrapper(self, fn)
+        spec = self
+
+        def run_stage(ctx: RunContext, cfg: Any = None, item: str | None = None, **inputs: Any) -> Manifest:
+            return spec.run(ctx, cfg, item=item, **inputs)
+
+        run_stage.__name__ = run_stage.__qualname__ = f"stage_{name.replace('.', '_')}"
+        self.task = task(
+            name=name, cache_policy=NO_CACHE, retries=retries, persist_result=False,
+            task_run_name=lambda: _run_name(name),
+        )(run_stage)
+
+    @functools.cached_property
+    def code_version(self) -> str:
+        return f"{self.version}+{code_fingerprint(self.fn, self.extra_roots)}"
+
+    def key(self, cfg: Any, inputs: dict[str, Any]) -> str:
+        return cache_key(self.name, self.version, self.code_version, cfg, inputs)[0]
+
+    def run(self, ctx: RunContext, cfg: Any = None, item: str | None = None, **inputs: Any) -> Manifest:
+        """Look up the artifact; compute and publish it on a miss. Usable without Prefect."""
+        store = ArtifactStore(ctx.workdir)
+        key, digests = cache_key(self.name, self.version, self.code_version, cfg, inputs)
+        label = f"{self.name}[{item}]" if item is not None else self.name
+        hit = store.lookup(self.name, key, verify=ctx.verify_artifacts)
+        if hit is not None:
+            logger.log(logging.DEBUG if item is not None else logging.INFO,
+                       "%s: cached (artifact %s)", label, key)
+            ctx.log_event(stage=self.name, item=item, event="cached", key=key, wall_s=0.0,
+                          figures=hit.figures if item is None else {})
+            return hit
+        ctx.log_event(stage=self.name, item=item, event="start", key=key)
+        t0 = time.perf_counter()
+        try:
+            with store.staging(self.name, key) as tmp:
+                figures = self.fn(tmp, cfg, **inputs) or {}
+                wall = time.perf_counter() - t0
+                m = store.publish(tmp, stage=self.name, key=key, inputs=digests,
+                                  config=config_payload(cfg), code_version=self.code_version,
+                                  figures=figures, wall_s=wall, item=item)
+        except BaseException as e:
+            wall = time.perf_counter() - t0
+            ctx.log_event(stage=self.name, item=item, event="failed", key=key, wall_s=wall,
+                          error=f"{type(e).__name__}: {e}",
+                          traceback="".join(traceback.format_exception(e))[-4000:])
+            raise
+        logger.log(logging.DEBUG if item is not None else logging.INFO,
+                   "%s: computed in %.2f s", label, wall)
+        ctx.log_event(stage=self.name, item=item, event="done", key=key, wall_s=wall,
+                      figures=m.figures if item is None else {})
+        return m
+
+    def __call__(self, *args, **kwargs):
+        return self.fn(*args, **kwargs)
+
+
+def _run_name(name: str) -> str:
+    from prefect.runtime import task_run
+
+    item = (task_run.parameters or {}).get("item")
+    return f"{name}[{item}]" if item is not None else name
+
+
+def stage(name: str, *, version: str = "1", extra_roots: tuple[str, ...] = (), retries: int = 0):
+    """Decorator: ``@stage("develop", version="2")`` over ``fn(out, cfg, **inputs) -> figures``."""
+
+    def deco(fn: Callable[..., dict]) -> StageSpec:
+        return StageSpec(fn, name, version, extra_roots, retries)
+
+    return deco

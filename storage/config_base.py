@@ -1,0 +1,31 @@
+"""Base class of every typed, frozen config section (STYLE.md rule 5).
+
+Each stage module defines its own section as a subclass of :class:`Section`;
+``flows/config.py`` assembles them into the run config. Unknown keys and bad values
+are rejected by pydantic on load; :func:`format_validation_error` turns pydantic's
+error into one message naming the key, the value and what is allowed.
+"""
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+
+class Section(BaseModel):
+    """A frozen config section: unknown keys are errors, values are validated."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+def format_validation_error(err: ValidationError, prefix: str = "", source: str = "") -> str:
+    """One readable line per problem: ``key: got VALUE; MESSAGE``."""
+    lines = []
+    for e in err.errors():
+        key = ".".join(str(p) for p in (prefix.split(".") if prefix else []) + list(e["loc"]))
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (remove it or check its spelling against configs/default.yaml)"
+        else:
+            msg = e["msg"]
+        val = e.get("input")
+        lines.append(f"{key}: got {val!r}; {msg}")
+    where = f" in {source}" if source else ""
+    return f"invalid configuration{where}:\n" + "\n".join(f"  - {l}" for l in lines)

@@ -1,0 +1,150 @@
+"""File formats of the artifact store: Parquet tables, EXR (float depth, half linear
+RGB), PNG, JSON, PLY. Conventions are converted here and nowhere else (STYLE.md rule 3).
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from storage.errors import StoreError
+
+
+# -- tables -------------------------------------------------------------------
+def write_table(path: str | os.PathLike, df) -> Path:
+    """Write a pandas DataFrame as Parquet (zstd)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    pq.write_table(table, str(path), compression="zstd")
+    return Path(path)
+
+
+def read_table(path: str | os.PathLike):
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_table(str(path)).to_pandas()
+    except (OSError, ValueError) as e:
+        raise StoreError(f"cannot read Parquet table {path}: {e}") from e
+
+
+# -- JSON ---------------------------------------------------------------------
+def write_json(path: str | os.PathLike, obj: Any) -> Path:
+    with open(path, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True, default=_np_default)
+        f.write("\n")
+    return Path(path)
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError) as e:
+        raise StoreError(f"cannot read JSON {path}: {e}") from e
+
+
+def _np_default(o):
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+# -- EXR ----------------------------------------------------------------------
+def write_exr_depth(path: str | os.PathLike, depth_m: np.ndarray) -> Path:
+    """depth_m: [H, W] float32 metres (0 or NaN = invalid), channel 'Z'."""
+    import OpenEXR
+
+    d = np.ascontiguousarray(depth_m, dtype=np.float32)
+    if d.ndim != 2:
+        raise StoreError(f"depth map for {path} must be [H, W], got shape {d.shape}")
+    OpenEXR.File(_exr_header(), {"Z": d}).write(str(path))
+    return Path(path)
+
+
+def write_exr_rgb(path: str | os.PathLike, rgb_linear: np.ndarray) -> Path:
+    """rgb_linear: [H, W, 3] linear RGB, stored as half floats."""
+    import OpenEXR
+
+    a = np.ascontiguousarray(rgb_linear, dtype=np.float16)
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise StoreError(f"RGB image for {path} must be [H, W, 3], got shape {a.shape}")
+    OpenEXR.File(_exr_header(), {"RGB": a}).write(str(path))
+    return Path(path)
+
+
+def read_exr(path: str | os.PathLike) -> np.ndarray:
+    """[H, W] for a depth file ('Z'), [H, W, 3] for RGB."""
+    import OpenEXR
+
+    try:
+        ch = OpenEXR.File(str(path)).channels()
+    except Exception as e:  # OpenEXR raises plain RuntimeError/Exception
+        raise StoreError(f"cannot read EXR {path}: {e}") from e
+    for name in ("Z", "RGB", "Y"):
+        if name in ch:
+            return np.asarray(ch[name].pixels)
+    raise StoreError(f"EXR {path} has channels {sorted(ch)}; expected Z or RGB")
+
+
+def _exr_header():
+    import OpenEXR
+
+    return {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+
+
+# -- PNG ----------------------------------------------------------------------
+def write_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:
+    """rgb: [H, W, 3] uint8/uint16 RGB (or [H, W] grey)."""
+    import cv2
+
+    a = np.asarray(rgb)
+    if a.ndim == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(path), a):
+        raise StoreError(f"cannot write PNG {path}")
+    return Path(path)
+
+
+def read_png(path: str | os.PathLike) -> np.ndarray:
+    """[H, W, 3] RGB in the file's bit depth."""
+    import cv2
+
+    a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if a is None:
+        raise StoreError(f"cannot read image {path}: missing, empty or not an image")
+    if a.ndim == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_BGRA2RGB if a.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    return a
+
+
+# -- PLY ----------------------------------------------------------------------
+def write_ply(path: str | os.PathLike, fields: dict[str, np.ndarray]) -> Path:
+    """A vertex-only binary PLY with one float32 property per key ([N] arrays)."""
+    from plyfile import PlyData, PlyElement
+
+    n = {len(v) for v in fields.values()}
+    if len(n) != 1:
+        raise StoreError(f"PLY fields for {path} have different lengths: { {k: len(v) for k, v in fields.items()} }")
+    arr = np.empty(n.pop(), dtype=[(k, "f4") for k in fields])
+    for k, v in fields.items():
+        arr[k] = v
+    PlyData([PlyElement.describe(arr, "vertex")]).write(str(path))
+    return Path(path)
+
+
+def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    from plyfile import PlyData
+
+    try:
+        v = PlyData.read(str(path))["vertex"].data
+    except Exception as e:
+        raise StoreError(f"cannot read PLY {path}: {e}") from e
+    return {k: np.asarray(v[k]) for k in v.dtype.names}

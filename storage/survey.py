@@ -1,0 +1,390 @@
+"""Reader and validator of a survey folder (DESIGN.md "The survey folder").
+
+:func:`read_survey` checks the whole folder and raises one :class:`SurveyError` that
+lists every problem at once (file, line, field, fix) — like a compiler, not like a
+first-failure assert. It returns a :class:`Survey` with typed calibration and the
+sensor tables as pandas DataFrames, stamps as float64 seconds in the sensor's own
+clock (``clock_offsets_s`` is added later, by the stages that fuse streams).
+"""
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from storage.errors import SurveyError
+
+logger = logging.getLogger(__name__)
+
+RAW_EXTENSIONS = {".dng", ".nef", ".cr2", ".cr3", ".arw", ".orf", ".rw2", ".raf", ".pef", ".srw", ".raw", ".3fr", ".iiq", ".erf", ".mos"}
+DEVELOPED_EXTENSIONS = {".png", ".tif", ".tiff", ".jpg", ".jpeg"}
+IMAGE_EXTENSIONS = RAW_EXTENSIONS | DEVELOPED_EXTENSIONS
+
+# stream -> (required columns, optional columns); units in DESIGN.md
+SENSOR_COLUMNS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "imu": (("stamp_s", "gyro_x", "gyro_y", "gyro_z", "acc_x", "acc_y", "acc_z"), ()),
+    "dvl": (("stamp_s", "vel_x", "vel_y", "vel_z", "valid"), ("altitude_m",)),
+    "pressure": (("stamp_s",), ("depth_m", "pressure_pa")),
+}
+REFERENCE_COLUMNS = ("stamp_s", "x", "y", "z", "qw", "qx", "qy", "qz")
+
+
+# -- survey.yaml schema ---------------------------------------------------------
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class CameraCalibration(_Strict):
+    model: Literal["opencv", "fisheye", "pinhole"]
+    width: int = Field(gt=0)    # [px] of the developed RAW frame
+    height: int = Field(gt=0)   # [px]
+    fx: float = Field(gt=0)     # [px]
+    fy: float = Field(gt=0)     # [px]
+    cx: float                   # [px]
+    cy: float                   # [px]
+    distortion: tuple[float, ...] = ()
+
+    @model_validator(mode="after")
+    def _check_distortion(self):
+        n = len(self.distortion)
+        allowed = {"opencv": (4, 5, 8), "fisheye": (4,), "pinhole": (0, 4, 5)}[self.model]
+        if n not in allowed:
+            raise ValueError(f"model {self.model} takes {allowed} distortion coefficients, got {n}")
+        if self.model == "pinhole" and any(abs(d) > 0 for d in self.distortion):
+            raise ValueError("model pinhole must have zero distortion; use opencv or fisheye")
+        return self
+
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+
+class Extrinsic(_Strict):
+    """T_body_<sensor>: translation [m], rotation quaternion w x y z."""
+    translation: tuple[float, float, float]
+    rotation_wxyz: tuple[float, float, float, float]
+
+    @field_validator("rotation_wxyz")
+    @classmethod
+    def _unit(cls, q):
+        n = float(np.linalg.norm(q))
+        if not 0.99 < n < 1.01:
+            raise ValueError(f"quaternion must have unit norm, got norm {n:.4f}")
+        return tuple(float(x) / n for x in q)
+
+    def matrix(self) -> np.ndarray:
+        from scipy.spatial.transform import Rotation
+
+        w, x, y, z = self.rotation_wxyz
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
+        T[:3, 3] = self.translation
+        return T
+
+
+class Extrinsics(_Strict):
+    camera: Extrinsic
+    imu: Extrinsic = Extrinsic(translation=(0, 0, 0), rotation_wxyz=(1, 0, 0, 0))
+    dvl: Extrinsic = Extrinsic(translation=(0, 0, 0), rotation_wxyz=(1, 0, 0, 0))
+
+
+class ClockOffsets(_Strict):
+    """Seconds added to each stream's stamps to bring it onto the common clock."""
+    camera: float = 0.0
+    imu: float = 0.0
+    dvl: float = 0.0
+    pressure: float = 0.0
+
+
+class Landmark(_Strict):
+    family: Literal["tag36h11", "tag25h9", "tag16h5", "tag36h10"] = "tag36h11"
+    id: int = Field(0, ge=0)
+    size_m: float = Field(0.30, gt=0, le=5.0)   # black square's edge [m]
+
+
+class Water(_Strict):
+    density_kg_m3: float = Field(1025.0, ge=990.0, le=1050.0)
+    surface_pressure_pa: float = Field(101325.0, gt=0)
+
+
+class RosSource(_Strict):
+    bag: str
+    topics: dict[Literal["imu", "dvl", "pressure"], str]
+
+
+class SurveyMeta(_Strict):
+    name: str
+    camera: CameraCalibration
+    extrinsics: Extrinsics
+    clock_offsets_s: ClockOffsets = ClockOffsets()
+    landmark: Landmark = Landmark()
+    water: Water = Water()
+    ros: RosSource | None = None
+
+
+@dataclass
+class Frame:
+    stamp_s: float     # sensor clock [s]
+    path: Path
+
+
+@dataclass
+class Survey:
+    root: Path
+    meta: SurveyMeta
+    frames: list[Frame]
+    sensors: dict[str, "object"]          # stream -> pandas DataFrame
+    sensor_files: dict[str, Path]
+    reference_trajectory: Path | None = None
+    reference_sparse: Path | None = None
+    warnings: list[str] = field(default_factory=list)
+
+
+# -- reading --------------------------------------------------------------------
+def read_survey(root: str | Path) -> Survey:
+    """Validate the survey folder at ``root``; raise SurveyError listing all problems."""
+    root = Path(root)
+    problems: list[str] = []
+    if not root.is_dir():
+        raise SurveyError(root, [f"{root}: not a folder (give --survey the folder holding survey.yaml)"])
+
+    meta = _read_meta(root / "survey.yaml", problems)
+    frames = _read_frames(root, problems)
+    sensors: dict[str, object] = {}
+    sensor_files: dict[str, Path] = {}
+    if meta is not None and meta.ros is not None:
+        _read_ros(root, meta.ros, sensors, sensor_files, problems)
+    else:
+        for stream in SENSOR_COLUMNS:
+            df, path = _read_sensor(root, stream, problems)
+            if df is not None:
+                sensors[stream] = df
+                sensor_files[stream] = path
+    ref_traj = root / "reference" / "trajectory.csv"
+    ref_traj = ref_traj if ref_traj.is_file() else None
+    if ref_traj is not None:
+        _read_csv_checked(ref_traj, REFERENCE_COLUMNS, (), problems)
+    ref_sparse = root / "reference" / "sparse"
+    if ref_sparse.is_dir():
+        have = {p.stem for p in ref_sparse.iterdir()}
+        if not {"cameras", "images", "points3D"} <= have:
+            problems.append(
+                f"{ref_sparse}: not a COLMAP model (needs cameras, images, points3D as .bin or .txt; found {sorted(have)})"
+            )
+    else:
+        ref_sparse = None
+    if problems:
+        raise SurveyError(root, problems)
+    survey = Survey(root, meta, frames, sensors, sensor_files, ref_traj, ref_sparse)
+    logger.info(
+        "survey %s: %d frames, %s", meta.name, len(frames),
+        ", ".join(f"{k} {len(v)} rows" for k, v in sensors.items()),
+    )
+    return survey
+
+
+def _read_meta(path: Path, problems: list[str]) -> SurveyMeta | None:
+    if not path.is_file():
+        problems.append(f"{path}: missing (copy configs/survey-template.yaml there and fill it in)")
+        return None
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        line = f":{mark.line + 1}" if mark else ""
+        problems.append(f"{path}{line}: not valid YAML ({getattr(e, 'problem', e)})")
+        return None
+    if not isinstance(raw, dict):
+        problems.append(f"{path}: must be a mapping of keys (name, camera, extrinsics, ...)")
+        return None
+    try:
+        return SurveyMeta.model_validate(raw)
+    except ValidationError as e:
+        lines = _yaml_key_lines(path)
+        for err in e.errors():
+            key = ".".join(str(p) for p in err["loc"])
+            line = lines.get(key) or lines.get(key.rsplit(".", 1)[0])
+            where = f"{path}:{line}" if line else str(path)
+            msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+            got = "" if err["type"] == "missing" else f" (got {err.get('input')!r})"
+            problems.append(f"{where}: key {key}: {msg}{got}")
+        return None
+
+
+def _yaml_key_lines(path: Path) -> dict[str, int]:
+    """Map dotted key -> 1-based line number, for error messages."""
+    out: dict[str, int] = {}
+    try:
+        node = yaml.compose(path.read_text())
+    except yaml.YAMLError:
+        return out
+
+    def walk(n, prefix):
+        if isinstance(n, yaml.MappingNode):
+            for k, v in n.value:
+                key = f"{prefix}.{k.value}" if prefix else str(k.value)
+                out[key] = k.start_mark.line + 1
+                walk(v, key)
+
+    walk(node, "")
+    return out
+
+
+_STAMP_RE = re.compile(r"^(\d+)$")
+
+
+def _read_frames(root: Path, problems: list[str]) -> list[Frame]:
+    img_dir = root / "images"
+    if not img_dir.is_dir():
+        problems.append(f"{img_dir}: missing (RAW or developed frames go there)")
+        return []
+    csv = img_dir / "images.csv"
+    alt_csv = root / "images.csv"
+    csv = csv if csv.is_file() else (alt_csv if alt_csv.is_file() else None)
+    frames: list[Frame] = []
+    if csv is not None:
+        df = _read_csv_checked(csv, ("stamp_s", "file"), (), problems, numeric=("stamp_s",))
+        if df is not None:
+            for i, row in enumerate(df.itertuples(index=False), start=2):
+                p = img_dir / str(row.file)
+                if not p.is_file():
+                    problems.append(f"{csv}:{i}: file {row.file} not found in {img_dir}")
+                else:
+                    frames.append(Frame(float(row.stamp_s), p))
+    else:
+        for p in sorted(img_dir.iterdir()):
+            if not p.is_file() or p.name.startswith("."):
+                continue
+            if p.suffix.lower() not in IMAGE_EXTENSIONS:
+                problems.append(
+                    f"{p}: unknown image format {p.suffix!r} (expected one of {sorted(IMAGE_EXTENSIONS)})"
+                )
+                continue
+            m = _STAMP_RE.match(p.stem)
+            if not m:
+                problems.append(
+                    f"{p}: name is not <stamp_ns>.<ext>; rename it or list frames in images/images.csv (stamp_s,file)"
+                )
+                continue
+            frames.append(Frame(int(m.group(1)) * 1e-9, p))
+    if not frames and not any(str(img_dir) in q for q in problems):
+        problems.append(f"{img_dir}: holds no frames")
+    frames.sort(key=lambda f: f.stamp_s)
+    for a, b in zip(frames, frames[1:]):
+        if a.stamp_s == b.stamp_s:
+            problems.append(f"{img_dir}: frames {a.path.name} and {b.path.name} have the same stamp {a.stamp_s}")
+    return frames
+
+
+def _read_sensor(root: Path, stream: str, problems: list[str]):
+    base = root / "sensors" / stream
+    csv, pq = base.with_suffix(".csv"), base.with_suffix(".parquet")
+    path = csv if csv.is_file() else (pq if pq.is_file() else None)
+    if path is None:
+        problems.append(f"{csv}: missing (or {pq.name}, or a ROS bag named in survey.yaml ros.bag)")
+        return None, None
+    required, optional = SENSOR_COLUMNS[stream]
+    df = _read_csv_checked(path, required, optional, problems)
+    if df is None:
+        return None, path
+    if stream == "pressure" and not ({"depth_m", "pressure_pa"} & set(df.columns)):
+        problems.append(f"{path}: needs a depth_m or a pressure_pa column (has {list(df.columns)})")
+    return df, path
+
+
+def _read_csv_checked(path, required, optional, problems, numeric=None):
+    """Read a CSV/Parquet table and check columns, numbers and stamp order.
+
+    Reports rows by their line in the file (header = line 1)."""
+    import pandas as pd
+
+    try:
+        df = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path, skipinitialspace=True)
+    except (OSError, ValueError, pd.errors.ParserError) as e:
+        problems.append(f"{path}: cannot be read as a table ({e})")
+        return None
+    df.columns = [str(c).strip() for c in df.columns]
+    missing = [c for c in required if c not in df.columns]
+    if missing:
+        problems.append(f"{path}: missing column(s) {missing} (has {list(df.columns)}; needs {list(required)})")
+        return None
+    if len(df) == 0:
+        problems.append(f"{path}: has a header but no rows")
+        return None
+    n_before = len(problems)
+    cols = numeric if numeric is not None else [c for c in (*required, *optional) if c in df.columns]
+    for c in cols:
+        vals = pd.to_numeric(df[c], errors="coerce")
+        bad = np.flatnonzero(vals.isna().to_numpy() & df[c].notna().to_numpy())
+        nan = np.flatnonzero(df[c].isna().to_numpy())
+        if c == "valid":
+            nan = nan[:0]
+        for kind, idx in (("is not a number", bad), ("is empty or NaN", nan)):
+            if len(idx):
+                lines = ", ".join(str(i + 2) for i in idx[:5]) + (" …" if len(idx) > 5 else "")
+                problems.append(f"{path}: column {c} {kind} at line(s) {lines} ({len(idx)} row(s)); fix or delete those rows")
+        df[c] = vals
+    if len(problems) == n_before and "stamp_s" in df.columns:
+        st = df["stamp_s"].to_numpy(np.float64)
+        back = np.flatnonzero(np.diff(st) <= 0)
+        if len(back):
+            lines = ", ".join(f"{i + 3} ({st[i + 1]:.6f} after {st[i]:.6f})" for i in back[:3])
+            problems.append(
+                f"{path}: stamp_s is not strictly increasing at line(s) {lines}"
+                f"{' …' if len(back) > 3 else ''} ({len(back)} place(s)); sort the file and drop duplicate rows"
+            )
+    return df
+
+
+def _read_ros(root: Path, ros: RosSource, sensors, sensor_files, problems) -> None:
+    """Sensor streams from a ROS 1 / ROS 2 bag (rosbags), converted to the CSV schema."""
+    import pandas as pd
+
+    bag = root / ros.bag
+    if not bag.exists():
+        problems.append(f"{bag}: missing (named by survey.yaml ros.bag)")
+        return
+    try:
+        from rosbags.highlevel import AnyReader
+    except ImportError as e:  # pragma: no cover - declared dependency
+        problems.append(f"{bag}: rosbags is not installed ({e})")
+        return
+    rows: dict[str, list] = {k: [] for k in ros.topics}
+    try:
+        with AnyReader([bag]) as reader:
+            by_topic = {v: k for k, v in ros.topics.items()}
+            conns = [c for c in reader.connections if c.topic in by_topic]
+            found = {c.topic for c in conns}
+            for t in ros.topics.values():
+                if t not in found:
+                    problems.append(f"{bag}: topic {t} not in the bag (has {sorted(c.topic for c in reader.connections)})")
+            for conn, _t, raw in reader.messages(connections=conns):
+                msg = reader.deserialize(raw, conn.msgtype)
+                stream = by_topic[conn.topic]
+                rows[stream].append(_ros_row(stream, msg))
+    except Exception as e:  # rosbags raises several unrelated types
+        problems.append(f"{bag}: cannot be read as a ROS bag ({e})")
+        return
+    cols = {s: SENSOR_COLUMNS[s][0] + (("altitude_m",) if s == "dvl" else ()) for s in rows}
+    cols["pressure"] = ("stamp_s", "pressure_pa")
+    for stream, r in rows.items():
+        if r:
+            sensors[stream] = pd.DataFrame(r, columns=cols[stream]).sort_values("stamp_s", kind="stable").reset_index(drop=True)
+            sensor_files[stream] = bag
+
+
+def _ros_row(stream, msg):
+    st = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+    if stream == "imu":
+        w, a = msg.angular_velocity, msg.linear_acceleration
+        return (st, w.x, w.y, w.z, a.x, a.y, a.z)
+    if stream == "dvl":
+        tw = msg.twist.twist if hasattr(msg.twist, "twist") else msg.twist
+        v = tw.linear
+        return (st, v.x, v.y, v.z, 1, float("nan"))
+    return (st, float(msg.fluid_pressure))
