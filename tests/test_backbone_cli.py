@@ -1,0 +1,44 @@
+"""The CLI end to end on a tiny survey: run, rerun (cached), status --json, summary.json."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+from conftest import ROOT
+from survey_factory import make_survey
+
+
+def _cli(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "flows.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          env=dict(os.environ, PREFECT_HOME=""))
+
+
+def test_run_status_and_summary(tmp_path):
+    survey = make_survey(tmp_path / "survey")
+    wd = tmp_path / "work"
+    env_home = os.environ.pop("REEFMAP_PREFECT_HOME", None)
+    try:
+        r = _cli("run", "--survey", str(survey), "--workdir", str(wd), "--set", "run.progress=log")
+        assert r.returncode == 0, r.stderr
+        assert "ingest" in r.stdout and "done" in r.stdout
+        assert (wd / ".prefect").is_dir()                 # PREFECT_HOME set by the product
+        r2 = _cli("run", "--survey", str(survey), "--workdir", str(wd))
+        assert r2.returncode == 0 and "cached" in r2.stdout
+        assert "ingest: cached" in r2.stderr              # the log says the stage was skipped
+    finally:
+        if env_home:
+            os.environ["REEFMAP_PREFECT_HOME"] = env_home
+    st = json.loads(_cli("status", "--workdir", str(wd), "--json").stdout)
+    ing = st["stages"]["ingest"]
+    assert st["state"] == "done" and ing["state"] == "cached"
+    assert ing["figures"]["frames"] == 4 and ing["figures"]["imu_rate_hz"] == 100.0
+    run_dir = wd / "runs" / st["run_id"]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["config"]["run"]["max_workers"] == 2
+    assert summary["versions"]["prefect"].startswith("3.")
+    assert (run_dir / "config.yaml").is_file()
+    assert "Traceback" not in r.stderr + r2.stderr
+    human = _cli("status", "--workdir", str(wd)).stdout
+    assert "ingest" in human and "cached" in human
