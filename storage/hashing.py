@@ -153,8 +153,13 @@ def _referenced_modules(mod: types.ModuleType, roots: tuple[str, ...]) -> set[st
                         target = node.module or ""
                     out.add(target)
                     out.update(f"{target}.{a.name}" for a in node.names)
+    # Functions and classes bound in the module's globals lead to their defining module.
+    # Module objects are not followed: a package's namespace holds every submodule that
+    # happens to be imported, which would make the fingerprint depend on import history.
     for v in vars(mod).values():
-        m = v if isinstance(v, types.ModuleType) else sys.modules.get(getattr(v, "__module__", "") or "")
+        if isinstance(v, types.ModuleType):
+            continue
+        m = sys.modules.get(getattr(v, "__module__", "") or "")
         if m is not None and m is not mod:
             out.add(m.__name__)
     return {n for n in out if n.split(".")[0] in roots}

@@ -75,3 +75,22 @@ def test_formats_round_trip(tmp_path):
     (tmp_path / "bad.exr").write_bytes(b"nope")
     with pytest.raises(StoreError, match="bad.exr"):
         formats.read_exr(tmp_path / "bad.exr")
+
+
+def test_code_fingerprint_ignores_import_history():
+    """Importing unrelated project modules must not change a stage's fingerprint."""
+    import subprocess
+    import sys
+
+    script = ("import sys\n"
+              "if sys.argv[1] == 'more':\n"
+              "    import flows.config, flows.cli, storage.survey, storage.formats\n"
+              "from storage.hashing import code_fingerprint\n"
+              "import toyflow\n"
+              "print(code_fingerprint(toyflow.stage_a.fn))\n")
+    from conftest import ROOT
+
+    outs = [subprocess.run([sys.executable, "-c", script, mode], capture_output=True, text=True, cwd=ROOT / "tests",
+                           env={**__import__("os").environ, "PYTHONPATH": f"{ROOT / 'tests'}:{ROOT}"}).stdout
+            for mode in ("less", "more")]
+    assert outs[0] and outs[0] == outs[1]
