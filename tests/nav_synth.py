@@ -109,8 +109,10 @@ def kinematics(cfg: SynthConfig, t: np.ndarray):
     yaw_rate = sd * (x1 * y2 - y1 * x2) / (x1**2 + y1**2)
     A = np.deg2rad(cfg.roll_pitch_deg)
     wr, wp = 2 * np.pi / 9.0, 2 * np.pi / 11.0
-    roll, roll_d = A * np.sin(wr * t), A * wr * np.cos(wr * t)
-    pitch, pitch_d = A * np.sin(wp * t + 1.0), A * wp * np.cos(wp * t + 1.0)
+    # rocking grows with the path rate (none while at rest): amplitude A·ṡ
+    roll, roll_d = A * sd * np.sin(wr * t), A * (sdd * np.sin(wr * t) + sd * wr * np.cos(wr * t))
+    pitch = A * sd * np.sin(wp * t + 1.0)
+    pitch_d = A * (sdd * np.sin(wp * t + 1.0) + sd * wp * np.cos(wp * t + 1.0))
     R = matrix_from_rpy(np.stack([roll, pitch, yaw], -1))
     sp, cp, sr, cr = np.sin(pitch), np.cos(pitch), np.sin(roll), np.cos(roll)
     # body rates from Z-Y-X Euler rates (Siciliano et al., Robotics, eq. 3.64)
