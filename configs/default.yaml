@@ -12,3 +12,61 @@ run:                         # how the run executes; changes no result, keys no 
 
 ingest:                      # survey folder -> sensor tables on the common clock
   max_gap_warn_s: 1.0        # [s] warn about gaps longer than this in a sensor stream
+
+attitude:                    # IMU -> orientation (gravity-aligned; yaw = integrated gyro, fixed later by the tag)
+  filter: aqua               # aqua: ahrs AQUA (Valenti 2015) | complementary: Mahony 2008 with bias integral
+  aqua_gain: 0.01            # AQUA accelerometer gain alpha
+  aqua_adaptive: true        # AQUA adaptive gain (trust the accelerometer less when |a| != g)
+  kp: 1.0                    # [rad/s] complementary proportional gain
+  ki: 0.02                   # [rad/s²] complementary integral gain (gyro_bias: online)
+  gyro_bias: static          # static: mean gyro over a static start | online (complementary only) | none
+  static_window_s: 2.0       # [s] initial window for the static bias
+  static_gyro_std_max: 0.003 # [rad/s] the window counts as static below this gyro std
+  static_acc_dev_max: 0.1    # [m/s²] ... and while | |acc| - g | stays below this
+  max_gap_s: 0.5             # [s] longer IMU gaps are not integrated (re-level, keep yaw)
+
+ekf:                         # error-state EKF: attitude + DVL + depth -> T_odom_body + covariance
+  gyro_noise_density: 2.0e-4     # [rad/s/√Hz] gyro white noise
+  gyro_bias_sigma_radps: 0.003   # [rad/s] prior std of the residual gyro bias
+  gyro_bias_walk: 2.0e-5         # [rad/s²/√Hz] gyro bias random walk
+  velocity_random_walk: 0.03     # [m/s/√s] unmodelled vehicle acceleration
+  gap_rotation_psd: 1.0e-3       # [rad²/s] extra rotation noise while the IMU is silent
+  attitude_sigma_rad: 0.01       # [rad] std of the attitude filter's gravity direction
+  attitude_rate_hz: 10.0         # [Hz] how often roll/pitch are fused
+  dvl_sigma_mps: 0.01            # [m/s] DVL velocity noise per axis
+  dvl_max_speed_mps: 3.0         # [m/s] faster "valid" samples are garbage and skipped
+  dvl_gate_chi2: 16.27           # χ²(3) gate on the DVL innovation (99.9 %)
+  depth_sigma_m: 0.02            # [m] depth noise
+  depth_gate_chi2: 10.83         # χ²(1) gate on the depth innovation (99.9 %)
+  initial_velocity_sigma_mps: 0.2    # [m/s] prior std of the initial body velocity
+  initial_attitude_sigma_rad: 0.02   # [rad] prior std of the initial roll/pitch
+  estimate_gyro_bias: false      # true: update the bias states | false: they only widen the covariance
+
+graph:                       # GTSAM pose graph (world = tag frame)
+  robust_kernel: huber       # huber (paper) | geman_mcclure | cauchy | none, on the tag factors
+  kernel_k: 1.345            # kernel threshold [whitened units]
+  robust_odometry: false     # also put the kernel on the odometry factors
+  graduated: true            # solve with huber first, then the configured kernel
+  tag_cov_scale: 1.0         # multiplies the detections' cov_6x6
+  tag_min_sigma_rad: 0.002   # [rad] floor of the tag rotation sigmas
+  tag_min_sigma_m: 0.003     # [m] floor of the tag translation sigmas
+  odom_cov_scale: 1.0        # multiplies the EKF relative covariances
+  odom_min_sigma_rad: 1.0e-4 # [rad] floor of the odometry rotation sigmas
+  odom_min_sigma_m: 5.0e-4   # [m] floor of the odometry translation sigmas
+  landmark_prior_sigma: 1.0e-6   # [rad, m] prior holding the tag at the world origin
+  anchor_detections: 10      # detections used to initialise world<-odom (medoid)
+  on_no_tag: error           # error | odometry (world := odometry frame, warning)
+  max_iterations: 100        # LM iterations
+  relative_error_tol: 1.0e-7 # LM relative error decrease to stop
+  outlier_chi2: 22.458       # tag factor counted as rejected above this Mahalanobis² (χ²(6) 99.9 %)
+  depth_factors: false       # beyond the paper: absolute depth factor on every pose
+  depth_sigma_m: 0.02        # [m]
+  gravity_factors: false     # beyond the paper: roll/pitch factor from gravity on every pose (tag assumed level)
+  gravity_sigma_rad: 0.01    # [rad]
+  marginals: true            # marginal covariance of every pose
+
+evaluate_trajectory:         # ATE (evo, Umeyama) + path length vs reference/ and truth/
+  max_time_diff_s: 0.02      # [s] stamps closer than this are associated
+  align_ekf: se3             # se3 (metric) | sim3 (scale-free)
+  align_graph: se3           # se3 | sim3
+  plot: true                 # write topdown.png (paper Fig. 4)

@@ -14,6 +14,10 @@ from typing import Any, Iterable, Literal
 import yaml
 from pydantic import Field, ValidationError
 
+from stages.attitude import AttitudeSection
+from stages.ekf import EkfSection
+from stages.evaluate_trajectory import EvaluateTrajectorySection
+from stages.graph import GraphSection
 from storage.config_base import Section, format_validation_error
 from storage.errors import ConfigError
 
@@ -40,6 +44,10 @@ class IngestSection(Section):
 class ReefMapConfig(Section):
     run: RunSection = RunSection()
     ingest: IngestSection = IngestSection()
+    attitude: AttitudeSection = AttitudeSection()
+    ekf: EkfSection = EkfSection()
+    graph: GraphSection = GraphSection()
+    evaluate_trajectory: EvaluateTrajectorySection = EvaluateTrajectorySection()
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> ReefMapConfig:

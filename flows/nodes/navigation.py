@@ -1,0 +1,262 @@
+"""Navigation nodes: attitude -> ekf -> graph -> evaluate_trajectory (I/O around stages/).
+
+Artifacts (docs/CONTRIBUTING-stages.md "Trajectories"):
+- attitude: ``attitude.parquet`` stamp_s, qw, qx, qy, qz (R_odom_body), wx, wy, wz [rad/s], gap
+- ekf: ``odometry_T_odom_body.parquet`` at camera stamps: stamp_s, name, x..qz (T_odom_body), vx, vy, vz,
+  cov_6x6, rel_cov_6x6 (covariance of T_{i-1}⁻¹ T_i; NaN in row 0), sigma_pos_m;
+  ``track_T_odom_body.parquet`` full rate (IMU stamps): stamp_s, x..qz, vx, vy, vz
+- graph: ``trajectory.parquet`` stamp_s, name, x..qz (T_world_cam), cov_6x6, sigma_pos_m;
+  ``tags.parquet`` one row per tag factor: stamp_s, name, mahalanobis2, outlier
+- evaluate_trajectory: ``ate.parquet`` (method, against, align, ate_m, matched, path_length_m,
+  ref_path_length_m), ``metrics.json``, ``topdown.png`` (paper Fig. 4)
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from flows.stage import stage
+from stages import attitude as att_alg
+from stages import ekf as ekf_alg
+from stages import evaluate_trajectory as ev_alg
+from stages import graph as graph_alg
+from stages.geometry import T_from_xyz_quat, quat_wxyz_to_matrix
+from storage import formats
+from storage.errors import StageError
+from storage.store import Manifest
+
+logger = logging.getLogger(__name__)
+POSE_COLS = ["x", "y", "z", "qw", "qx", "qy", "qz"]
+
+
+def _extrinsic(survey: dict, sensor: str) -> np.ndarray:
+    e = survey["extrinsics"].get(sensor) or {"translation": [0, 0, 0], "rotation_wxyz": [1, 0, 0, 0]}
+    return T_from_xyz_quat(np.asarray(e["translation"], float), np.asarray(e["rotation_wxyz"], float))
+
+
+def _poses(df: pd.DataFrame) -> np.ndarray:
+    return T_from_xyz_quat(df[["x", "y", "z"]].to_numpy(float), df[["qw", "qx", "qy", "qz"]].to_numpy(float))
+
+
+def _traj(df: pd.DataFrame, T: np.ndarray | None = None) -> ev_alg.Traj:
+    from stages.geometry import matrix_to_quat_wxyz
+
+    if T is None:
+        return ev_alg.Traj(df["stamp_s"].to_numpy(float), df[["x", "y", "z"]].to_numpy(float),
+                           df[["qw", "qx", "qy", "qz"]].to_numpy(float))
+    return ev_alg.Traj(df["stamp_s"].to_numpy(float), T[:, :3, 3], matrix_to_quat_wxyz(T[:, :3, :3]))
+
+
+# -- attitude ----------------------------------------------------------------------
+@stage("attitude", version="1")
+def attitude(out: Path, cfg: att_alg.AttitudeSection, ingest: Manifest) -> dict:
+    imu = formats.read_table(ingest.path("sensors/imu.parquet"))
+    survey = formats.read_json(ingest.path("survey.json"))
+    st = imu["stamp_s"].to_numpy(float)
+    gyro = imu[["gyro_x", "gyro_y", "gyro_z"]].to_numpy(float)
+    acc = imu[["acc_x", "acc_y", "acc_z"]].to_numpy(float)
+    keep = att_alg.clean_imu(st, gyro, acc)
+    r = att_alg.estimate_attitude(st[keep], gyro[keep], acc[keep], cfg, _extrinsic(survey, "imu"))
+    q = r.q_odom_body
+    formats.write_table(out / "attitude.parquet", pd.DataFrame({
+        "stamp_s": r.stamp_s, "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
+        "wx": r.omega_body[:, 0], "wy": r.omega_body[:, 1], "wz": r.omega_body[:, 2], "gap": r.gap}))
+    return {"rows": int(len(r.stamp_s)), "dropped_rows": int((~keep).sum()), "gaps": int(r.gap.sum()),
+            "static_start": bool(r.static_start), "gyro_bias_radps": [round(float(b), 6) for b in r.gyro_bias],
+            "filter": cfg.filter}
+
+
+# -- ekf -----------------------------------------------------------------------------
+def ekf_inputs(ingest: Manifest, attitude_m: Manifest) -> ekf_alg.EkfInputs:
+    a = formats.read_table(attitude_m.path("attitude.parquet"))
+    dvl = formats.read_table(ingest.path("sensors/dvl.parquet"))
+    prs = formats.read_table(ingest.path("sensors/pressure.parquet"))
+    frames = formats.read_table(ingest.path("frames.parquet"))
+    survey = formats.read_json(ingest.path("survey.json"))
+    return ekf_alg.EkfInputs(
+        a["stamp_s"].to_numpy(float), a[["qw", "qx", "qy", "qz"]].to_numpy(float),
+        a[["wx", "wy", "wz"]].to_numpy(float), a["gap"].to_numpy(bool),
+        dvl["stamp_s"].to_numpy(float), dvl[["vel_x", "vel_y", "vel_z"]].to_numpy(float),
+        dvl["valid"].fillna(False).to_numpy(bool), prs["stamp_s"].to_numpy(float), prs["depth_m"].to_numpy(float),
+        frames["stamp_s"].to_numpy(float), _extrinsic(survey, "dvl"))
+
+
+@stage("ekf", version="1")
+def ekf(out: Path, cfg: ekf_alg.EkfSection, ingest: Manifest, attitude: Manifest) -> dict:
+    inp = ekf_inputs(ingest, attitude)
+    frames = formats.read_table(ingest.path("frames.parquet"))
+    r = ekf_alg.run_ekf(inp, cfg)
+    cov = r.cov
+    formats.write_table(out / "odometry_T_odom_body.parquet", pd.DataFrame({
+        "stamp_s": r.frame_stamp_s, "name": frames["name"].to_numpy(), **ekf_alg.pose_rows(r.T_odom_body),
+        "vx": r.v_body[:, 0], "vy": r.v_body[:, 1], "vz": r.v_body[:, 2],
+        "cov_6x6": [c.ravel().tolist() for c in cov], "rel_cov_6x6": [c.ravel().tolist() for c in r.rel_cov],
+        "sigma_pos_m": np.sqrt(np.trace(cov[:, 3:, 3:], axis1=1, axis2=2))}))
+    formats.write_table(out / "track_T_odom_body.parquet", pd.DataFrame({
+        "stamp_s": r.track_stamp_s, **ekf_alg.pose_rows(r.track_T_odom_body),
+        "vx": r.track_v_body[:, 0], "vy": r.track_v_body[:, 1], "vz": r.track_v_body[:, 2]}))
+    T_cam = r.T_odom_body @ _extrinsic(formats.read_json(ingest.path("survey.json")), "camera")
+    return {"frames": int(len(r.frame_stamp_s)), "dvl_used": r.dvl_used, "dvl_invalid": r.dvl_invalid,
+            "dvl_rejected": r.dvl_rejected, "depth_used": r.depth_used, "depth_rejected": r.depth_rejected,
+            "path_length_m": round(ev_alg.path_length_m(T_cam[:, :3, 3]), 3),
+            "final_sigma_pos_m": round(float(np.sqrt(np.trace(cov[-1, 3:, 3:]))), 4)}
+
+
+# -- graph ---------------------------------------------------------------------------
+def tag_detections(detections: pd.DataFrame, frames: pd.DataFrame, tol_s: float = 1e-3) -> graph_alg.TagDetections:
+    """Map detections.parquet rows to frame indices (by name, else by stamp within ``tol_s``)."""
+    if len(detections) == 0:
+        return graph_alg.TagDetections(np.zeros(0, int), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)))
+    by_name = {n: i for i, n in enumerate(frames["name"])}
+    st = frames["stamp_s"].to_numpy(float)
+    idx = []
+    for n, s in zip(detections["name"], detections["stamp_s"]):
+        if n in by_name:
+            idx.append(by_name[n])
+            continue
+        j = int(np.argmin(np.abs(st - s)))
+        idx.append(j if abs(st[j] - s) <= tol_s else -1)
+    idx = np.asarray(idx)
+    ok = idx >= 0
+    if (~ok).any():
+        logger.warning("graph: %d detection(s) match no frame and are ignored", (~ok).sum())
+    d = detections[ok]
+    T = T_from_xyz_quat(np.stack(d["t_cam_tag"].map(np.asarray)), np.stack(d["q_cam_tag_wxyz"].map(np.asarray)))
+    cov = np.stack(d["cov_6x6"].map(lambda c: np.asarray(c, float).reshape(6, 6)))
+    return graph_alg.TagDetections(idx[ok], T, cov)
+
+
+def build_pose_graph(cfg: graph_alg.GraphSection, ingest: Manifest, ekf_m: Manifest, landmark: Manifest,
+                     attitude_m: Manifest | None = None) -> tuple[graph_alg.PoseGraph, pd.DataFrame]:
+    """The PoseGraph of a run, from artifacts (later stages rebuild it to add pose priors)."""
+    odo = formats.read_table(ekf_m.path("odometry_T_odom_body.parquet"))
+    frames = formats.read_table(ingest.path("frames.parquet"))
+    survey = formats.read_json(ingest.path("survey.json"))
+    det_p = landmark.path("detections.parquet")
+    det_df = formats.read_table(det_p) if det_p.is_file() else pd.DataFrame(columns=["stamp_s", "name"])
+    rel = np.stack(odo["rel_cov_6x6"].map(lambda c: np.asarray(c, float).reshape(6, 6)))
+    depth = up = None
+    if cfg.depth_factors:
+        prs = formats.read_table(ingest.path("sensors/pressure.parquet"))
+        depth = np.interp(odo["stamp_s"], prs["stamp_s"], prs["depth_m"], left=np.nan, right=np.nan)
+    if cfg.gravity_factors:
+        if attitude_m is None:
+            raise StageError("graph: gravity_factors needs the attitude artifact")
+        a = formats.read_table(attitude_m.path("attitude.parquet"))
+        j = np.clip(np.searchsorted(a["stamp_s"].to_numpy(), odo["stamp_s"].to_numpy()), 0, len(a) - 1)
+        up = quat_wxyz_to_matrix(a[["qw", "qx", "qy", "qz"]].to_numpy(float)[j])[:, 2, :]
+    pg = graph_alg.PoseGraph(cfg, _poses(odo), rel, _extrinsic(survey, "camera"),
+                             tag_detections(det_df, frames), depth, up)
+    return pg, odo
+
+
+@stage("graph", version="1")
+def graph(out: Path, cfg: graph_alg.GraphSection, ingest: Manifest, ekf: Manifest, landmark: Manifest,
+          attitude: Manifest) -> dict:
+    pg, odo = build_pose_graph(cfg, ingest, ekf, landmark, attitude)
+    sol = pg.solve()
+    formats.write_table(out / "trajectory.parquet", pd.DataFrame({
+        "stamp_s": odo["stamp_s"], "name": odo["name"], **ekf_alg.pose_rows(sol.T_world_cam),
+        "cov_6x6": [c.ravel().tolist() for c in sol.cov], "sigma_pos_m": sol.sigma_pos_m}))
+    fi = pg.det.frame_index
+    formats.write_table(out / "tags.parquet", pd.DataFrame({
+        "stamp_s": odo["stamp_s"].to_numpy()[fi], "name": odo["name"].to_numpy()[fi],
+        "mahalanobis2": sol.tag_mahalanobis2, "outlier": sol.outliers}))
+    return {"poses": int(pg.N), "tag_factors": sol.tag_factors, "outliers_rejected": int(sol.outliers.sum()),
+            "solve_s": round(sol.solve_s, 3), "iterations": sol.iterations, "anchored": sol.anchored,
+            "error_initial": round(sol.error_initial, 3), "error_final": round(sol.error_final, 3),
+            "kernel": cfg.robust_kernel, "mean_sigma_pos_m": round(float(np.nanmean(sol.sigma_pos_m)), 4)}
+
+
+# -- evaluate_trajectory ------------------------------------------------------------------
+def _read_pose_csv(p: Path) -> pd.DataFrame:
+    df = pd.read_csv(p, skipinitialspace=True)
+    df.columns = [c.strip() for c in df.columns]
+    return df
+
+
+@stage("evaluate_trajectory", version="1")
+def evaluate_trajectory(out: Path, cfg: ev_alg.EvaluateTrajectorySection, ingest: Manifest, ekf: Manifest,
+                        graph: Manifest) -> dict:
+    survey = formats.read_json(ingest.path("survey.json"))
+    odo = formats.read_table(ekf.path("odometry_T_odom_body.parquet"))
+    traj = formats.read_table(graph.path("trajectory.parquet"))
+    T_ekf_cam = _poses(odo) @ _extrinsic(survey, "camera")
+    est = {"ekf": (_traj(odo, T_ekf_cam), cfg.align_ekf), "graph": (_traj(traj), cfg.align_graph)}
+    refs = {}
+    if survey.get("reference_trajectory"):
+        refs["reference"] = _read_pose_csv(Path(survey["reference_trajectory"]))
+    truth_p = Path(survey.get("root") or "/nonexistent") / "truth" / "trajectory.csv"
+    if truth_p.is_file():
+        refs["truth"] = _read_pose_csv(truth_p)
+    rows = []
+    figures: dict = {"ekf.path_length_m": round(ev_alg.path_length_m(T_ekf_cam[:, :3, 3]), 3),
+                     "graph.path_length_m": round(ev_alg.path_length_m(traj[["x", "y", "z"]].to_numpy()), 3),
+                     "graph.tag_factors": graph.figures.get("tag_factors"),
+                     "graph.outliers_rejected": graph.figures.get("outliers_rejected"),
+                     "graph.solve_s": graph.figures.get("solve_s")}
+    aligned: dict = {}
+    for against, ref_df in refs.items():
+        ref = _traj(ref_df)
+        suffix = "" if against == "reference" or "reference" not in refs else "_truth"
+        figures[f"{against}.path_length_m"] = round(ev_alg.path_length_m(ref.xyz), 3)
+        for method, (e, align) in est.items():
+            r = ev_alg.ate(e, ref, align, cfg.max_time_diff_s)
+            rows.append({"method": method, "against": against, "align": align, "ate_m": r.ate_rmse_m,
+                         "matched": r.matched, "path_length_m": r.path_length_m,
+                         "ref_path_length_m": r.ref_path_length_m, "scale": r.scale})
+            figures[f"{method}.ate{suffix}_m"] = round(r.ate_rmse_m, 4)
+            aligned.setdefault(against, {"ref": r.ref_xyz})[method] = r.aligned_xyz
+        figures[f"graph.path_length_error{suffix}_pct"] = round(
+            100 * (rows[-1]["path_length_m"] - rows[-1]["ref_path_length_m"]) / max(rows[-1]["ref_path_length_m"], 1e-9), 3)
+    if not refs:
+        logger.warning("evaluate_trajectory: no reference/trajectory.csv and no truth/trajectory.csv: no ATE")
+    figures["graph.sigma_distance_spearman"] = round(ev_alg.uncertainty_distance_spearman(
+        traj["sigma_pos_m"].to_numpy(float), traj[["x", "y", "z"]].to_numpy(float)), 4)
+    formats.write_table(out / "ate.parquet", pd.DataFrame(rows, columns=[
+        "method", "against", "align", "ate_m", "matched", "path_length_m", "ref_path_length_m", "scale"]))
+    formats.write_json(out / "metrics.json", {"rows": rows, "figures": figures})
+    if cfg.plot and aligned:
+        against = "reference" if "reference" in aligned else "truth"
+        plot_topdown(out / "topdown.png", aligned[against], against, survey.get("name", ""))
+    return figures
+
+
+def plot_topdown(path: Path, xyz: dict[str, np.ndarray], against: str, title: str) -> None:
+    """Top-down view of aligned trajectories (report code; the paper's Fig. 4)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=120)
+    style = {"ref": ("k", against, 1.6), "ekf": ("tab:orange", "EKF dead reckoning", 1.0),
+             "graph": ("tab:blue", "GTSAM pose graph", 1.0)}
+    for k, p in xyz.items():
+        c, label, lw = style.get(k, ("grey", k, 1.0))
+        ax.plot(p[:, 0], p[:, 1], color=c, lw=lw, label=label)
+    ax.plot([0], [0], "s", color="red", ms=6, label="tag")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"{title}: trajectories (top view)")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# -- wiring ----------------------------------------------------------------------------
+def navigation(ctx, cfg_attitude, cfg_ekf, cfg_graph, cfg_eval, ingest: Manifest, landmark: Manifest,
+               use_prefect: bool = True) -> dict[str, Manifest]:
+    """attitude -> ekf -> graph -> evaluate_trajectory. ``use_prefect=False`` runs synchronously (tests)."""
+    call = (lambda spec, cfg, **kw: spec.task(ctx, cfg, **kw)) if use_prefect else \
+        (lambda spec, cfg, **kw: spec.run(ctx, cfg, **kw))
+    a = call(attitude, cfg_attitude, ingest=ingest)
+    e = call(ekf, cfg_ekf, ingest=ingest, attitude=a)
+    g = call(graph, cfg_graph, ingest=ingest, ekf=e, landmark=landmark, attitude=a)
+    v = call(evaluate_trajectory, cfg_eval, ingest=ingest, ekf=e, graph=g)
+    return {"attitude": a, "ekf": e, "graph": g, "evaluate_trajectory": v}

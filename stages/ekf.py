@@ -1,0 +1,327 @@
+"""ekf: attitude + DVL + depth -> odometry T_odom_body with covariance (pure functions).
+
+An error-state EKF (Solà 2017 §5-6, "Quaternion kinematics for the error-state Kalman
+filter") in the spirit of robot_localization's ekf_localization_node (Moore & Stouch 2014):
+the filter propagates with the bias-corrected gyro and a constant-velocity model and fuses
+
+- roll / pitch of the attitude filter, as the gravity-up direction in the body,
+- DVL velocity of the DVL point in the DVL frame:  z = R_bdᵀ (v_b + ω × r_bd)  (lever arm),
+  skipping invalid / NaN samples and gating the rest with a χ² test,
+- pressure depth:  z = −p_z  (odom z is up, origin at the surface above the start).
+
+Nominal state: R_odom_body, p_odom [m], v_body [m/s], gyro bias b [rad/s].
+Error state (15): [δθ (world, 3), δp (3), δv (3), δb (3)] + a stochastic clone (6) of
+the pose error at the previous camera stamp (Roumeliotis & Burdick 2002), so the
+covariance of the relative pose between consecutive frames — what a pose-graph
+odometry factor needs — is exact to first order rather than a difference of marginals.
+True R = Exp(δθ) R̂. The filter itself is filterpy's ExtendedKalmanFilter on the error
+state (its x is reset to 0 after every injection); by default the gyro-bias states are
+Schmidt "consider" states (Schmidt 1966; Brink 2017 "Partial-update Schmidt-Kalman
+filter"): they widen the covariance but are not updated (Joseph-form update).
+
+Output covariances are in GTSAM Pose3 tangent order [rot, trans] with right perturbation
+T = T̂ Exp(ξ): ξ = blockdiag(R̂ᵀ, R̂ᵀ) [δθ; δp].
+Yaw: the z-gyro bias is unobservable here (no magnetometer); its prior
+``gyro_bias_sigma_radps`` makes the yaw covariance grow, and the pose graph fixes heading.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from pydantic import Field
+
+from stages.geometry import make_T, matrix_to_quat_wxyz, quat_wxyz_to_matrix, relative_covariance, skew
+from storage.config_base import Section
+from storage.errors import StageError
+
+logger = logging.getLogger(__name__)
+
+NX = 15          # error state without the clone
+NA = NX + 6      # with the clone of the previous frame's pose error
+E_Z = np.array([0.0, 0.0, 1.0])
+
+
+class EkfSection(Section):
+    """Error-state EKF fusing attitude, DVL velocity and depth (robot_localization style)."""
+
+    gyro_noise_density: float = Field(2e-4, gt=0)        # [rad/s/√Hz] gyro white noise (angle random walk)
+    gyro_bias_sigma_radps: float = Field(0.003, ge=0)    # [rad/s] prior std of the residual gyro bias (after attitude)
+    gyro_bias_walk: float = Field(2e-5, ge=0)            # [rad/s²/√Hz] gyro bias random walk
+    velocity_random_walk: float = Field(0.03, gt=0)      # [m/s/√s] unmodelled acceleration of the vehicle
+    gap_rotation_psd: float = Field(1e-3, ge=0)          # [rad²/s] extra rotation noise while the IMU is silent
+    attitude_sigma_rad: float = Field(0.01, gt=0)        # [rad] std of the attitude filter's gravity direction
+    attitude_rate_hz: float = Field(10.0, gt=0)          # [Hz] how often roll/pitch are fused
+    dvl_sigma_mps: float = Field(0.01, gt=0)             # [m/s] DVL velocity noise per axis
+    dvl_max_speed_mps: float = Field(3.0, gt=0)          # [m/s] faster "valid" samples are garbage and skipped
+    dvl_gate_chi2: float = Field(16.27, gt=0)            # χ²(3) gate on the DVL innovation (16.27 = 99.9 %)
+    depth_sigma_m: float = Field(0.02, gt=0)             # [m] depth noise
+    depth_gate_chi2: float = Field(10.83, gt=0)          # χ²(1) gate on the depth innovation (99.9 %)
+    initial_velocity_sigma_mps: float = Field(0.2, gt=0)  # [m/s] prior std of the initial body velocity
+    initial_attitude_sigma_rad: float = Field(0.02, gt=0)  # [rad] prior std of the initial roll / pitch
+    estimate_gyro_bias: bool = False                     # true: estimate the bias states | false: Schmidt "consider"
+                                                         # states (their uncertainty grows the covariance, never
+                                                         # updated: the attitude filter's gravity direction shares the
+                                                         # gyro's errors and would make a spurious z-bias)
+
+
+@dataclass(frozen=True)
+class EkfInputs:
+    imu_stamp_s: np.ndarray      # [T] s
+    q_odom_body: np.ndarray      # [T, 4] wxyz (attitude output)
+    omega_body: np.ndarray       # [T, 3] rad/s (bias-corrected by attitude)
+    imu_gap: np.ndarray          # [T] bool
+    dvl_stamp_s: np.ndarray      # [D] s
+    dvl_vel: np.ndarray          # [D, 3] m/s in the DVL frame
+    dvl_valid: np.ndarray        # [D] bool
+    depth_stamp_s: np.ndarray    # [P] s
+    depth_m: np.ndarray          # [P] m (positive down)
+    frame_stamp_s: np.ndarray    # [N] s, camera stamps
+    T_body_dvl: np.ndarray       # [4, 4]
+
+
+@dataclass(frozen=True)
+class EkfResult:
+    frame_stamp_s: np.ndarray    # [N]
+    T_odom_body: np.ndarray      # [N, 4, 4]
+    cov: np.ndarray              # [N, 6, 6] marginal covariance, GTSAM order, right perturbation
+    rel_cov: np.ndarray          # [N, 6, 6] covariance of T_{i-1}^-1 T_i (row 0: NaN)
+    v_body: np.ndarray           # [N, 3] m/s
+    gyro_bias: np.ndarray        # [N, 3] rad/s, the filter's residual bias estimate
+    track_stamp_s: np.ndarray    # [T] full-rate track at IMU stamps
+    track_T_odom_body: np.ndarray  # [T, 4, 4]
+    track_v_body: np.ndarray     # [T, 3]
+    dvl_used: int
+    dvl_invalid: int
+    dvl_rejected: int
+    depth_used: int
+    depth_rejected: int
+    nees_input: dict | None = None
+
+
+class _ErrorStateEKF(ExtendedKalmanFilter):
+    """filterpy EKF whose mean is the error state: prediction of the mean is a no-op
+    (the nominal state is propagated outside), P = F P Fᵀ + Q is filterpy's."""
+
+    def predict_x(self, u=0):
+        pass
+
+
+def _exp(phi: np.ndarray) -> np.ndarray:  # Rodrigues, [3] -> [3, 3]
+    th = np.sqrt(phi @ phi)
+    K = skew(phi)
+    if th < 1e-9:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * (K @ K)
+
+
+def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = None) -> EkfResult:
+    """Run the filter over the IMU time base; poses at every camera stamp and IMU sample.
+
+    ``T_odom_body0`` (tests) starts the filter at a given pose instead of
+    (yaw 0, x = y = 0, z = −depth)."""
+    ts = np.asarray(inp.imu_stamp_s, np.float64)
+    if len(ts) < 2:
+        raise StageError(f"ekf: the attitude series has {len(ts)} samples; need at least 2")
+    R_att = quat_wxyz_to_matrix(inp.q_odom_body)
+    Rbd, r_bd = inp.T_body_dvl[:3, :3], inp.T_body_dvl[:3, 3]
+    dvl_ok = (np.asarray(inp.dvl_valid, bool) & np.isfinite(inp.dvl_vel).all(1) & np.isfinite(inp.dvl_stamp_s)
+              & (np.linalg.norm(np.nan_to_num(inp.dvl_vel, nan=1e9), axis=1) <= cfg.dvl_max_speed_mps))
+    dvl_invalid = int((~dvl_ok).sum())
+    dep_ok = np.isfinite(inp.depth_m) & np.isfinite(inp.depth_stamp_s)
+    # events: 0 imu, 1 attitude update, 2 dvl, 3 depth, 4 camera; stable sort keeps that order at ties
+    att_every = max(1, int(round(1.0 / (cfg.attitude_rate_hz * np.median(np.diff(ts))))))
+    att_idx = np.arange(0, len(ts), att_every)
+    ev_t = np.concatenate([ts, ts[att_idx], inp.dvl_stamp_s[dvl_ok], inp.depth_stamp_s[dep_ok], inp.frame_stamp_s])
+    ev_k = np.concatenate([np.zeros(len(ts), int), np.ones(len(att_idx), int), np.full(dvl_ok.sum(), 2),
+                           np.full(dep_ok.sum(), 3), np.full(len(inp.frame_stamp_s), 4)])
+    ev_i = np.concatenate([np.arange(len(ts)), att_idx, np.flatnonzero(dvl_ok), np.flatnonzero(dep_ok),
+                           np.arange(len(inp.frame_stamp_s))])
+    order = np.lexsort((ev_k, ev_t))
+    ev_t, ev_k, ev_i = ev_t[order], ev_k[order], ev_i[order]
+    early = inp.frame_stamp_s < ts[0]
+    if early.any():
+        logger.warning("ekf: %d frame(s) before the first IMU sample get the initial pose", early.sum())
+    # -- initial state
+    if T_odom_body0 is not None:
+        R, p = T_odom_body0[:3, :3].copy(), T_odom_body0[:3, 3].copy()
+    else:
+        R = R_att[0].copy()
+        d0 = inp.depth_m[dep_ok][np.argmin(np.abs(inp.depth_stamp_s[dep_ok] - ts[0]))] if dep_ok.any() else 0.0
+        p = np.array([0.0, 0.0, -float(d0)])
+    v = np.zeros(3)
+    b = np.zeros(3)
+    kf = _ErrorStateEKF(dim_x=NA, dim_z=3)
+    P = np.zeros((NA, NA))
+    P[0:2, 0:2] = np.eye(2) * cfg.initial_attitude_sigma_rad**2
+    P[2, 2] = 1e-10                      # yaw 0 defines the odom frame
+    P[3:6, 3:6] = np.eye(3) * 1e-10      # so does the start position (z from the depth)
+    P[5, 5] = cfg.depth_sigma_m**2
+    P[6:9, 6:9] = np.eye(3) * cfg.initial_velocity_sigma_mps**2
+    P[9:12, 9:12] = np.eye(3) * max(cfg.gyro_bias_sigma_radps, 1e-9)**2
+    P[12:15, 12:15] = np.eye(3) * 1e-12  # spare block (acc bias slot, unused)
+    P[NX:, NX:] = P[0:6, 0:6]
+    P[NX:, :NX] = P[0:6, :NX]
+    P[:NX, NX:] = P[:NX, 0:6]
+    kf.P = P
+    kf.x = np.zeros(NA)
+    N = len(inp.frame_stamp_s)
+    out_T = np.tile(np.eye(4), (N, 1, 1))
+    out_cov = np.zeros((N, 6, 6))
+    out_rel = np.full((N, 6, 6), np.nan)
+    out_v = np.zeros((N, 3))
+    out_b = np.zeros((N, 3))
+    tr_T = np.tile(np.eye(4), (len(ts), 1, 1))
+    tr_v = np.zeros((len(ts), 3))
+    t_cur = ts[0]
+    t_cov = ts[0]
+    omega = inp.omega_body[0].copy()
+    in_gap = False
+    gap_active = False
+    prev_T = None
+    used = {2: 0, 3: 0}
+    rejected = {2: 0, 3: 0}
+    I3 = np.eye(3)
+    Rm_att = np.eye(3) * cfg.attitude_sigma_rad**2
+    Rm_dvl = np.eye(3) * cfg.dvl_sigma_mps**2
+    Rm_dep = np.array([[cfg.depth_sigma_m**2]])
+    started = False
+
+    def propagate_nominal(t):
+        nonlocal R, p, t_cur
+        dt = t - t_cur
+        if dt <= 0:
+            return
+        w = omega - b
+        R_new = R @ _exp(w * dt)
+        p = p + 0.5 * (R + R_new) @ v * dt
+        R = R_new
+        t_cur = t
+
+    def propagate_cov():
+        nonlocal t_cov
+        dt = t_cur - t_cov
+        if dt <= 0:
+            return
+        F = np.eye(NA)
+        F[0:3, 9:12] = -R * dt                   # δθ' = δθ − R δb dt
+        F[3:6, 0:3] = -skew(R @ v) * dt           # δp' = δp − [R v]× δθ dt + R δv dt
+        F[3:6, 6:9] = R * dt
+        Q = np.zeros((NA, NA))
+        Q[0:3, 0:3] = I3 * (cfg.gyro_noise_density**2 * dt + cfg.gap_rotation_psd * dt * gap_active)
+        Q[6:9, 6:9] = I3 * cfg.velocity_random_walk**2 * dt
+        Q[9:12, 9:12] = I3 * cfg.gyro_bias_walk**2 * dt
+        kf.F, kf.Q = F, Q
+        kf.predict()
+        t_cov = t_cur
+
+    def inject():
+        nonlocal R, p, v, b
+        dx = kf.x
+        R = _exp(dx[0:3]) @ R
+        p = p + dx[3:6]
+        v = v + dx[6:9]
+        b = b + dx[9:12]
+        kf.x = np.zeros(NA)
+
+    def gated_update(z, h, H, Rm, gate):
+        P = kf.P
+        PHt = P @ H.T
+        S = H @ PHt + Rm
+        y = z - h
+        Si = np.linalg.inv(S)
+        if float(y @ Si @ y) > gate:
+            return False
+        K = PHt @ Si
+        if not cfg.estimate_gyro_bias:
+            K[9:15] = 0.0                      # Schmidt-Kalman: consider states keep their mean
+        if cfg.estimate_gyro_bias:
+            kf.update(z, lambda _x: H, lambda _x: h, R=Rm)   # filterpy's optimal-gain update
+        else:
+            IKH = np.eye(NA) - K @ H           # Joseph form: valid for the suboptimal gain
+            kf.P = IKH @ P @ IKH.T + K @ Rm @ K.T
+            kf.x = K @ y
+        inject()
+        return True
+
+    for t, k, i in zip(ev_t, ev_k, ev_i):
+        if k == 4 and t < ts[0]:
+            out_T[i] = make_T(R, p)
+            continue
+        if t > t_cur:
+            propagate_nominal(t)
+        if k == 0:
+            started = True
+            if started and gap_active:
+                propagate_cov()          # close the gap interval with its extra rotation noise
+            # a gap follows this sample: no gyro over it, hold the attitude, widen its covariance
+            gap_active = bool(i + 1 < len(ts) and inp.imu_gap[i + 1])
+            in_gap |= gap_active
+            omega = np.zeros(3) + b if gap_active else inp.omega_body[i]
+            tr_T[i] = make_T(R, p)
+            tr_v[i] = v
+            continue
+        if not started:
+            continue
+        propagate_cov()
+        if k == 1:
+            z = R_att[i][2]                     # R_attᵀ e_z: gravity-up in the body
+            h = R[2].copy()
+            H = np.zeros((3, NA))
+            H[:, 0:3] = R.T @ skew(E_Z)
+            gated_update(z, h, H, Rm_att, np.inf)
+        elif k == 2:
+            w = omega - b
+            h = Rbd.T @ (v + np.cross(w, r_bd))
+            H = np.zeros((3, NA))
+            H[:, 6:9] = Rbd.T
+            H[:, 9:12] = Rbd.T @ skew(r_bd)      # ω = ω_m − b: ∂((ω_m − b) × r)/∂b = [r]×
+            ok = gated_update(inp.dvl_vel[i], h, H, Rm_dvl, cfg.dvl_gate_chi2)
+            used[2] += ok
+            rejected[2] += not ok
+        elif k == 3:
+            H = np.zeros((1, NA))
+            H[0, 5] = -1.0
+            ok = gated_update(np.array([inp.depth_m[i]]), np.array([-p[2]]), H, Rm_dep, cfg.depth_gate_chi2)
+            used[3] += ok
+            rejected[3] += not ok
+        elif k == 4:
+            T = make_T(R, p)
+            M = np.zeros((6, 6))
+            M[0:3, 0:3] = R.T
+            M[3:6, 3:6] = R.T
+            P = kf.P
+            out_T[i] = T
+            out_cov[i] = M @ P[0:6, 0:6] @ M.T
+            out_v[i] = v
+            out_b[i] = b
+            if prev_T is not None:
+                Mp = np.zeros((6, 6))
+                Mp[0:3, 0:3] = prev_T[:3, :3].T
+                Mp[3:6, 3:6] = prev_T[:3, :3].T
+                joint = np.block([[P[NX:, NX:], P[NX:, 0:6]], [P[0:6, NX:], P[0:6, 0:6]]])
+                Mj = np.zeros((12, 12))
+                Mj[:6, :6] = Mp
+                Mj[6:, 6:] = M
+                out_rel[i] = relative_covariance(prev_T, T, Mj @ joint @ Mj.T)
+            prev_T = T
+            # re-clone: the clone becomes the current pose error
+            P = P.copy()
+            P[NX:, :] = P[0:6, :]
+            P[:, NX:] = P[:, 0:6]
+            kf.P = P
+    if in_gap:
+        logger.warning("ekf: IMU gaps were bridged with the last angular rate and extra rotation noise")
+    logger.info("ekf: DVL %d used, %d invalid, %d gated out; depth %d used, %d gated out",
+                used[2], dvl_invalid, rejected[2], used[3], rejected[3])
+    return EkfResult(np.asarray(inp.frame_stamp_s, np.float64), out_T, out_cov, out_rel, out_v, out_b,
+                     ts, tr_T, tr_v, used[2], dvl_invalid, rejected[2], used[3], rejected[3])
+
+
+def pose_rows(T: np.ndarray) -> dict[str, np.ndarray]:
+    """x, y, z, qw, qx, qy, qz columns of poses [N, 4, 4]."""
+    q = matrix_to_quat_wxyz(T[:, :3, :3])
+    return {"x": T[:, 0, 3], "y": T[:, 1, 3], "z": T[:, 2, 3],
+            "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3]}

@@ -1,0 +1,95 @@
+"""evaluate (trajectories): ATE RMSE and path length with evo (pure functions).
+
+ATE as the paper's Table I: associate stamps, align the estimate to the reference with
+Umeyama (1991) — SE(3) for metric methods, Sim(3) for scale-free ones — then the RMSE of
+the translation differences (Sturm et al. 2012, TUM RGB-D benchmark; evo's APE with
+PoseRelation.translation_part). Path length: sum of the distances between consecutive
+positions (evo ``path_length``).
+"""
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+from scipy.stats import spearmanr
+
+from storage.config_base import Section
+from storage.errors import StageError
+
+logger = logging.getLogger(__name__)
+
+
+class EvaluateTrajectorySection(Section):
+    """Trajectory metrics against reference/ and truth/ trajectories."""
+
+    max_time_diff_s: float = Field(0.02, gt=0)   # [s] stamps closer than this are associated
+    align_ekf: Literal["se3", "sim3"] = "se3"    # Umeyama alignment of the EKF dead reckoning (metric: se3)
+    align_graph: Literal["se3", "sim3"] = "se3"  # Umeyama alignment of the graph trajectory (metric: se3)
+    plot: bool = True                            # write the top-down plot (paper Fig. 4)
+
+
+@dataclass(frozen=True)
+class Traj:
+    stamp_s: np.ndarray   # [N] s
+    xyz: np.ndarray       # [N, 3] m
+    q_wxyz: np.ndarray    # [N, 4]
+
+
+@dataclass(frozen=True)
+class AteResult:
+    ate_rmse_m: float
+    matched: int
+    scale: float              # Sim(3) scale (1 for SE(3))
+    aligned_xyz: np.ndarray   # [matched, 3] estimate after alignment, in the reference frame
+    ref_xyz: np.ndarray       # [matched, 3]
+    path_length_m: float      # of the (matched) estimate
+    ref_path_length_m: float  # of the (matched) reference
+
+
+def _evo(t: Traj):
+    from evo.core.trajectory import PoseTrajectory3D
+
+    return PoseTrajectory3D(positions_xyz=np.asarray(t.xyz, np.float64),
+                            orientations_quat_wxyz=np.asarray(t.q_wxyz, np.float64),
+                            timestamps=np.asarray(t.stamp_s, np.float64))
+
+
+def path_length_m(xyz: np.ndarray) -> float:
+    """Sum of consecutive distances [m] of positions [N, 3]."""
+    return float(np.linalg.norm(np.diff(np.asarray(xyz), axis=0), axis=1).sum()) if len(xyz) > 1 else 0.0
+
+
+def ate(est: Traj, ref: Traj, align: Literal["se3", "sim3"] = "se3", max_diff_s: float = 0.02) -> AteResult:
+    """ATE RMSE [m] of ``est`` against ``ref`` after Umeyama alignment (evo)."""
+    from evo.core import metrics, sync
+    from evo.core.sync import SyncException
+
+    r, e = _evo(ref), _evo(est)
+    try:
+        r, e = sync.associate_trajectories(r, e, max_diff=max_diff_s)
+    except SyncException as ex:
+        raise StageError(f"evaluate: cannot associate the trajectory with the reference "
+                         f"(max time difference {max_diff_s} s): {ex}") from ex
+    if r.num_poses < 3:
+        raise StageError(f"evaluate: only {r.num_poses} stamps match the reference within {max_diff_s} s; "
+                         "check clock offsets or raise evaluate_trajectory.max_time_diff_s")
+    e = copy.deepcopy(e)
+    _, _, s = e.align(r, correct_scale=(align == "sim3"))
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((r, e))
+    rmse = float(ape.get_statistic(metrics.StatisticsType.rmse))
+    return AteResult(rmse, int(r.num_poses), float(s), np.array(e.positions_xyz), np.array(r.positions_xyz),
+                     float(e.path_length), float(r.path_length))
+
+
+def uncertainty_distance_spearman(sigma_pos_m: np.ndarray, xyz_world: np.ndarray) -> float:
+    """Spearman ρ between per-pose uncertainty [N] and horizontal distance to the tag (world origin)."""
+    d = np.linalg.norm(np.asarray(xyz_world)[:, :2], axis=1)
+    ok = np.isfinite(sigma_pos_m)
+    if ok.sum() < 3:
+        return float("nan")
+    return float(spearmanr(sigma_pos_m[ok], d[ok])[0])

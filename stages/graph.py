@@ -1,0 +1,310 @@
+"""graph: EKF odometry + tag detections -> T_world_cam with marginal covariances (GTSAM).
+
+The pose graph of the ReefMapGS paper: one Pose3 X(i) = T_world_cam per frame, odometry
+BetweenFactorPose3 between consecutive frames with the EKF's relative-pose covariance
+(through the camera extrinsic), the landmark L(0) = T_world_tag held at identity by a
+tight prior (world = tag frame), a camera→tag BetweenFactorPose3 per detection with a
+robust noise model (Huber by default, as the paper), solved by Levenberg-Marquardt
+(Dellaert & Kaess 2017, "Factor graphs for robot perception").
+
+Robustness. Huber bounds a gross outlier's influence but does not remove it;
+GemanMcClure / Cauchy do (redescending). With ``graduated`` the graph is solved with
+Huber first and the configured kernel is applied warm-started from that solution
+(a two-step graduated non-convexity, cf. Yang et al. 2020 "GNC"), so a redescending
+kernel does not reject good detections just because the initial guess has drifted.
+
+Anchoring. The relation T_world_odom is initialised from the first
+``anchor_detections`` tag detections (the medoid of their candidates, so one bad first
+detection cannot poison it). With no detection at all, ``on_no_tag`` decides: ``error``
+(default: a StageError that says what to check) or ``odometry`` (world := odom frame,
+X(0) held by a prior, a warning, and ``anchored = False`` in the result).
+
+Beyond the paper (off by default): absolute depth factors (PoseTranslationPrior3D on
+the camera's world z, the water-surface level in tag coordinates estimated from the
+first solve) and roll/pitch factors from gravity (AttitudeFactorPose3, GTSAM's
+Pose3AttitudeFactor: nRef = world up, bMeasured = the up direction seen by the
+attitude filter in the camera frame; this assumes the tag lies level).
+
+Later stages (3DGS tracking, Σ_3DGS) add pose priors with :meth:`PoseGraph.add_pose_priors`
+and re-solve with :meth:`PoseGraph.solve` warm-started from the last estimate.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Literal, Sequence
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+from pydantic import Field
+
+from stages.geometry import invert_T, nearest_psd, so3_log, transform_covariance
+from storage.config_base import Section
+from storage.errors import StageError
+
+logger = logging.getLogger(__name__)
+
+CHI2_6_999 = 22.458   # χ²(6) 99.9 % quantile
+
+
+class GraphSection(Section):
+    """GTSAM pose graph: odometry + tag factors, robust kernel, Levenberg-Marquardt."""
+
+    robust_kernel: Literal["huber", "geman_mcclure", "cauchy", "none"] = "huber"  # tag-factor kernel (paper: huber)
+    kernel_k: float = Field(1.345, gt=0)               # kernel threshold [whitened residual units]
+    robust_odometry: bool = False                      # also put the kernel on the odometry factors
+    graduated: bool = True                             # solve with huber first, then the configured kernel
+    tag_cov_scale: float = Field(1.0, gt=0)            # multiplies the detections' cov_6x6
+    tag_min_sigma_rad: float = Field(0.002, gt=0)      # [rad] floor of the tag rotation sigmas
+    tag_min_sigma_m: float = Field(0.003, gt=0)        # [m] floor of the tag translation sigmas
+    odom_cov_scale: float = Field(1.0, gt=0)           # multiplies the EKF relative covariances
+    odom_min_sigma_rad: float = Field(1e-4, gt=0)      # [rad] floor of the odometry rotation sigmas
+    odom_min_sigma_m: float = Field(5e-4, gt=0)        # [m] floor of the odometry translation sigmas
+    landmark_prior_sigma: float = Field(1e-6, gt=0)    # [rad, m] prior holding L0 at the world origin
+    anchor_detections: int = Field(10, ge=1)           # detections used to initialise T_world_odom (medoid)
+    on_no_tag: Literal["error", "odometry"] = "error"  # no detection: fail | world := odom frame with a warning
+    max_iterations: int = Field(100, ge=1)             # LM iterations
+    relative_error_tol: float = Field(1e-7, gt=0)      # LM relative error decrease to stop
+    outlier_chi2: float = Field(CHI2_6_999, gt=0)      # tag factor counted rejected above this Mahalanobis²
+    depth_factors: bool = False                        # beyond the paper: absolute depth on every pose
+    depth_sigma_m: float = Field(0.02, gt=0)           # [m] std of a depth factor
+    gravity_factors: bool = False                      # beyond the paper: roll/pitch from gravity on every pose
+    gravity_sigma_rad: float = Field(0.01, gt=0)       # [rad] std of a gravity-direction factor
+    marginals: bool = True                             # compute marginal covariances of every pose
+
+
+@dataclass(frozen=True)
+class TagDetections:
+    frame_index: np.ndarray   # [M] int, index of the frame (pose) of each detection
+    T_cam_tag: np.ndarray     # [M, 4, 4]
+    cov: np.ndarray           # [M, 6, 6] GTSAM tangent order [rot, trans]
+
+
+@dataclass(frozen=True)
+class GraphSolution:
+    T_world_cam: np.ndarray   # [N, 4, 4]
+    cov: np.ndarray           # [N, 6, 6] marginal covariances (GTSAM order, right perturbation); NaN if off
+    sigma_pos_m: np.ndarray   # [N] sqrt(trace of the position covariance)
+    T_world_odom: np.ndarray  # [4, 4] the anchor after the solve (first frame's relation)
+    tag_factors: int
+    outliers: np.ndarray      # [M] bool, tag factors whose final Mahalanobis² > outlier_chi2
+    tag_mahalanobis2: np.ndarray  # [M]
+    iterations: int
+    error_initial: float
+    error_final: float
+    solve_s: float
+    anchored: bool
+
+
+def kernel(name: str, k: float):
+    """GTSAM m-estimator by name (None for plain least squares)."""
+    me = gtsam.noiseModel.mEstimator
+    return {"huber": lambda: me.Huber.Create(k), "geman_mcclure": lambda: me.GemanMcClure.Create(k),
+            "cauchy": lambda: me.Cauchy.Create(k), "none": lambda: None}[name]()
+
+
+def _gaussian(cov: np.ndarray, min_sig_rot: float, min_sig_trans: float):
+    C = nearest_psd(cov, 1e-16)
+    floor = np.array([min_sig_rot] * 3 + [min_sig_trans] * 3) ** 2
+    C = C + np.diag(np.maximum(floor - np.diag(C), 0.0))
+    return gtsam.noiseModel.Gaussian.Covariance(C)
+
+
+def _robust(model, name: str, k: float):
+    m = kernel(name, k)
+    return model if m is None else gtsam.noiseModel.Robust.Create(m, model)
+
+
+def _pose(T: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(np.asarray(T, np.float64))
+
+
+def anchor_from_detections(T_odom_body: np.ndarray, T_body_cam: np.ndarray, det: TagDetections,
+                           k: int) -> np.ndarray:
+    """T_world_odom [4, 4]: the medoid of the candidates of the first ``k`` detections,
+    T_world_odom = T_cam_tag⁻¹ · T_body_cam⁻¹ · T_odom_body⁻¹ (world = tag frame)."""
+    idx = np.argsort(det.frame_index, kind="stable")[:k]
+    cands = [invert_T(det.T_cam_tag[j]) @ invert_T(T_body_cam) @ invert_T(T_odom_body[det.frame_index[j]])
+             for j in idx]
+    if len(cands) == 1:
+        return cands[0]
+    cost = np.zeros(len(cands))
+    for a, A in enumerate(cands):
+        for B in cands:
+            cost[a] += np.linalg.norm(A[:3, 3] - B[:3, 3]) + np.linalg.norm(so3_log(A[:3, :3].T @ B[:3, :3]))
+    return cands[int(np.argmin(cost))]
+
+
+class PoseGraph:
+    """The navigation pose graph; mutable so later stages can add priors and re-solve.
+
+    Poses are X(i) = T_world_cam of frame i, the tag is L(0)."""
+
+    def __init__(self, cfg: GraphSection, T_odom_body: np.ndarray, rel_cov_body: np.ndarray,
+                 T_body_cam: np.ndarray, det: TagDetections, depth_m: np.ndarray | None = None,
+                 up_in_body: np.ndarray | None = None):
+        """T_odom_body [N, 4, 4] EKF poses at the frames; rel_cov_body [N, 6, 6] covariance of
+        T_{i-1}⁻¹ T_i (row 0 unused); det: tag detections; depth_m [N] body depth (depth
+        factors); up_in_body [N, 3] gravity-up direction in the body (gravity factors)."""
+        self.cfg = cfg
+        self.N = len(T_odom_body)
+        self.T_body_cam = np.asarray(T_body_cam, np.float64)
+        self.T_odom_body = T_odom_body
+        self.det = det
+        self.depth_m = depth_m
+        self.up_in_body = up_in_body
+        self.anchored = len(det.frame_index) > 0
+        if not self.anchored:
+            if cfg.on_no_tag == "error":
+                raise StageError(
+                    f"graph: no tag detection in any of the {self.N} frames, so the world (tag) frame is undefined; "
+                    "check survey.yaml landmark (family, id, size_m) and the landmark stage's detections.parquet, "
+                    "or set graph.on_no_tag=odometry to output the trajectory in the odometry frame")
+            logger.warning("graph: no tag detected in %d frames: world := odometry frame (unanchored)", self.N)
+            self.T_world_odom = np.eye(4)
+        else:
+            self.T_world_odom = anchor_from_detections(T_odom_body, self.T_body_cam, det, cfg.anchor_detections)
+        T_cam_body = invert_T(self.T_body_cam)
+        # -- base factors: odometry, landmark prior (or first-pose prior)
+        self.base = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        T_wc0 = self.T_world_odom @ T_odom_body @ self.T_body_cam
+        for i in range(self.N):
+            self.values.insert(X(i), _pose(T_wc0[i]))
+        self.values.insert(L(0), gtsam.Pose3())
+        sig = cfg.landmark_prior_sigma
+        self.base.add(gtsam.PriorFactorPose3(L(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, sig)))
+        if not self.anchored:
+            self.base.add(gtsam.PriorFactorPose3(X(0), _pose(T_wc0[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
+        for i in range(1, self.N):
+            T_rel_body = invert_T(T_odom_body[i - 1]) @ T_odom_body[i]
+            T_rel_cam = T_cam_body @ T_rel_body @ self.T_body_cam
+            # T_c(i-1)⁻¹ T_c(i) = T_cb T_rel_body T_bc: cov transported by Ad(T_cam_body)
+            C = transform_covariance(T_cam_body, rel_cov_body[i]) * cfg.odom_cov_scale
+            model = _gaussian(C, cfg.odom_min_sigma_rad, cfg.odom_min_sigma_m)
+            if cfg.robust_odometry:
+                model = _robust(model, cfg.robust_kernel, cfg.kernel_k)
+            self.base.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), _pose(T_rel_cam), model))
+        if cfg.gravity_factors and up_in_body is not None:
+            R_cam_body = T_cam_body[:3, :3]
+            model = gtsam.noiseModel.Isotropic.Sigma(2, cfg.gravity_sigma_rad)
+            for i in range(self.N):
+                self.base.add(gtsam.AttitudeFactorPose3(X(i), gtsam.Unit3(np.array([0.0, 0.0, 1.0])), model,
+                                                        gtsam.Unit3(R_cam_body @ up_in_body[i])))
+        self._depth_factors: list = []
+        self._priors: list = []
+        self.estimate: gtsam.Values | None = None
+        self.graph: gtsam.NonlinearFactorGraph | None = None
+
+    # -- tag factors --------------------------------------------------------------
+    def _tag_models(self, kernel_name: str):
+        out = []
+        for j in range(len(self.det.frame_index)):
+            g = _gaussian(self.det.cov[j] * self.cfg.tag_cov_scale, self.cfg.tag_min_sigma_rad, self.cfg.tag_min_sigma_m)
+            out.append(_robust(g, kernel_name, self.cfg.kernel_k))
+        return out
+
+    def _tag_factors(self, kernel_name: str) -> list:
+        return [gtsam.BetweenFactorPose3(X(int(i)), L(0), _pose(T), m)
+                for i, T, m in zip(self.det.frame_index, self.det.T_cam_tag, self._tag_models(kernel_name))]
+
+    # -- later stages ---------------------------------------------------------------
+    def add_pose_priors(self, indices: Sequence[int], T_world_cam: Sequence[np.ndarray],
+                        sigma6: Sequence[float] | np.ndarray) -> int:
+        """Prior factors on poses (e.g. refined by 3DGS tracking, Σ_3DGS).
+
+        indices [K] frame indices; T_world_cam [K] 4x4 poses; sigma6 [6] (shared) or
+        [K, 6] std in GTSAM tangent order [rot rad, trans m]. Returns the number of priors
+        now in the graph. Call :meth:`solve` (warm start) afterwards."""
+        s = np.asarray(sigma6, np.float64)
+        s = np.broadcast_to(s, (len(indices), 6))
+        for i, T, si in zip(indices, T_world_cam, s):
+            if not 0 <= int(i) < self.N:
+                raise StageError(f"graph: pose prior for frame index {i}, but the graph has {self.N} poses")
+            self._priors.append(gtsam.PriorFactorPose3(X(int(i)), _pose(T), gtsam.noiseModel.Diagonal.Sigmas(si)))
+        return len(self._priors)
+
+    def clear_pose_priors(self) -> None:
+        self._priors = []
+
+    def _assemble(self, kernel_name: str) -> gtsam.NonlinearFactorGraph:
+        g = gtsam.NonlinearFactorGraph(self.base)
+        for f in self._tag_factors(kernel_name) if self.anchored else []:
+            g.add(f)
+        for f in self._depth_factors + self._priors:
+            g.add(f)
+        return g
+
+    def _lm(self, graph, values) -> tuple[gtsam.Values, int]:
+        p = gtsam.LevenbergMarquardtParams()
+        p.setMaxIterations(self.cfg.max_iterations)
+        p.setRelativeErrorTol(self.cfg.relative_error_tol)
+        p.setAbsoluteErrorTol(1e-9)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, p)
+        res = opt.optimize()
+        return res, int(opt.iterations())
+
+    def _add_depth_factors(self, est: gtsam.Values) -> None:
+        """z_world(cam_i) = z_surface − depth_i + (R_world_body t_body_cam)_z, z_surface from ``est``."""
+        T_wc = np.stack([est.atPose3(X(i)).matrix() for i in range(self.N)])
+        R_wb = T_wc[:, :3, :3] @ self.T_body_cam[:3, :3].T
+        lever_z = (R_wb @ self.T_body_cam[:3, 3])[:, 2]
+        ok = np.isfinite(self.depth_m)
+        z_surf = float(np.median(T_wc[ok, 2, 3] + self.depth_m[ok] - lever_z[ok]))
+        logger.info("graph: depth factors with the surface at z = %.3f m (tag frame)", z_surf)
+        model = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e3, 1e3, self.cfg.depth_sigma_m]))
+        self._depth_factors = [
+            gtsam.PoseTranslationPrior3D(X(i), np.array([T_wc[i, 0, 3], T_wc[i, 1, 3],
+                                                         z_surf - self.depth_m[i] + lever_z[i]]), model)
+            for i in np.flatnonzero(ok)]
+
+    def solve(self, warm_start: bool = True, marginals: bool | None = None) -> GraphSolution:
+        """Levenberg-Marquardt from the last estimate (``warm_start``) or the odometry guess."""
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        values = self.estimate if (warm_start and self.estimate is not None) else self.values
+        stages = [cfg.robust_kernel]
+        if cfg.graduated and cfg.robust_kernel not in ("huber", "none") and self.estimate is None:
+            stages = ["huber", cfg.robust_kernel]
+        it = 0
+        err0 = None
+        for name in stages:
+            graph = self._assemble(name)
+            if err0 is None:
+                err0 = graph.error(values)
+            values, n = self._lm(graph, values)
+            it += n
+        if cfg.depth_factors and self.depth_m is not None and not self._depth_factors:
+            self._add_depth_factors(values)
+            graph = self._assemble(stages[-1])
+            values, n = self._lm(graph, values)
+            it += n
+        self.estimate, self.graph = values, graph
+        T = np.stack([values.atPose3(X(i)).matrix() for i in range(self.N)])
+        want = cfg.marginals if marginals is None else marginals
+        cov = np.full((self.N, 6, 6), np.nan)
+        if want:
+            marg = gtsam.Marginals(graph, values)
+            for i in range(self.N):
+                cov[i] = marg.marginalCovariance(X(i))
+        sigma = np.sqrt(np.trace(cov[:, 3:, 3:], axis1=1, axis2=2))
+        m2 = self.tag_mahalanobis2(values)
+        T_world_odom = T[0] @ invert_T(self.T_body_cam) @ invert_T(self.T_odom_body[0])
+        sol = GraphSolution(T, cov, sigma, T_world_odom, len(m2), m2 > cfg.outlier_chi2, m2, it, float(err0),
+                            float(graph.error(values)), time.perf_counter() - t0, self.anchored)
+        logger.info("graph: %d poses, %d tag factors (%d beyond χ² %.1f), %d LM iterations, error %.3g -> %.3g, "
+                    "%.2f s", self.N, sol.tag_factors, sol.outliers.sum(), cfg.outlier_chi2, it, sol.error_initial,
+                    sol.error_final, sol.solve_s)
+        return sol
+
+    def tag_mahalanobis2(self, values: gtsam.Values) -> np.ndarray:
+        """[M] squared Mahalanobis distance of each tag factor under its Gaussian (no kernel)."""
+        if not self.anchored:
+            return np.zeros(0)
+        out = []
+        for f in self._tag_factors("none"):
+            e = f.unwhitenedError(values)
+            out.append(float(e @ np.linalg.solve(f.noiseModel().covariance(), e)))
+        return np.asarray(out)
