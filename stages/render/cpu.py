@@ -1,0 +1,186 @@
+"""The fast CPU backend: C++ / OpenMP kernels (csrc/) with hand-written backward passes,
+wrapped in two autograd Functions (projection, rasterisation) so that ``means2d`` is a
+real graph node whose ``.grad`` feeds adaptive density control.
+
+The extension is compiled at first use with ``torch.utils.cpp_extension.load`` into
+``$REEFMAP_EXT_DIR`` (default ``~/.cache/reefmap/torch_extensions``) and reused
+afterwards. The kernels are compiled for AVX-512, AVX2+FMA and baseline x86-64 in one
+binary and chosen at run time (``REEFMAP_RENDER_ISA=auto|avx512|avx2|generic``).
+float32 only.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import threading
+import time
+from pathlib import Path
+
+import torch
+
+from storage.errors import RenderError
+
+from .types import Camera, Projected
+
+__all__ = ["load_extension", "project_cpu", "rasterize_cpu", "kernel_isa"]
+
+logger = logging.getLogger(__name__)
+
+_CSRC = Path(__file__).parent / "csrc"
+_SOURCES = ("render_cpu.cpp", "raster_kernel.inc")
+_lock = threading.Lock()
+_ext = None
+_ext_error: RenderError | None = None
+
+
+def _build_dir() -> Path:
+    root = os.environ.get("REEFMAP_EXT_DIR") or str(Path.home() / ".cache/reefmap/torch_extensions")
+    return Path(root)
+
+
+def _load():
+    """Compile (or load the cached build of) the extension. Replaced in tests."""
+    from torch.utils import cpp_extension
+
+    digest = hashlib.sha256()
+    for name in _SOURCES:
+        digest.update((_CSRC / name).read_bytes())
+    name = f"reefmap_render_cpu_{digest.hexdigest()[:12]}"  # new sources -> new module
+    build = _build_dir() / name
+    build.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("TORCH_EXTENSIONS_DIR", str(_build_dir()))
+    t0 = time.perf_counter()
+    mod = cpp_extension.load(
+        name=name,
+        sources=[str(_CSRC / "render_cpu.cpp")],
+        extra_include_paths=[str(_CSRC)],
+        # No -march=native and no -ffast-math: wide ISAs only inside the dispatched kernels,
+        # exact IEEE semantics (the rounding trick in vexp) and no FMA contraction, so that the
+        # kernel's discrete decisions (alpha >= 1/255, T >= 1e-4) are bit-for-bit those of
+        # reference._decisions on the same inputs.
+        extra_cflags=["-O3", "-fopenmp", "-ffp-contract=off", "-Wno-psabi"],
+        extra_ldflags=["-fopenmp"],
+        build_directory=str(build),
+        verbose=False,
+    )
+    logger.info("cpu render extension %s ready in %.1f s (kernels: %s)", name,
+                time.perf_counter() - t0, mod.get_isa())
+    return mod
+
+
+def load_extension():
+    """The compiled module; raises RenderError (once built or failed, remembered)."""
+    global _ext, _ext_error
+    if _ext is not None:
+        return _ext
+    if _ext_error is not None:
+        raise _ext_error
+    with _lock:
+        if _ext is None and _ext_error is None:
+            try:
+                mod = _load()
+                want = os.environ.get("REEFMAP_RENDER_ISA", "auto")
+                mod.set_isa(want)
+                _ext = mod
+            except RenderError as exc:
+                _ext_error = exc
+            except Exception as exc:  # compiler missing, build failure, bad import
+                _ext_error = RenderError(
+                    f"cannot build the cpu render extension in {_build_dir()} "
+                    f"(needs a C++ compiler with OpenMP, e.g. g++): {type(exc).__name__}: "
+                    f"{str(exc).strip()[-800:]}"
+                )
+    if _ext_error is not None:
+        raise _ext_error
+    return _ext
+
+
+def kernel_isa() -> str:
+    """Which kernel variant the cpu backend runs: 'avx512', 'avx2' or 'generic'."""
+    return load_extension().get_isa()
+
+
+def _cam_list(camera: Camera) -> list[float]:
+    return [camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height,
+            camera.near, camera.far]
+
+
+def _threads() -> int:
+    return max(1, torch.get_num_threads())
+
+
+def _f32(t: torch.Tensor, name: str) -> torch.Tensor:
+    if t.dtype != torch.float32:
+        raise RenderError(f"cpu render backend is float32 only; {name} is {t.dtype} "
+                          f"(use backend='reference' for float64)")
+    if t.device.type != "cpu":
+        raise RenderError(f"cpu render backend needs CPU tensors; {name} is on {t.device}")
+    return t.contiguous()
+
+
+class _Project(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means, scale2, rot, trans, camera):
+        ext = load_extension()
+        cam = _cam_list(camera)
+        m2, con, dep, rad = ext.project_forward(means, scale2, rot, trans, cam, _threads())
+        ctx.save_for_backward(means, scale2, rot, trans)
+        ctx.cam = cam
+        ctx.mark_non_differentiable(rad)
+        return m2, con, dep, rad
+
+    @staticmethod
+    def backward(ctx, g_m2, g_con, g_dep, _g_rad):
+        means, scale2, rot, trans = ctx.saved_tensors
+        z = lambda g, ref: torch.zeros_like(ref) if g is None else g.contiguous()  # noqa
+        g_means, g_ls, g_rot, g_t = load_extension().project_backward(
+            means, scale2, rot, trans, ctx.cam, z(g_m2, means[:, :2]),
+            z(g_con, means), z(g_dep, means[:, 0]), _threads())
+        return g_means, g_ls, g_rot, g_t, None
+
+
+class _Rasterize(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means2d, conics, opac, colors, depths, radii, background, camera):
+        ext = load_extension()
+        out = ext.raster_forward(means2d, conics, opac, colors, depths, radii, background,
+                                 camera.width, camera.height, _threads())
+        color, depth, alpha = out[:3]
+        ctx.state = out[3:]  # packed, sorted ids, tile offsets/lists, gmaj, goff, T, last
+        ctx.n = means2d.shape[0]
+        ctx.save_for_backward(background)
+        return color, depth, alpha
+
+    @staticmethod
+    def backward(ctx, g_color, g_depth, g_alpha):
+        (background,) = ctx.saved_tensors
+        packed, sid, toff, tlist, gmaj, goff, tfin, last = ctx.state
+        h, w = tfin.shape
+        z = lambda g, shape: (torch.zeros(shape) if g is None else g.contiguous())  # noqa
+        g_color, g_depth, g_alpha = z(g_color, (h, w, 3)), z(g_depth, (h, w)), z(g_alpha, (h, w))
+        g_m2, g_con, g_op, g_col, g_z = load_extension().raster_backward(
+            packed, sid, toff, tlist, gmaj, goff, tfin, last, background, g_color, g_depth,
+            g_alpha, ctx.n, _threads())
+        g_bg = None
+        if ctx.needs_input_grad[6]:
+            g_bg = (tfin[..., None] * g_color).sum((0, 1))  # d color / d bg = T_final
+        ctx.state = None
+        return g_m2, g_con, g_op, g_col, g_z, None, g_bg, None
+
+
+def project_cpu(means, log_scales, rot, trans, camera: Camera) -> Projected:
+    """C++ twin of :func:`stages.render.reference.project_reference`."""
+    args = [_f32(t, n) for t, n in ((means, "means"), (log_scales, "log_scales"),
+                                     (rot, "T_cam_world"), (trans, "T_cam_world"))]
+    scale2 = torch.exp(2.0 * args[1][:, 0])  # [N] in torch: same bits as the reference
+    m2, con, dep, rad = _Project.apply(args[0], scale2, args[2], args[3], camera)
+    return Projected(m2, con, dep, rad)
+
+
+def rasterize_cpu(proj: Projected, opacities, colors, background, camera: Camera):
+    """C++ twin of :func:`stages.render.reference.rasterize_reference`."""
+    return _Rasterize.apply(
+        _f32(proj.means2d, "means2d"), _f32(proj.conics, "conics"),
+        _f32(opacities, "opacities"), _f32(colors, "colors"), _f32(proj.depths, "depths"),
+        proj.radii.contiguous(), _f32(background, "background"), camera)

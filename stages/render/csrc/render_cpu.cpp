@@ -1,0 +1,500 @@
+// CPU backend of stages.render: EWA projection, tile binning, tile rasterisation, and the
+// hand-written backward of each, for isotropic Gaussians (3DGS, Kerbl et al. 2023).
+// Formulas mirror stages/render/reference.py line by line (the oracle); see there for
+// citations. float32 only; OpenMP over Gaussians / tiles with an explicit thread count.
+#include <torch/extension.h>
+#include <omp.h>
+#include <immintrin.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstdlib>
+#include <cstdio>
+#include <ctime>
+#include <cstring>
+#include <string>
+#include <vector>
+
+typedef float vf __attribute__((vector_size(64)));  // 16 lanes = one 4x4 pixel block
+typedef int vi __attribute__((vector_size(64)));
+typedef float vfu __attribute__((vector_size(64), aligned(4)));  // unaligned access
+
+#define PK 12  // packed Gaussian: u v A B C opacity r g b z ex ey
+#define NG 16  // gradient slot: u v A B C opacity r g b z, padded to one vector
+#define ALPHA_MAX_F 0.99f
+#define ALPHA_MIN_F (1.0f / 255.0f)
+#define T_MIN_F 1e-4f
+#define TILE 16
+
+#if defined(__x86_64__) || defined(__i386__)
+#define REEF_X86 1
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512dq,avx512vl,avx512bw,avx2,fma,bmi,bmi2,lzcnt,popcnt")
+namespace k_avx512 {
+#define REEF_ISA 512
+#include "raster_kernel.inc"
+}
+#pragma GCC pop_options
+#pragma GCC push_options
+#pragma GCC target("avx2,fma,bmi,bmi2,lzcnt,popcnt")
+namespace k_avx2 {
+#define REEF_ISA 2
+#include "raster_kernel.inc"
+}
+#pragma GCC pop_options
+#endif
+namespace k_generic {
+#define REEF_ISA 0
+#include "raster_kernel.inc"
+}
+
+namespace {
+
+typedef void (*tile_fwd_t)(const float*, const int*, int, int, int, int, int, const float*,
+                           float*, float*, float*, float*, int*, int*, int*);
+typedef void (*tile_bwd_t)(const float*, const int*, int, int, int, int, int, const float*,
+                           const float*, const float*, const float*, const float*, const int*,
+                           float*, int*, int*);
+
+struct Kernels {
+  tile_fwd_t fwd;
+  tile_bwd_t bwd;
+  std::string name;
+};
+
+Kernels pick(const std::string& want) {
+#ifdef REEF_X86
+  __builtin_cpu_init();
+  bool has512 = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq") &&
+                __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512bw");
+  bool has2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
+              __builtin_cpu_supports("bmi2");
+  if ((want == "auto" || want == "avx512") && has512)
+    return {k_avx512::tile_forward, k_avx512::tile_backward, "avx512"};
+  if ((want == "auto" || want == "avx512" || want == "avx2") && has2)
+    return {k_avx2::tile_forward, k_avx2::tile_backward, "avx2"};
+#endif
+  return {k_generic::tile_forward, k_generic::tile_backward, "generic"};
+}
+
+Kernels g_kernels = pick("auto");
+
+double thread_cpu_s() {
+  timespec ts;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}
+
+// floor / ceil without a libm call (baseline x86-64 has no roundss); exact for |x| < 1e9,
+// and callers clamp the result to [0, tiles] anyway.
+inline float ffloor(float x) {
+  x = x < -1e9f ? -1e9f : (x > 1e9f ? 1e9f : x);
+  int i = (int)x;
+  return (float)(i - (x < (float)i));
+}
+inline float fceil(float x) {
+  x = x < -1e9f ? -1e9f : (x > 1e9f ? 1e9f : x);
+  int i = (int)x;
+  return (float)(i + (x > (float)i));
+}
+
+inline float clampf(float x, float lo, float hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+struct Cam {
+  float fx, fy, cx, cy, near_, far_, fx2, fy2;  // fx2 = fx^2 rounded once, as in Python
+  int W, H;
+  float lxp, lxn, lyp, lyn;  // FOV clamp limits of x/z, y/z (gsplat _persp_proj)
+};
+
+Cam make_cam(std::vector<double> c) {
+  // c = fx fy cx cy width height near far
+  Cam k;
+  k.fx = c[0]; k.fy = c[1]; k.cx = c[2]; k.cy = c[3];
+  k.W = (int)c[4]; k.H = (int)c[5]; k.near_ = c[6]; k.far_ = c[7];
+  k.fx2 = (float)(c[0] * c[0]); k.fy2 = (float)(c[1] * c[1]);
+  double tx = 0.5 * c[4] / c[0], ty = 0.5 * c[5] / c[1];
+  k.lxp = (c[4] - c[2]) / c[0] + 0.3 * tx;
+  k.lxn = c[2] / c[0] + 0.3 * tx;
+  k.lyp = (c[5] - c[3]) / c[1] + 0.3 * ty;
+  k.lyn = c[3] / c[1] + 0.3 * ty;
+  return k;
+}
+
+void check_f32(const torch::Tensor& t, const char* name) {
+  TORCH_CHECK(t.scalar_type() == torch::kFloat32, name, " must be float32, got ",
+              t.scalar_type());
+  TORCH_CHECK(t.is_contiguous() && t.device().is_cpu(), name, " must be a contiguous CPU tensor");
+}
+
+}  // namespace
+
+std::string set_isa(const std::string& want) {
+  g_kernels = pick(want);
+  return g_kernels.name;
+}
+std::string get_isa() { return g_kernels.name; }
+
+// ---------------------------------------------------------------- projection -----------
+// p = R m + t; u = fx x/z + cx; Sigma2D = s^2 J J^T + 0.3 I (EWA, Zwicker 2002 eq. 31;
+// Kerbl 2023 eq. 5); conic = Sigma2D^-1; radius = ceil(3 sqrt(lambda_max)).
+// Expressions are written in the same order as reference.project_reference and compiled
+// without FMA contraction, so the two give bit-identical results (the scale^2 = exp(2 ls)
+// is computed by torch in the wrapper for the same reason).
+std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor scale2,
+                                           torch::Tensor R, torch::Tensor t,
+                                           std::vector<double> cam, int64_t nthreads) {
+  check_f32(means, "means"); check_f32(scale2, "scale2");
+  check_f32(R, "R"); check_f32(t, "t");
+  const Cam k = make_cam(cam);
+  const int64_t N = means.size(0);
+  auto opt = means.options();
+  auto means2d = torch::zeros({N, 2}, opt);
+  auto conics = torch::zeros({N, 3}, opt);
+  auto depths = torch::zeros({N}, opt);
+  auto radii = torch::zeros({N}, opt.dtype(torch::kInt32));
+  const float* m = means.data_ptr<float>();
+  const float* s2 = scale2.data_ptr<float>();
+  const float* r = R.data_ptr<float>();
+  const float* tt = t.data_ptr<float>();
+  float* o2 = means2d.data_ptr<float>();
+  float* oc = conics.data_ptr<float>();
+  float* od = depths.data_ptr<float>();
+  int* orad = radii.data_ptr<int>();
+  const int tiles_x = (k.W + TILE - 1) / TILE, tiles_y = (k.H + TILE - 1) / TILE;
+#pragma omp parallel for num_threads(nthreads) schedule(static)
+  for (int64_t i = 0; i < N; ++i) {
+    const float* mi = m + 3 * i;
+    float x = r[0] * mi[0] + r[1] * mi[1] + r[2] * mi[2] + tt[0];
+    float y = r[3] * mi[0] + r[4] * mi[1] + r[5] * mi[2] + tt[1];
+    float z = r[6] * mi[0] + r[7] * mi[1] + r[8] * mi[2] + tt[2];
+    if (!(z >= k.near_ && z <= k.far_)) continue;
+    float xz = x / z, yz = y / z;
+    float a = clampf(xz, -k.lxn, k.lxp), b = clampf(yz, -k.lyn, k.lyp);
+    float u = k.fx * xz + k.cx, v = k.fy * yz + k.cy;
+    float kk = s2[i] / (z * z);
+    float sxx = kk * k.fx2 * (1.f + a * a) + 0.3f;
+    float sxy = kk * k.fx * k.fy * a * b;
+    float syy = kk * k.fy2 * (1.f + b * b) + 0.3f;
+    float det = sxx * syy - sxy * sxy;
+    o2[2 * i] = u; o2[2 * i + 1] = v;
+    oc[3 * i] = syy / det; oc[3 * i + 1] = -sxy / det; oc[3 * i + 2] = sxx / det;
+    od[i] = z;
+    float mid = 0.5f * (sxx + syy);
+    float lam = mid + std::sqrt(std::max(mid * mid - det, 0.1f));
+    float rad = fceil(3.f * std::sqrt(lam));
+    float x0 = clampf(ffloor((u - rad) / TILE), 0, tiles_x);
+    float x1 = clampf(fceil((u + rad) / TILE), 0, tiles_x);
+    float y0 = clampf(ffloor((v - rad) / TILE), 0, tiles_y);
+    float y1 = clampf(fceil((v + rad) / TILE), 0, tiles_y);
+    orad[i] = (x1 > x0 && y1 > y0) ? (int)rad : 0;
+  }
+  return {means2d, conics, depths, radii};
+}
+
+// Hand-derived chain rule of project_forward (same expression order as reference.py).
+std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor scale2,
+                                            torch::Tensor R, torch::Tensor t,
+                                            std::vector<double> cam, torch::Tensor g_means2d,
+                                            torch::Tensor g_conics, torch::Tensor g_depths,
+                                            int64_t nthreads) {
+  check_f32(g_means2d, "g_means2d"); check_f32(g_conics, "g_conics");
+  check_f32(g_depths, "g_depths");
+  const Cam k = make_cam(cam);
+  const int64_t N = means.size(0);
+  auto g_means = torch::zeros({N, 3}, means.options());
+  auto g_ls = torch::zeros({N}, means.options());  // dL / d scale2
+  const float* m = means.data_ptr<float>();
+  const float* s2 = scale2.data_ptr<float>();
+  const float* r = R.data_ptr<float>();
+  const float* tt = t.data_ptr<float>();
+  const float* g2 = g_means2d.data_ptr<float>();
+  const float* gc = g_conics.data_ptr<float>();
+  const float* gz = g_depths.data_ptr<float>();
+  float* gm = g_means.data_ptr<float>();
+  float* gl = g_ls.data_ptr<float>();
+  const int nt = (int)std::max<int64_t>(1, nthreads);
+  std::vector<double> acc(12 * nt, 0.0);  // per thread: dL/dR (9), dL/dt (3)
+#pragma omp parallel num_threads(nt)
+  {
+    double* A = acc.data() + 12 * omp_get_thread_num();
+#pragma omp for schedule(static)
+    for (int64_t i = 0; i < N; ++i) {
+      const float* mi = m + 3 * i;
+      float x = r[0] * mi[0] + r[1] * mi[1] + r[2] * mi[2] + tt[0];
+      float y = r[3] * mi[0] + r[4] * mi[1] + r[5] * mi[2] + tt[1];
+      float z = r[6] * mi[0] + r[7] * mi[1] + r[8] * mi[2] + tt[2];
+      if (!(z >= k.near_ && z <= k.far_)) continue;
+      float gA = gc[3 * i], gB = gc[3 * i + 1], gC = gc[3 * i + 2];
+      float gu = g2[2 * i], gv = g2[2 * i + 1];
+      if (gA == 0.f && gB == 0.f && gC == 0.f && gu == 0.f && gv == 0.f && gz[i] == 0.f)
+        continue;
+      float xz = x / z, yz = y / z;
+      bool ina = xz >= -k.lxn && xz <= k.lxp, inb = yz >= -k.lyn && yz <= k.lyp;
+      float a = clampf(xz, -k.lxn, k.lxp), b = clampf(yz, -k.lyn, k.lyp);
+      float kk = s2[i] / (z * z);
+      const float fx2 = k.fx2, fy2 = k.fy2, fxy = k.fx * k.fy;
+      float sxx = kk * fx2 * (1.f + a * a) + 0.3f;
+      float sxy = kk * k.fx * k.fy * a * b;
+      float syy = kk * fy2 * (1.f + b * b) + 0.3f;
+      float det = sxx * syy - sxy * sxy;
+      float idet = 1.f / det;
+      // conic = (syy, -sxy, sxx) / det
+      float gdet = -(gA * syy - gB * sxy + gC * sxx) * idet * idet;
+      float gsxx = gC * idet + gdet * syy;
+      float gsyy = gA * idet + gdet * sxx;
+      float gsxy = -gB * idet - 2.f * gdet * sxy;
+      float gk = gsxx * fx2 * (1.f + a * a) + gsxy * fxy * a * b + gsyy * fy2 * (1.f + b * b);
+      float ga = gsxx * kk * fx2 * 2.f * a + gsxy * kk * fxy * b;
+      float gb = gsyy * kk * fy2 * 2.f * b + gsxy * kk * fxy * a;
+      gl[i] = gk / (z * z);                        // k = scale2 / z^2
+      float gxz = k.fx * gu + (ina ? ga : 0.f);    // u = fx x/z + cx; a = clamp(x/z)
+      float gyz = k.fy * gv + (inb ? gb : 0.f);
+      float gzz = gz[i] - 2.f * kk / z * gk - (gxz * xz + gyz * yz) / z;
+      float gx = gxz / z, gy = gyz / z;
+      gm[3 * i] = r[0] * gx + r[3] * gy + r[6] * gzz;  // R^T g_p
+      gm[3 * i + 1] = r[1] * gx + r[4] * gy + r[7] * gzz;
+      gm[3 * i + 2] = r[2] * gx + r[5] * gy + r[8] * gzz;
+      const float gp[3] = {gx, gy, gzz};
+      for (int row = 0; row < 3; ++row) {
+        for (int col = 0; col < 3; ++col) A[3 * row + col] += (double)gp[row] * mi[col];
+        A[9 + row] += gp[row];
+      }
+    }
+  }
+  auto g_R = torch::zeros({3, 3}, means.options());
+  auto g_t = torch::zeros({3}, means.options());
+  float* gR = g_R.data_ptr<float>();
+  float* gT = g_t.data_ptr<float>();
+  for (int th = 0; th < nt; ++th) {
+    for (int j = 0; j < 9; ++j) gR[j] += (float)acc[12 * th + j];
+    for (int j = 0; j < 3; ++j) gT[j] += (float)acc[12 * th + 9 + j];
+  }
+  return {g_means, g_ls, g_R, g_t};
+}
+
+// ---------------------------------------------------------------- binning --------------
+// Stable LSD radix sort of (positive) float depths: for z > 0 the IEEE bit pattern is
+// monotone as uint32 (replaces 3DGS's cub::DeviceRadixSort over [tile | depth] keys).
+static void radix_sort_depth(const float* depth, std::vector<int>& ids) {
+  const size_t V = ids.size();
+  std::vector<uint32_t> key(V), key2(V);
+  std::vector<int> ids2(V);
+  for (size_t j = 0; j < V; ++j) std::memcpy(&key[j], &depth[ids[j]], 4);
+  for (int shift = 0; shift < 32; shift += 8) {
+    size_t cnt[257] = {0};
+    for (size_t j = 0; j < V; ++j) cnt[((key[j] >> shift) & 255u) + 1]++;
+    if (cnt[1] == V) continue;  // all keys share this byte (checked for digit 0 only)
+    for (int d = 0; d < 256; ++d) cnt[d + 1] += cnt[d];
+    for (size_t j = 0; j < V; ++j) {
+      size_t pos = cnt[(key[j] >> shift) & 255u]++;
+      key2[pos] = key[j];
+      ids2[pos] = ids[j];
+    }
+    key.swap(key2);
+    ids.swap(ids2);
+  }
+}
+
+// Forward rasterisation. Returns color, depth, alpha and the state the backward needs.
+std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor conics,
+                                          torch::Tensor opac, torch::Tensor colors,
+                                          torch::Tensor depths, torch::Tensor radii,
+                                          torch::Tensor bg, int64_t W, int64_t H,
+                                          int64_t nthreads) {
+  check_f32(means2d, "means2d"); check_f32(conics, "conics"); check_f32(opac, "opacities");
+  check_f32(colors, "colors"); check_f32(depths, "depths"); check_f32(bg, "background");
+  const int64_t N = means2d.size(0);
+  const float* m2 = means2d.data_ptr<float>();
+  const float* cn = conics.data_ptr<float>();
+  const float* op = opac.data_ptr<float>();
+  const float* cl = colors.data_ptr<float>();
+  const float* dp = depths.data_ptr<float>();
+  const int* rd = radii.data_ptr<int>();
+  const int tiles_x = (int)((W + TILE - 1) / TILE), tiles_y = (int)((H + TILE - 1) / TILE);
+  const int n_tiles = tiles_x * tiles_y;
+  const double t_start = thread_cpu_s();
+  // 1. visible Gaussians, tile rectangle = 3-sigma rect (reference.tile_rects) intersected
+  //    with the box where alpha >= 1/255 can hold: o exp(-q/2) >= 1/255 <=> q <= 2 ln(255 o),
+  //    whose ellipse has half-widths sqrt(q_max Sigma_xx), sqrt(q_max Sigma_yy) (exact cull).
+  std::vector<int> vis;
+  vis.reserve(N);
+  std::vector<float> ex(N), ey(N);
+  std::vector<int> rect(4 * N);
+  for (int64_t i = 0; i < N; ++i) {
+    if (rd[i] <= 0 || !(op[i] >= ALPHA_MIN_F)) continue;
+    float qmax = 2.f * std::log(255.f * op[i]);
+    float A = cn[3 * i], B = cn[3 * i + 1], C = cn[3 * i + 2];
+    float idet = 1.f / (A * C - B * B);
+    float e_x = std::sqrt(std::max(0.f, qmax * C * idet)) * 1.001f + 0.01f;
+    float e_y = std::sqrt(std::max(0.f, qmax * A * idet)) * 1.001f + 0.01f;
+    float u = m2[2 * i], v = m2[2 * i + 1], r = (float)rd[i];
+    int x0 = (int)clampf(ffloor((u - r) / TILE), 0, tiles_x);
+    int x1 = (int)clampf(fceil((u + r) / TILE), 0, tiles_x);
+    int y0 = (int)clampf(ffloor((v - r) / TILE), 0, tiles_y);
+    int y1 = (int)clampf(fceil((v + r) / TILE), 0, tiles_y);
+    x0 = std::max(x0, (int)clampf(ffloor((u - e_x - 0.5f) / TILE), 0, tiles_x));
+    x1 = std::min(x1, (int)clampf(ffloor((u + e_x - 0.5f) / TILE) + 1, 0, tiles_x));
+    y0 = std::max(y0, (int)clampf(ffloor((v - e_y - 0.5f) / TILE), 0, tiles_y));
+    y1 = std::min(y1, (int)clampf(ffloor((v + e_y - 0.5f) / TILE) + 1, 0, tiles_y));
+    if (x1 <= x0 || y1 <= y0) continue;
+    ex[i] = e_x; ey[i] = e_y;
+    rect[4 * i] = x0; rect[4 * i + 1] = x1; rect[4 * i + 2] = y0; rect[4 * i + 3] = y1;
+    vis.push_back((int)i);
+  }
+  // 2. depth order (stable: ties keep index order, as torch.sort(stable=True)).
+  radix_sort_depth(dp, vis);
+  const int V = (int)vis.size();
+  auto iopt = torch::TensorOptions().dtype(torch::kInt32);
+  auto sorted_ids = torch::empty({V}, iopt);
+  auto packed = torch::empty({V, PK}, means2d.options());
+  auto goff_t = torch::empty({V + 1}, iopt);
+  int* sid = sorted_ids.data_ptr<int>();
+  float* pk = packed.data_ptr<float>();
+  int* goff = goff_t.data_ptr<int>();
+  std::vector<int> tcount(n_tiles + 1, 0);
+  goff[0] = 0;
+  for (int s = 0; s < V; ++s) {
+    int i = vis[s];
+    sid[s] = i;
+    float* g = pk + (int64_t)s * PK;
+    g[0] = m2[2 * i]; g[1] = m2[2 * i + 1];
+    g[2] = cn[3 * i]; g[3] = cn[3 * i + 1]; g[4] = cn[3 * i + 2];
+    g[5] = op[i]; g[6] = cl[3 * i]; g[7] = cl[3 * i + 1]; g[8] = cl[3 * i + 2];
+    g[9] = dp[i]; g[10] = ex[i]; g[11] = ey[i];
+    const int* rc = &rect[4 * i];
+    goff[s + 1] = goff[s] + (rc[1] - rc[0]) * (rc[3] - rc[2]);
+    for (int ty = rc[2]; ty < rc[3]; ++ty)
+      for (int tx = rc[0]; tx < rc[1]; ++tx) tcount[ty * tiles_x + tx + 1]++;
+  }
+  const int P = goff[V];
+  // 3. per-tile lists in depth order, and for each (Gaussian, tile) pair its position in
+  //    the tile-major list (Gaussian-major index gmaj) for the gradient reduction.
+  auto toff_t = torch::empty({n_tiles + 1}, iopt);
+  auto tlist_t = torch::empty({P}, iopt);
+  auto gmaj_t = torch::empty({P}, iopt);
+  int* toff = toff_t.data_ptr<int>();
+  int* tlist = tlist_t.data_ptr<int>();
+  int* gmaj = gmaj_t.data_ptr<int>();
+  for (int j = 0; j < n_tiles; ++j) tcount[j + 1] += tcount[j];
+  std::memcpy(toff, tcount.data(), sizeof(int) * (n_tiles + 1));
+  int kmax = 0;
+  for (int j = 0; j < n_tiles; ++j) kmax = std::max(kmax, toff[j + 1] - toff[j]);
+  for (int s = 0; s < V; ++s) {
+    const int* rc = &rect[4 * vis[s]];
+    int q = goff[s];
+    for (int ty = rc[2]; ty < rc[3]; ++ty)
+      for (int tx = rc[0]; tx < rc[1]; ++tx) {
+        int pos = tcount[ty * tiles_x + tx]++;
+        tlist[pos] = s;
+        gmaj[q++] = pos;
+      }
+  }
+  const double t_binned = thread_cpu_s();
+  // 4. rasterise tiles.
+  auto opt = means2d.options();
+  auto color = torch::empty({H, W, 3}, opt);
+  auto depth = torch::empty({H, W}, opt);
+  auto alpha = torch::empty({H, W}, opt);
+  auto tfin = torch::empty({H, W}, opt);
+  auto last = torch::empty({H, W}, iopt);
+  float* pc = color.data_ptr<float>();
+  float* pd = depth.data_ptr<float>();
+  float* pa = alpha.data_ptr<float>();
+  float* pt = tfin.data_ptr<float>();
+  int* pl = last.data_ptr<int>();
+  const float* bgp = bg.data_ptr<float>();
+  const Kernels kern = g_kernels;
+#pragma omp parallel num_threads(nthreads)
+  {
+    std::vector<int> blist(16 * (size_t)std::max(kmax, 1)), bcount(16);
+#pragma omp for schedule(dynamic, 1)
+    for (int j = 0; j < n_tiles; ++j) {
+      kern.fwd(pk, tlist + toff[j], toff[j + 1] - toff[j], (j % tiles_x) * TILE,
+               (j / tiles_x) * TILE, (int)W, (int)H, bgp, pc, pd, pa, pt, pl, blist.data(),
+               bcount.data());
+    }
+  }
+  if (std::getenv("REEFMAP_RENDER_PROFILE"))
+    fprintf(stderr, "raster_forward (thread CPU time): binning %.3f ms, tiles (this thread) %.3f ms (%d Gaussians, %d pairs)\n",
+            1e3 * (t_binned - t_start), 1e3 * (thread_cpu_s() - t_binned), V, P);
+  return {color, depth, alpha, packed, sorted_ids, toff_t, tlist_t, gmaj_t, goff_t, tfin, last};
+}
+
+std::vector<torch::Tensor> raster_backward(torch::Tensor packed, torch::Tensor sorted_ids,
+                                           torch::Tensor toff_t, torch::Tensor tlist_t,
+                                           torch::Tensor gmaj_t, torch::Tensor goff_t,
+                                           torch::Tensor tfin, torch::Tensor last,
+                                           torch::Tensor bg, torch::Tensor g_color,
+                                           torch::Tensor g_depth, torch::Tensor g_alpha,
+                                           int64_t N, int64_t nthreads) {
+  check_f32(g_color, "grad color"); check_f32(g_depth, "grad depth");
+  check_f32(g_alpha, "grad alpha");
+  const int64_t H = tfin.size(0), W = tfin.size(1);
+  const int tiles_x = (int)((W + TILE - 1) / TILE), tiles_y = (int)((H + TILE - 1) / TILE);
+  const int n_tiles = tiles_x * tiles_y;
+  const int V = (int)sorted_ids.size(0);
+  const int* toff = toff_t.data_ptr<int>();
+  const int* tlist = tlist_t.data_ptr<int>();
+  const int* gmaj = gmaj_t.data_ptr<int>();
+  const int* goff = goff_t.data_ptr<int>();
+  const int* sid = sorted_ids.data_ptr<int>();
+  const float* pk = packed.data_ptr<float>();
+  const int P = toff[n_tiles];
+  int kmax = 0;
+  for (int j = 0; j < n_tiles; ++j) kmax = std::max(kmax, toff[j + 1] - toff[j]);
+  std::vector<float> slots_v((size_t)P * NG, 0.f);
+  float* slots = slots_v.data();  // one gradient slot per (tile, Gaussian)
+  const Kernels kern = g_kernels;
+  const float* bgp = bg.data_ptr<float>();
+  const float* gcp = g_color.data_ptr<float>();
+  const float* gdp = g_depth.data_ptr<float>();
+  const float* gap = g_alpha.data_ptr<float>();
+  const float* ptf = tfin.data_ptr<float>();
+  const int* plast = last.data_ptr<int>();
+#pragma omp parallel num_threads(nthreads)
+  {
+    std::vector<int> blist(16 * (size_t)std::max(kmax, 1)), bcount(16);
+#pragma omp for schedule(dynamic, 1)
+    for (int j = 0; j < n_tiles; ++j) {
+      kern.bwd(pk, tlist + toff[j], toff[j + 1] - toff[j], (j % tiles_x) * TILE,
+               (j / tiles_x) * TILE, (int)W, (int)H, bgp, gcp, gdp, gap, ptf, plast,
+               slots + (size_t)toff[j] * NG, blist.data(), bcount.data());
+    }
+  }
+  auto opt = packed.options();
+  auto g_m2 = torch::zeros({N, 2}, opt);
+  auto g_con = torch::zeros({N, 3}, opt);
+  auto g_op = torch::zeros({N}, opt);
+  auto g_col = torch::zeros({N, 3}, opt);
+  auto g_z = torch::zeros({N}, opt);
+  float* a2 = g_m2.data_ptr<float>();
+  float* ac = g_con.data_ptr<float>();
+  float* ao = g_op.data_ptr<float>();
+  float* acl = g_col.data_ptr<float>();
+  float* az = g_z.data_ptr<float>();
+#pragma omp parallel for num_threads(nthreads) schedule(static)
+  for (int s = 0; s < V; ++s) {
+    float acc[NG] = {0};
+    for (int q = goff[s]; q < goff[s + 1]; ++q) {
+      const float* sl = slots + (size_t)gmaj[q] * NG;
+      for (int j = 0; j < NG; ++j) acc[j] += sl[j];
+    }
+    int i = sid[s];
+    a2[2 * i] = acc[0]; a2[2 * i + 1] = acc[1];
+    ac[3 * i] = acc[2]; ac[3 * i + 1] = acc[3]; ac[3 * i + 2] = acc[4];
+    ao[i] = acc[5];
+    acl[3 * i] = acc[6]; acl[3 * i + 1] = acc[7]; acl[3 * i + 2] = acc[8];
+    az[i] = acc[9];
+  }
+  return {g_m2, g_con, g_op, g_col, g_z};
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("project_forward", &project_forward);
+  m.def("project_backward", &project_backward);
+  m.def("raster_forward", &raster_forward);
+  m.def("raster_backward", &raster_backward);
+  m.def("set_isa", &set_isa, "choose kernels: auto | avx512 | avx2 | generic; returns the pick");
+  m.def("get_isa", &get_isa);
+}

@@ -1,0 +1,197 @@
+"""cpu backend (C++ kernels, hand-written backward) against the autograd reference.
+
+Tolerances: forward atol 1e-5 (both float32; the only differences are exp() ulps and the
+summation order of at most a few hundred blended terms). Gradients: rtol 1e-4 plus
+atol = 2e-6 * max|reference gradient| of that tensor: a parameter's gradient is a float32
+sum over the pixels and tiles it touches, accumulated in different orders by the two
+backends (autograd: per tile chunk; C++: per 4x4 block, then per tile slot), so entries
+that cancel to near zero carry an absolute error of ~eps * sqrt(terms) * max|g|.
+"""
+from __future__ import annotations
+
+import logging
+import math
+
+import pytest
+import torch
+
+import stages.render.cpu as cpu_mod
+from storage.errors import RenderError
+from stages.render import Camera, Gaussians, render
+from test_render_reference import random_scene
+
+
+@pytest.fixture(scope="module")
+def ext():
+    try:
+        return cpu_mod.load_extension()
+    except RenderError as exc:  # pragma: no cover - a machine without a compiler
+        pytest.skip(f"cpu backend unavailable: {exc}")
+
+
+def _available_isas(ext):
+    isas = []
+    for isa in ("avx512", "avx2", "generic"):
+        if ext.set_isa(isa) == isa:
+            isas.append(isa)
+    ext.set_isa("auto")
+    return isas
+
+
+def _run(gs, cam, T, bg, backend, delta, weights):
+    params = [t.clone().requires_grad_(True) for t in gs]
+    d = delta.clone().requires_grad_(True)
+    out = render(Gaussians(*params), cam, T, bg, backend=backend, pose_delta=d)
+    wc, wd, wa = weights
+    loss = (out.color * wc).sum() + (out.depth * wd).sum() + (out.alpha * wa).sum()
+    loss.backward()
+    grads = {n: p.grad for n, p in zip(("means", "log_scales", "opacity", "colors"), params)}
+    grads["pose_delta"] = d.grad
+    grads["means2d"] = out.means2d.grad
+    return out, grads
+
+
+CASES = [  # (seed, n, width, height, kwargs)
+    (0, 1, 40, 28, {}),
+    (1, 60, 40, 28, dict(behind=0.2, huge=0.05)),
+    (2, 600, 96, 72, dict(log_scale=(-4.5, -2.0), behind=0.1, huge=0.02)),
+    (3, 3000, 160, 90, dict(log_scale=(-5.0, -2.5), behind=0.05, huge=0.003)),
+]
+
+
+@pytest.mark.parametrize("seed,n,w,h,kw", CASES)
+def test_cpu_matches_reference(ext, seed, n, w, h, kw):
+    cam = Camera(fx=0.8 * w, fy=0.8 * w, cx=w / 2 + 0.3, cy=h / 2 - 0.2, width=w, height=h)
+    gs = random_scene(n, cam, seed, **kw)
+    g = torch.Generator().manual_seed(seed + 100)
+    weights = (torch.rand(h, w, 3, generator=g), torch.rand(h, w, generator=g),
+               torch.rand(h, w, generator=g) - 0.5)
+    T = torch.eye(4)
+    T[:3, 3] = torch.tensor([0.02, -0.01, 0.03])
+    bg = torch.tensor([0.2, 0.6, 0.1])
+    delta = torch.tensor([0.01, 0.02, -0.01, 0.01, -0.005, 0.02])
+    ref, g_ref = _run(gs, cam, T, bg, "reference", delta, weights)
+    for isa in _available_isas(ext):
+        ext.set_isa(isa)
+        try:
+            out, g_cpu = _run(gs, cam, T, bg, "cpu", delta, weights)
+        finally:
+            ext.set_isa("auto")
+        assert out.backend == "cpu"
+        assert torch.equal(out.radii, ref.radii), isa
+        for name in ("color", "depth", "alpha"):
+            torch.testing.assert_close(getattr(out, name), getattr(ref, name), rtol=0,
+                                       atol=1e-5, msg=lambda m: f"{isa} {name}: {m}")
+        for name, gr in g_ref.items():
+            atol = 2e-6 * float(gr.abs().max()) + 1e-12
+            torch.testing.assert_close(g_cpu[name], gr, rtol=1e-4, atol=atol,
+                                       msg=lambda m: f"{isa} grad {name}: {m}")
+
+
+def test_cpu_background_gradient_and_partial_outputs(ext):
+    cam = Camera(fx=40.0, fy=40.0, cx=24.0, cy=16.0, width=48, height=32)
+    gs = random_scene(80, cam, 7)
+    grads = {}
+    for backend in ("reference", "cpu"):
+        bg = torch.tensor([0.3, 0.3, 0.3], requires_grad=True)
+        out = render(gs, cam, torch.eye(4), bg, backend=backend)
+        out.color.sum().backward()  # depth / alpha unused: their grads are None
+        grads[backend] = bg.grad
+    torch.testing.assert_close(grads["cpu"], grads["reference"], rtol=1e-5, atol=1e-4)
+
+
+def test_cpu_pose_gradient_matches_finite_differences(ext):
+    # Central differences of the float64 reference render (float32 would drown a small
+    # step in rounding noise; a large step crosses the jumps where a pixel leaves a 1/255
+    # contour or a 3-sigma tile). A few large Gaussians keep the render smooth over 1e-4.
+    cam = Camera(fx=30.0, fy=30.0, cx=24.0, cy=16.0, width=48, height=32)
+    target = torch.rand(32, 48, 3, generator=torch.Generator().manual_seed(3))
+
+    def loss(gs, delta, backend):
+        dt = gs.means.dtype
+        out = render(gs, cam, torch.eye(4, dtype=dt), torch.zeros(3, dtype=dt),
+                     backend=backend, pose_delta=delta)
+        return ((out.color - target.to(dt)) ** 2).sum()
+
+    d = torch.zeros(6, requires_grad=True)
+    loss(random_scene(6, cam, 5, log_scale=(-2.5, -1.8)), d, "cpu").backward()
+    gs64 = random_scene(6, cam, 5, log_scale=(-2.5, -1.8), dtype=torch.float64)
+    eps = 1e-4
+    fd = torch.zeros(6, dtype=torch.float64)
+    for k in range(6):
+        e = torch.zeros(6, dtype=torch.float64)
+        e[k] = eps
+        fd[k] = (loss(gs64, e, "reference") - loss(gs64, -e, "reference")) / (2 * eps)
+    torch.testing.assert_close(d.grad.double(), fd, rtol=1e-3, atol=1e-3 * float(fd.abs().max()))
+
+
+def test_cpu_rejects_float64_and_bad_shapes(ext):
+    cam = Camera(fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=16, height=16)
+    gs = random_scene(5, cam, 0, dtype=torch.float64)
+    with pytest.raises(RenderError, match="float32"):
+        render(gs, cam, torch.eye(4, dtype=torch.float64), torch.zeros(3, dtype=torch.float64),
+               backend="cpu")
+    bad = Gaussians(torch.zeros(4, 3), torch.zeros(4), torch.zeros(4, 1), torch.zeros(4, 3))
+    with pytest.raises(RenderError, match="log_scales"):
+        render(bad, cam, torch.eye(4), torch.zeros(3), backend="cpu")
+    with pytest.raises(RenderError, match="unknown render backend 'vulkan'"):
+        render(random_scene(2, cam, 0), cam, torch.eye(4), torch.zeros(3), backend="vulkan")
+
+
+def test_auto_falls_back_to_reference_loudly(monkeypatch, caplog):
+    def broken():
+        raise OSError("g++: command not found")
+
+    monkeypatch.setattr(cpu_mod, "_load", broken)
+    monkeypatch.setattr(cpu_mod, "_ext", None)
+    monkeypatch.setattr(cpu_mod, "_ext_error", None)
+    cam = Camera(fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=16, height=16)
+    gs = random_scene(5, cam, 0)
+    with caplog.at_level(logging.WARNING, logger="stages.render"):
+        out = render(gs, cam, torch.eye(4), torch.zeros(3), backend="auto")
+    assert out.backend == "reference"
+    assert any(r.levelno == logging.WARNING and "falling back" in r.getMessage()
+               and "g++: command not found" in r.getMessage() for r in caplog.records)
+    with pytest.raises(RenderError, match="cannot build the cpu render extension"):
+        render(gs, cam, torch.eye(4), torch.zeros(3), backend="cpu")
+
+
+def test_auto_picks_cpu_when_built(ext):
+    cam = Camera(fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=16, height=16)
+    out = render(random_scene(5, cam, 0), cam, torch.eye(4), torch.zeros(3), backend="auto")
+    assert out.backend == "cpu"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the no-CUDA error")
+def test_gsplat_backend_without_cuda_raises():
+    cam = Camera(fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=16, height=16)
+    with pytest.raises(RenderError, match="gsplat backend needs CUDA"):
+        render(random_scene(5, cam, 0), cam, torch.eye(4), torch.zeros(3), backend="gsplat")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="gsplat backend needs CUDA; none on this machine")
+def test_gsplat_matches_cpu(ext):  # pragma: no cover - needs a GPU
+    pytest.importorskip("gsplat")
+    cam = Camera(fx=128.0, fy=128.0, cx=80.0, cy=45.0, width=160, height=90)
+    # Opacities below gsplat's 0.999 clamp and above ours? keep them under 0.99 so both
+    # clamps are inactive; gsplat also culls with an opacity-aware radius (exact).
+    gs = random_scene(2000, cam, 4, log_scale=(-4.5, -3.0))
+    gs = gs._replace(opacity_logits=gs.opacity_logits.clamp(max=4.0))
+    bg = torch.tensor([0.1, 0.2, 0.3])
+    cpu = render(gs, cam, torch.eye(4), bg, backend="cpu")
+    gpu = render(Gaussians(*(t.cuda() for t in gs)), cam, torch.eye(4).cuda(), bg.cuda(),
+                 backend="gsplat")
+    torch.testing.assert_close(gpu.color.cpu(), cpu.color, rtol=0, atol=2e-3)
+    torch.testing.assert_close(gpu.alpha.cpu(), cpu.alpha, rtol=0, atol=2e-3)
+    torch.testing.assert_close(gpu.depth.cpu(), cpu.depth, rtol=0, atol=1e-2)
+
+
+def test_means2d_grad_is_exposed_for_density_control(ext):
+    cam = Camera(fx=40.0, fy=40.0, cx=24.0, cy=16.0, width=48, height=32)
+    gs = random_scene(50, cam, 2)
+    params = [t.clone().requires_grad_(True) for t in gs]
+    out = render(Gaussians(*params), cam, torch.eye(4), torch.zeros(3), backend="cpu")
+    out.color.mean().backward()
+    assert out.means2d.grad is not None and out.means2d.grad.shape == (50, 2)
+    assert (out.means2d.grad[~out.visible] == 0).all()
+    assert math.isfinite(float(out.means2d.grad.norm()))
