@@ -15,7 +15,7 @@ from storage.survey import read_survey
 logger = logging.getLogger(__name__)
 
 
-@stage("ingest", version="1")
+@stage("ingest", version="2")
 def ingest(out: Path, cfg, survey: Path) -> dict:
     s = read_survey(survey)
     off = s.meta.clock_offsets_s
@@ -48,6 +48,13 @@ def ingest(out: Path, cfg, survey: Path) -> dict:
         "root": str(s.root.resolve()),
         "reference_trajectory": str(s.reference_trajectory) if s.reference_trajectory else None,
         "reference_sparse": str(s.reference_sparse) if s.reference_sparse else None,
+        # Content digests of what later stages read through these paths, so that a changed
+        # reference or truth changes ingest's artifact digest and with it their cache keys.
+        "digests": {
+            "reference_trajectory": digest_path(s.reference_trajectory) if s.reference_trajectory else None,
+            "reference_sparse": digest_path(s.reference_sparse) if s.reference_sparse else None,
+            "truth": digest_path(s.root / "truth") if (s.root / "truth").is_dir() else None,
+        },
     })
     figures["frames"] = len(frames)
     figures["duration_s"] = round(float(frames["stamp_s"].iloc[-1] - frames["stamp_s"].iloc[0]), 3)
