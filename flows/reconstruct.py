@@ -20,6 +20,7 @@ from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 from flows.config import ReefMapConfig, dump_config  # noqa: E402
 from flows.nodes.ingest import ingest  # noqa: E402
 from flows.runs import RunContext, finish_run, mark_pid, new_run  # noqa: E402
+from storage.hashing import use_digest_cache  # noqa: E402
 from storage.store import ArtifactStore, Manifest  # noqa: E402
 
 logger = logging.getLogger("reefmap.flow")
@@ -56,13 +57,16 @@ def run_reconstruction(survey: Path, workdir: Path, cfg: ReefMapConfig, command:
     logger.info("run %s: survey %s, workdir %s", ctx.run_id, survey, workdir)
     t0 = time.perf_counter()
     flow_fn = reconstruct_flow.with_options(task_runner=task_runner(cfg))
+    digests = use_digest_cache(workdir / "cache" / "file-digests.json")
     try:
         flow_fn(ctx, cfg, str(survey))
     except BaseException as e:
+        digests.save()
         summary = finish_run(ctx, "failed", time.perf_counter() - t0, error=f"{type(e).__name__}: {e}")
         if not isinstance(e, Exception):
             raise
         summary["exception"] = e
         summary["traceback"] = traceback.format_exc()
         return summary
+    digests.save()
     return finish_run(ctx, "done", time.perf_counter() - t0)

@@ -84,6 +84,14 @@ class FileDigestCache:
 _default_cache = FileDigestCache()
 
 
+def use_digest_cache(path: Path) -> FileDigestCache:
+    """Persist file digests at ``path`` (a run's workdir): an unchanged survey is hashed once."""
+    global _default_cache
+    if _default_cache.path != Path(path):
+        _default_cache = FileDigestCache(path)
+    return _default_cache
+
+
 def digest_path(path: str | os.PathLike, cache: FileDigestCache | None = None) -> str:
     """Content digest of a file, or of a folder's whole tree."""
     cache = cache or _default_cache
