@@ -75,8 +75,9 @@ def main(argv=None) -> int:
         env = dict(os.environ, REEFMAP_PREFECT_HOME="")
         env.pop("REEFMAP_PREFECT_HOME")
         wd = tmp / "work"
-        cold = _cli(["run", "--survey", str(survey), "--workdir", str(wd)], env)
-        cached = _cli(["run", "--survey", str(survey), "--workdir", str(wd)], env)
+        args = ["run", "--survey", str(survey), "--workdir", str(wd), "--set", "graph.on_no_tag=odometry"]
+        cold = _cli(args, env)
+        cached = _cli(args, env)
         bare = _cli(["status", "--workdir", str(wd)], env)
         ov = per_task_overhead(a.tasks, tmp)
     res = {"cold_run_s": cold, "cached_rerun_s": cached, "cli_startup_s": bare, **ov}

@@ -13,6 +13,33 @@ run:                         # how the run executes; changes no result, keys no 
 ingest:                      # survey folder -> sensor tables on the common clock
   max_gap_warn_s: 1.0        # [s] warn about gaps longer than this in a sensor stream
 
+develop:                     # RAW -> white-balanced 8-bit sRGB (LibRaw linear, no WB; colour-science)
+  white_balance: gray_world  # gray_world (Buchsbaum 1980) | as_shot (the file's AsShotNeutral) | fixed (fixed_gains)
+  fixed_gains: [1.0, 1.0, 1.0]  # camera-RGB multipliers R G B for white_balance=fixed (normalised to G = 1)
+  gray_world_saturation: 0.98   # pixels with any channel at or above this (of white) are left out of the means
+  max_gain: 16.0             # cap on any white-balance gain
+  demosaic: AHD              # LibRaw demosaic: AHD | AAHD | DCB | DHT | LINEAR | PPG | VNG
+  exposure: none             # none | percentile (scale each frame so that exposure_percentile of luminance hits exposure_target)
+  exposure_percentile: 99.0  # [%] luminance percentile for exposure=percentile
+  exposure_target: 0.9       # linear sRGB level that percentile is mapped to
+  max_exposure_gain: 8.0     # cap on the exposure gain
+  write_linear_exr: false    # also write linear sRGB as half-float EXR (linear.exr)
+
+rectify:                     # undistort with the survey calibration, then the centre crop
+  full_camera: same          # K of the full rectified frame: same (calibration fx fy cx cy) | valid (OpenCV alpha 0, no black border) | whole (alpha 1)
+  crop_fraction: 0.5         # centre crop width as a fraction of the full width; height keeps the aspect ratio
+  working_width: null        # [px] resize the crop to this width; null = keep the crop's own size
+  interpolation: linear      # remap interpolation: linear | cubic | lanczos
+
+landmark:                    # AprilTag detection (OpenCV aruco) + IPPE pose + covariance
+  corner_refine: edges       # edges (sub-pixel fit of the outer black-square edges) | opencv_subpix | opencv_apriltag | none
+  edge_iterations: 2         # passes of the edge refinement
+  min_tag_px: 12.0           # [px] tags with a shorter mean edge are dropped
+  pixel_sigma_px: 0.3        # [px] corner noise floor of the covariance (added in quadrature to the RMS reprojection error)
+  ambiguity_chi2: 4.0        # reject when the second IPPE solution fits worse by less than this chi2 ...
+  ambiguity_angle_deg: 15.0  # ... and the two rotations differ by more than this [deg]
+  max_reproj_error_px: 2.0   # [px] detections with a larger RMS reprojection error are rejected
+
 attitude:                    # IMU -> orientation (gravity-aligned; yaw = integrated gyro, fixed later by the tag)
   filter: aqua               # aqua: ahrs AQUA (Valenti 2015) | complementary: Mahony 2008 with bias integral
   aqua_gain: 0.01            # AQUA accelerometer gain alpha

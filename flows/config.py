@@ -15,6 +15,9 @@ import yaml
 from pydantic import Field, ValidationError
 
 from stages.attitude import AttitudeSection
+from stages.develop import DevelopSection
+from stages.landmark import LandmarkSection
+from stages.rectify import RectifySection
 from stages.ekf import EkfSection
 from stages.evaluate_trajectory import EvaluateTrajectorySection
 from stages.graph import GraphSection
@@ -44,6 +47,9 @@ class IngestSection(Section):
 class ReefMapConfig(Section):
     run: RunSection = RunSection()
     ingest: IngestSection = IngestSection()
+    develop: DevelopSection = DevelopSection()
+    rectify: RectifySection = RectifySection()
+    landmark: LandmarkSection = LandmarkSection()
     attitude: AttitudeSection = AttitudeSection()
     ekf: EkfSection = EkfSection()
     graph: GraphSection = GraphSection()

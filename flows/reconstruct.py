@@ -18,7 +18,9 @@ from prefect import flow  # noqa: E402
 from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 
 from flows.config import ReefMapConfig, dump_config  # noqa: E402
+from flows.nodes.imaging import imaging  # noqa: E402
 from flows.nodes.ingest import ingest  # noqa: E402
+from flows.nodes.navigation import navigation  # noqa: E402
 from flows.runs import RunContext, finish_run, mark_pid, new_run  # noqa: E402
 from storage.hashing import use_digest_cache  # noqa: E402
 from storage.store import ArtifactStore, Manifest  # noqa: E402
@@ -26,7 +28,7 @@ from storage.store import ArtifactStore, Manifest  # noqa: E402
 logger = logging.getLogger("reefmap.flow")
 
 # The stages this flow executes, in order (status lists them as pending until they run).
-PLAN = ("ingest",)
+PLAN = ("ingest", "develop", "rectify", "landmark", "attitude", "ekf", "graph", "evaluate_trajectory")
 
 
 def task_runner(cfg: ReefMapConfig):
@@ -45,6 +47,10 @@ def task_runner(cfg: ReefMapConfig):
 def reconstruct_flow(ctx: RunContext, cfg: ReefMapConfig, survey: str) -> dict[str, Manifest]:
     arts: dict[str, Manifest] = {}
     arts["ingest"] = ingest.task(ctx, cfg.ingest, survey=Path(survey))
+    arts.update(imaging(ctx, cfg.develop, cfg.rectify, cfg.landmark, arts["ingest"],
+                        on_bad_frame=cfg.run.on_bad_frame))
+    arts.update(navigation(ctx, cfg.attitude, cfg.ekf, cfg.graph, cfg.evaluate_trajectory,
+                           ingest=arts["ingest"], landmark=arts["landmark"]))
     return arts
 
 

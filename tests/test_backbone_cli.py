@@ -20,11 +20,12 @@ def test_run_status_and_summary(tmp_path):
     wd = tmp_path / "work"
     env_home = os.environ.pop("REEFMAP_PREFECT_HOME", None)
     try:
-        r = _cli("run", "--survey", str(survey), "--workdir", str(wd), "--set", "run.progress=log")
+        r = _cli("run", "--survey", str(survey), "--workdir", str(wd), "--set", "run.progress=log",
+                 "--set", "graph.on_no_tag=odometry")   # the tiny survey has no tag in view
         assert r.returncode == 0, r.stderr
         assert "ingest" in r.stdout and "done" in r.stdout
         assert (wd / ".prefect").is_dir()                 # PREFECT_HOME set by the product
-        r2 = _cli("run", "--survey", str(survey), "--workdir", str(wd))
+        r2 = _cli("run", "--survey", str(survey), "--workdir", str(wd), "--set", "graph.on_no_tag=odometry")
         assert r2.returncode == 0 and "cached" in r2.stdout
         assert "ingest: cached" in r2.stderr              # the log says the stage was skipped
     finally:
