@@ -1,0 +1,276 @@
+"""Typed config of the survey simulator (``reefmap simulate``) and the preset loader.
+
+Every field carries its meaning and unit. Presets live in ``configs/presets/<name>.yaml``
+and hold only the values that differ from the defaults below; ``load_preset`` applies
+dotted overrides (``{"trajectory.radius_m": 3.0}``) on top and validates the result.
+
+Frames (see also ``stages/simulate/__init__.py``):
+  world  = the tag's frame: origin at the tag centre on the seafloor, x to the right of
+           the tag bitmap, y towards its top row, z up out of the seafloor (OpenCV
+           ArUco object-point convention, so ``solvePnP`` on the tag returns T_cam_world).
+  body   = x forward, y left, z up (REP-103 FLU), origin at the vehicle's reference point
+           (where the pressure sensor is).
+  camera = OpenCV (x right, y down, z forward = down when the vehicle is level).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import Field, ValidationError, model_validator
+
+from storage.config_base import Section, format_validation_error
+from storage.errors import SimulationError
+
+PRESET_DIR = Path(__file__).resolve().parents[2] / "configs" / "presets"
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+class Extrinsic(Section):
+    """T_body_sensor: the sensor's pose in the body frame."""
+
+    translation: Vec3 = (0.0, 0.0, 0.0)  # [m] sensor origin in body (FLU) coordinates
+    rotation_wxyz: Quat = (1.0, 0.0, 0.0, 0.0)  # unit quaternion w x y z, R_body_sensor
+
+
+class SceneConfig(Section):
+    """The procedural reef around the tag."""
+
+    margin_m: float = Field(4.0, gt=0)  # [m] terrain beyond the rosette radius on each side
+    texel_m: float = Field(0.01, gt=0.001, le=0.05)  # [m] heightfield / albedo grid spacing
+    site_depth_m: float = Field(12.0, gt=0)  # [m] water depth of the tag (seafloor at origin)
+    undulation_m: float = Field(0.15, ge=0)  # [m] amplitude of the 2-10 m sand undulation
+    ripple_amplitude_m: float = Field(0.015, ge=0)  # [m] sand ripple amplitude
+    ripple_wavelength_m: float = Field(0.12, gt=0)  # [m] sand ripple wavelength
+    coral_density_per_m2: float = Field(0.06, ge=0)  # [1/m²] coral heads per square metre
+    coral_max_height_m: float = Field(0.9, ge=0)  # [m] tallest coral head
+    coral_max_radius_m: float = Field(1.2, gt=0)  # [m] widest coral head (base radius)
+    seagrass_fraction: float = Field(0.15, ge=0, le=1)  # area fraction of seagrass patches
+    tag_clear_radius_m: float = Field(0.6, gt=0)  # [m] flat sand around the tag (no corals)
+    tag_margin_cells: int = Field(1, ge=1)  # white quiet zone around the tag [tag cells]
+
+
+class LandmarkConfig(Section):
+    """The AprilTag at the world origin (written to survey.yaml ``landmark``)."""
+
+    family: Literal["tag36h11"] = "tag36h11"  # AprilTag family (OpenCV DICT_APRILTAG_36h11)
+    id: int = Field(0, ge=0, le=586)  # tag id in the family
+    size_m: float = Field(0.30, gt=0)  # [m] edge of the black square
+
+
+class TrajectoryConfig(Section):
+    """Rosette: straight passes through the centre joined by U-turns at the petal tips."""
+
+    radius_m: float = Field(10.0, gt=0.5)  # [m] petal tip distance from the tag (R)
+    lines: int = Field(32, ge=1)  # passes through the centre in the FULL rosette; spacing pi/lines
+    lines_flown: int | None = Field(None, ge=1)  # passes actually flown (None = all; half = lines/2)
+    altitude_m: float = Field(2.0, gt=0.3)  # [m] commanded height of the body above the seafloor
+    terrain_follow_s: float = Field(6.0, gt=0)  # [s] low-pass (Gaussian sigma) of the altitude loop
+    speed_mps: float = Field(0.25, gt=0)  # [m/s] cruise speed along the path
+    max_yaw_rate_radps: float = Field(0.3, gt=0)  # [rad/s] caps speed in turns: v <= w_max * rho
+    min_speed_mps: float = Field(0.04, gt=0)  # [m/s] speed at the start / end of the survey
+    corner_smoothing_m: float = Field(0.35, gt=0)  # [m] Gaussian sigma that rounds the polyline
+    roll_pitch_amplitude_deg: float = Field(1.5, ge=0)  # [deg] slow roll / pitch oscillation
+    roll_pitch_period_s: float = Field(9.0, gt=0)  # [s] period of that oscillation
+    start_epoch_s: float = Field(1709290000.0, ge=0)  # [s] true time of the survey start (UNIX)
+    lead_s: float = Field(2.0, ge=0)  # [s] sensors run this long before the first / after the last frame
+
+    @property
+    def n_lines(self) -> int:
+        return self.lines if self.lines_flown is None else self.lines_flown
+
+
+class CameraConfig(Section):
+    """The downward camera: calibration written to survey.yaml and the RAW sensor model."""
+
+    model: Literal["opencv", "fisheye", "pinhole"] = "opencv"  # distortion model
+    width: int = Field(640, ge=32, le=8192)  # [px] RAW frame width (even)
+    height: int = Field(360, ge=32, le=8192)  # [px] RAW frame height (even)
+    hfov_deg: float = Field(105.0, gt=10, lt=170)  # [deg] horizontal FOV of the DISTORTED image
+    distortion: tuple[float, ...] = (-0.12, 0.02, 0.0, 0.0, 0.0)  # opencv k1 k2 p1 p2 k3 | fisheye k1..k4
+    rate_hz: float = Field(3.0, gt=0, le=30)  # [Hz] frame rate
+    exposure_s: float = Field(0.004, gt=0, le=0.2)  # [s] exposure time (motion blur length)
+    exposure_gain: float = Field(1.0, gt=0)  # scene radiance -> fraction of full scale
+    bit_depth: Literal[12, 14, 16] = 14  # ADC bits (stored in 16-bit DNG samples)
+    black_level_dn: int = Field(512, ge=0)  # [DN] black level
+    full_well_e: float = Field(12000.0, gt=0)  # [e-] electrons at the white level (shot noise)
+    read_noise_dn: float = Field(3.0, ge=0)  # [DN] Gaussian read noise std
+    vignetting: float = Field(0.5, ge=0, le=1)  # blend 0 (none) .. 1 (full cos^4 falloff)
+    psf_sigma_px: float = Field(0.0, ge=0, le=5)  # [px] Gaussian lens/dome-port blur (0 = sharp)
+    extrinsic: Extrinsic = Extrinsic(
+        translation=(0.113, 0.060, -0.192), rotation_wxyz=(0.0, 0.70710678, -0.70710678, 0.0)
+    )  # T_body_camera: camera x = -body y (right), y = -body x (image top = forward), z = down
+    clock_offset_s: float = 0.0  # [s] true time = file stamp + offset
+    stamp_jitter_s: float = Field(0.0, ge=0)  # [s] std of the stamp error (not the exposure time)
+
+    @model_validator(mode="after")
+    def _check(self) -> "CameraConfig":
+        if self.width % 2 or self.height % 2:
+            raise ValueError(f"width and height must be even for a Bayer mosaic, got {self.width}x{self.height}")
+        need = {"opencv": (4, 5), "fisheye": (4,), "pinhole": (0, 4, 5)}[self.model]
+        if len(self.distortion) not in need:
+            raise ValueError(f"camera.model={self.model} needs {need} distortion coefficients, got {len(self.distortion)}")
+        if self.model == "pinhole" and any(self.distortion):
+            raise ValueError("camera.model=pinhole needs all-zero distortion")
+        return self
+
+
+class ImuConfig(Section):
+    """MEMS IMU (defaults: TDK ICM-20602 datasheet noise densities; Kalibr noise model)."""
+
+    rate_hz: float = Field(100.0, gt=0, le=2000)  # [Hz] sample rate
+    gyro_noise_density: float = Field(6.98e-5, ge=0)  # [rad/s/√Hz] 0.004 °/s/√Hz (ICM-20602)
+    gyro_random_walk: float = Field(2.0e-5, ge=0)  # [rad/s²/√Hz] bias random walk
+    gyro_bias_std: float = Field(0.005, ge=0)  # [rad/s] std of the turn-on bias per axis
+    acc_noise_density: float = Field(9.8e-4, ge=0)  # [m/s²/√Hz] 100 µg/√Hz (ICM-20602)
+    acc_random_walk: float = Field(3.0e-4, ge=0)  # [m/s³/√Hz] bias random walk
+    acc_bias_std: float = Field(0.05, ge=0)  # [m/s²] std of the turn-on bias per axis
+    gravity_mps2: float = Field(9.80665, gt=0)  # [m/s²] local gravity
+    extrinsic: Extrinsic = Extrinsic()  # T_body_imu
+    clock_offset_s: float = -0.012  # [s] true time = file stamp + offset
+    stamp_jitter_s: float = Field(0.0002, ge=0)  # [s] std of the stamp error
+
+
+class DvlConfig(Section):
+    """Doppler velocity log: bottom-track velocity of the DVL point in the DVL frame."""
+
+    rate_hz: float = Field(10.0, gt=0, le=100)  # [Hz] ping rate (4-15 Hz typical)
+    vel_noise_std_mps: float = Field(0.004, ge=0)  # [m/s] white noise per axis
+    vel_noise_rel: float = Field(0.01, ge=0)  # fraction of |v| added to the noise std
+    invalid_fraction: float = Field(0.02, ge=0, lt=1)  # fraction of pings flagged valid=0
+    dropout_at_fraction: float | None = Field(0.6, ge=0, le=1)  # where in the survey the dropout starts (None = none)
+    dropout_s: float = Field(8.0, ge=0)  # [s] length of the dropout (no rows at all)
+    altitude_noise_std_m: float = Field(0.01, ge=0)  # [m] altitude noise
+    altitude_glitch_prob: float = Field(0.005, ge=0, lt=1)  # probability of a near-zero altitude
+    extrinsic: Extrinsic = Extrinsic(translation=(0.0, 0.0, 0.1))  # T_body_dvl
+    clock_offset_s: float = 0.035  # [s] true time = file stamp + offset
+    stamp_jitter_s: float = Field(0.001, ge=0)  # [s] std of the stamp error
+
+
+class PressureConfig(Section):
+    """Pressure depth of the body origin (no extrinsic in survey.yaml)."""
+
+    rate_hz: float = Field(22.0, gt=0, le=200)  # [Hz]
+    depth_noise_std_m: float = Field(0.004, ge=0)  # [m] white noise (Bar30-class sensor)
+    clock_offset_s: float = 0.08  # [s] true time = file stamp + offset
+    stamp_jitter_s: float = Field(0.001, ge=0)  # [s]
+
+
+class WaterConfig(Section):
+    """Water optics (Akkaynak & Treibitz 2018 revised image-formation model) and density."""
+
+    density_kg_m3: float = Field(1025.0, gt=900)  # [kg/m³] written to survey.yaml
+    surface_pressure_pa: float = Field(101325.0, gt=0)  # [Pa] written to survey.yaml
+    illuminant_rgb: Vec3 = (0.55, 0.95, 1.0)  # linear sRGB of the downwelling light at the seafloor
+    attenuation_per_m: Vec3 = (0.45, 0.10, 0.14)  # [1/m] beta^D (direct signal) per R G B
+    backscatter_per_m: Vec3 = (0.35, 0.12, 0.12)  # [1/m] beta^B per R G B
+    veiling_rgb: Vec3 = (0.02, 0.10, 0.13)  # B^inf: backscatter at infinite range, linear sRGB
+
+
+class DifficultyConfig(Section):
+    """Visual difficulty of benthic imagery; every knob off = easy imagery."""
+
+    sand_patch_fraction: float = Field(0.0, ge=0, le=1)  # area fraction of texture-less sand
+    turbidity: float = Field(1.0, ge=0.1)  # multiplies attenuation and backscatter coefficients
+    flicker_std: float = Field(0.0, ge=0)  # relative std of the per-frame light level
+    caustics: float = Field(0.0, ge=0, le=1)  # contrast of moving sunlight caustics
+    caustic_scale_m: float = Field(0.5, gt=0)  # [m] cell size of the caustic network
+    light_falloff: float = Field(0.0, ge=0, le=1)  # strength of an off-centre lamp hot spot
+    motion_blur: bool = False  # integrate the image over exposure_s
+    frame_drop_fraction: float = Field(0.0, ge=0, lt=1)  # dropped frames (less overlap)
+
+
+class ReferenceConfig(Section):
+    """reference/: a Metashape-like trajectory and COLMAP sparse model."""
+
+    pose_noise_m: float = Field(0.01, ge=0)  # [m] position noise of the reference poses
+    pose_noise_deg: float = Field(0.1, ge=0)  # [deg] rotation noise
+    points: int = Field(20000, ge=0)  # 3D points sampled on the seafloor
+    point_noise_m: float = Field(0.015, ge=0)  # [m] point noise (≈1-2 cm)
+    obs_noise_px: float = Field(0.3, ge=0)  # [px] 2D observation noise
+    max_obs_per_image: int = Field(400, ge=1)  # cap of 2D observations per image
+    occlusion_tol_m: float = Field(0.03, gt=0)  # [m] depth test: a point is visible if within this of the depth map
+
+
+class TruthConfig(Section):
+    """truth/: what only evaluation may read."""
+
+    clean: bool = True  # write truth/clean/<stamp_ns>.png (undistorted noise-free sRGB)
+    depth: bool = True  # write truth/depth/<stamp_ns>.npy (float32 z-depth, undistorted, K of survey.yaml)
+    depth_every: int = Field(1, ge=1)  # write the depth map of every n-th frame (disk: 4 B/px each)
+
+
+class SimulateConfig(Section):
+    """Everything the simulator needs; one preset = one of these."""
+
+    name: str = "synthetic"  # survey name (survey.yaml ``name``)
+    scene: SceneConfig = SceneConfig()
+    landmark: LandmarkConfig = LandmarkConfig()
+    trajectory: TrajectoryConfig = TrajectoryConfig()
+    camera: CameraConfig = CameraConfig()
+    imu: ImuConfig = ImuConfig()
+    dvl: DvlConfig = DvlConfig()
+    pressure: PressureConfig = PressureConfig()
+    water: WaterConfig = WaterConfig()
+    difficulty: DifficultyConfig = DifficultyConfig()
+    reference: ReferenceConfig = ReferenceConfig()
+    truth: TruthConfig = TruthConfig()
+    max_frames: int | None = Field(None, ge=1)  # stop the survey after this many frames (tests)
+
+
+def available_presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def _set_dotted(tree: dict, key: str, value: object, model: type[Section]) -> None:
+    """Set ``a.b.c`` in a nested dict, checking every level against the pydantic model."""
+    parts = key.split(".")
+    node, cls = tree, model
+    for i, part in enumerate(parts):
+        fields = cls.model_fields
+        if part not in fields:
+            where = ".".join(parts[:i]) or "top level"
+            raise SimulationError(
+                f"unknown simulator parameter {key!r}: {part!r} is not a key of {where}; "
+                f"allowed: {', '.join(sorted(fields))}"
+            )
+        ann = fields[part].annotation
+        if i == len(parts) - 1:
+            if isinstance(value, str) and ann is not str:
+                try:
+                    value = yaml.safe_load(value)  # CLI --set k=v passes strings
+                except yaml.YAMLError as e:
+                    raise SimulationError(f"cannot parse value {value!r} of {key}: {e}") from e
+            node[part] = value
+            return
+        if not (isinstance(ann, type) and issubclass(ann, Section)):
+            raise SimulationError(f"simulator parameter {key!r}: {'.'.join(parts[:i + 1])} is a value, not a section")
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise SimulationError(f"preset value at {'.'.join(parts[:i + 1])} must be a mapping")
+        cls = ann
+
+
+def load_preset(name: str, overrides: dict[str, object] | None = None) -> SimulateConfig:
+    """Read ``configs/presets/<name>.yaml``, apply dotted overrides, validate.
+
+    Raises SimulationError naming the unknown preset / key / bad value and what is allowed.
+    """
+    path = PRESET_DIR / f"{name}.yaml"
+    if not path.is_file():
+        raise SimulationError(f"unknown simulator preset {name!r}; available: {', '.join(available_presets())}")
+    try:
+        tree = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise SimulationError(f"preset {path} is not valid YAML: {e}") from e
+    if not isinstance(tree, dict):
+        raise SimulationError(f"preset {path} must be a mapping, got {type(tree).__name__}")
+    for key, value in (overrides or {}).items():
+        _set_dotted(tree, key, value, SimulateConfig)
+    try:
+        return SimulateConfig.model_validate(tree)
+    except ValidationError as e:
+        raise SimulationError(format_validation_error(e, source=f"preset {name!r} (+ overrides)")) from e

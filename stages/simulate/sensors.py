@@ -1,0 +1,142 @@
+"""IMU, DVL and pressure measurements from the true motion.
+
+Clock: every stream's file stamp = true time - clock_offset_s (+ stamp jitter), so the
+product recovers true time by ADDING survey.yaml's clock_offsets_s to the stamps.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import DvlConfig, ImuConfig, PressureConfig
+from .geometry import quat_wxyz_to_matrix
+from .render import cast
+from .scene import Scene
+from .trajectory import BodyState, Trajectory
+
+
+@dataclass(frozen=True)
+class ImuData:
+    stamp_s: np.ndarray  # [N] file stamps (IMU clock)
+    t_true: np.ndarray  # [N] s since survey start
+    gyro: np.ndarray  # [N, 3] rad/s measured (IMU frame)
+    acc: np.ndarray  # [N, 3] m/s² measured specific force (IMU frame)
+    gyro_true: np.ndarray  # [N, 3] noise- and bias-free
+    acc_true: np.ndarray  # [N, 3]
+    gyro_bias: np.ndarray  # [N, 3] rad/s
+    acc_bias: np.ndarray  # [N, 3] m/s²
+    state: BodyState  # true body state at t_true
+
+
+@dataclass(frozen=True)
+class DvlData:
+    stamp_s: np.ndarray  # [M] file stamps (DVL clock)
+    t_true: np.ndarray  # [M]
+    vel: np.ndarray  # [M, 3] m/s measured, DVL frame (0 where invalid)
+    vel_true: np.ndarray  # [M, 3]
+    valid: np.ndarray  # [M] bool
+    altitude_m: np.ndarray  # [M] measured range to the seafloor along the DVL's -z axis
+    altitude_true_m: np.ndarray  # [M]
+    dropout_s: tuple[float, float] | None  # [s since start] interval with no pings
+
+
+@dataclass(frozen=True)
+class PressureData:
+    stamp_s: np.ndarray  # [K]
+    t_true: np.ndarray  # [K]
+    depth_m: np.ndarray  # [K] measured depth of the body origin (positive down)
+    depth_true_m: np.ndarray  # [K]
+
+
+def _stamps(t_true: np.ndarray, epoch: float, offset: float, jitter: float, rng: np.random.Generator) -> np.ndarray:
+    return epoch + t_true - offset + (rng.normal(0, jitter, len(t_true)) if jitter > 0 else 0.0)
+
+
+def _sensor_point(st: BodyState, r_b: np.ndarray):
+    """World velocity [T, 3] and acceleration [T, 3] of a point fixed at r_b in the body.
+
+    Rigid-body kinematics: v_s = v + R (w x r), a_s = a + R (alpha x r + w x (w x r)).
+    """
+    wxr = np.cross(st.omega_b, r_b)
+    v = st.v + np.einsum("tij,tj->ti", st.R_wb, wxr)
+    acc_b = np.cross(st.alpha_b, r_b) + np.cross(st.omega_b, wxr)
+    return v, st.a + np.einsum("tij,tj->ti", st.R_wb, acc_b)
+
+
+def simulate_imu(traj: Trajectory, cfg: ImuConfig, epoch: float, rng: np.random.Generator) -> ImuData:
+    """Gyro and specific force with white noise and random-walk bias.
+
+    Noise model: Kalibr wiki "IMU Noise Model" (discrete white noise std = density / sqrt(dt);
+    bias random walk b_k = b_{k-1} + sigma_b sqrt(dt) N(0, 1)); Allan-variance figures.
+    """
+    dt = 1.0 / cfg.rate_hz
+    t = np.arange(0.0, traj.duration_s, dt)
+    st = traj.sample(t)
+    R_bi = quat_wxyz_to_matrix(cfg.extrinsic.rotation_wxyz)
+    r_bi = np.asarray(cfg.extrinsic.translation)
+    _, a_imu_w = _sensor_point(st, r_bi)
+    f_w = a_imu_w + np.array([0.0, 0.0, cfg.gravity_mps2])  # specific force f = a - g, g = (0, 0, -9.81)
+    f_b = np.einsum("tji,tj->ti", st.R_wb, f_w)  # R_body_world f
+    acc_true = f_b @ R_bi  # R_imu_body f_b  (row-vector form of R_bi^T f)
+    gyro_true = st.omega_b @ R_bi
+    n = len(t)
+
+    def bias(std0, rw):
+        b0 = rng.normal(0, std0, 3)
+        steps = rng.normal(0, rw * np.sqrt(dt), (n, 3))
+        steps[0] = 0
+        return b0 + np.cumsum(steps, axis=0)
+
+    bg = bias(cfg.gyro_bias_std, cfg.gyro_random_walk)
+    ba = bias(cfg.acc_bias_std, cfg.acc_random_walk)
+    gyro = gyro_true + bg + rng.normal(0, cfg.gyro_noise_density / np.sqrt(dt), (n, 3))
+    acc = acc_true + ba + rng.normal(0, cfg.acc_noise_density / np.sqrt(dt), (n, 3))
+    stamps = _stamps(t, epoch, cfg.clock_offset_s, cfg.stamp_jitter_s, rng)
+    return ImuData(stamps, t, gyro, acc, gyro_true, acc_true, bg, ba, st)
+
+
+def simulate_dvl(traj: Trajectory, scene: Scene, cfg: DvlConfig, epoch: float, rng: np.random.Generator) -> DvlData:
+    """Bottom-track velocity of the DVL point in the DVL frame, invalid pings, one dropout,
+    altitude = range along the DVL's -z axis with near-zero glitches."""
+    dt = 1.0 / cfg.rate_hz
+    t = np.arange(rng.uniform(0, dt), traj.duration_s, dt)
+    drop = None
+    if cfg.dropout_at_fraction is not None and cfg.dropout_s > 0:
+        d0 = cfg.dropout_at_fraction * traj.duration_s
+        drop = (d0, min(d0 + cfg.dropout_s, traj.duration_s))
+        t = t[(t < drop[0]) | (t >= drop[1])]
+    st = traj.sample(t)
+    R_bd = quat_wxyz_to_matrix(cfg.extrinsic.rotation_wxyz)
+    r_bd = np.asarray(cfg.extrinsic.translation)
+    v_w, _ = _sensor_point(st, r_bd)
+    v_b = np.einsum("tji,tj->ti", st.R_wb, v_w)
+    vel_true = v_b @ R_bd
+    std = cfg.vel_noise_std_mps + cfg.vel_noise_rel * np.linalg.norm(vel_true, axis=1, keepdims=True)
+    vel = vel_true + std * rng.standard_normal(vel_true.shape)
+    valid = rng.random(len(t)) >= cfg.invalid_fraction
+    vel[~valid] = 0.0
+    origin = st.p + np.einsum("tij,j->ti", st.R_wb, r_bd)
+    down_w = np.einsum("tij,j->ti", st.R_wb, R_bd @ np.array([0.0, 0.0, -1.0]))
+    m = len(t)
+    w = 1024
+    rows = max(1, -(-m // w))
+    o = np.zeros((rows * w, 3)); o[:m] = origin; o[m:] = origin[-1] if m else 0
+    d = np.tile([0.0, 0.0, -1.0], (rows * w, 1)); d[:m] = down_w
+    rng_m = cast(scene, o.reshape(rows, w, 3), d.reshape(rows, w, 3)).ravel()[:m].astype(np.float64)
+    alt_true = np.where(np.isfinite(rng_m), rng_m, 0.0)
+    alt = alt_true + rng.normal(0, cfg.altitude_noise_std_m, m)
+    glitch = rng.random(m) < cfg.altitude_glitch_prob
+    alt[glitch] = rng.uniform(0.0, 0.05, int(glitch.sum()))
+    stamps = _stamps(t, epoch, cfg.clock_offset_s, cfg.stamp_jitter_s, rng)
+    return DvlData(stamps, t, vel, vel_true, valid, np.maximum(alt, 0.0), alt_true, drop)
+
+
+def simulate_pressure(traj: Trajectory, cfg: PressureConfig, site_depth_m: float, epoch: float,
+                      rng: np.random.Generator) -> PressureData:
+    """Depth of the body origin: site depth of the tag minus the body's height z."""
+    t = np.arange(0.0, traj.duration_s, 1.0 / cfg.rate_hz)
+    z = traj.sample(t).p[:, 2]
+    depth_true = site_depth_m - z
+    depth = depth_true + rng.normal(0, cfg.depth_noise_std_m, len(t))
+    return PressureData(_stamps(t, epoch, cfg.clock_offset_s, cfg.stamp_jitter_s, rng), t, depth, depth_true)

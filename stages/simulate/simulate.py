@@ -1,0 +1,403 @@
+"""``simulate``: one synthetic rosette survey folder in the exact form of an expedition's.
+
+Everything is validated before anything is written; files go into a temporary folder
+beside ``out_dir`` that is renamed into place at the end (a failed run leaves nothing).
+Frames are rendered and written one at a time (memory is bounded by the scene grid).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+import yaml
+
+from storage.errors import SimulationError
+
+from .camera import Intrinsics, distorted_rays, intrinsics_from_config, project, undistort_maps
+from .config import SimulateConfig
+from .geometry import invert_T, make_T, matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from .raw import DngWriter, colour_model, develop_linear, expose_raw, srgb_encode, white_level
+from .reference import SparseBuilder, noisy_poses
+from .render import Lighting, cast, motion_blur, shade, vignette
+from .scene import TAG_PX_PER_CELL, Scene, make_scene
+from .sensors import simulate_dvl, simulate_imu, simulate_pressure
+from .trajectory import Trajectory
+
+logger = logging.getLogger(__name__)
+
+_STREAMS = ("scene", "trajectory", "imu", "dvl", "pressure", "camera", "reference", "frames")
+
+
+@dataclass(frozen=True)
+class SimulationSummary:
+    out_dir: str  # the survey folder written
+    seed: int
+    frames: int  # images written
+    frames_dropped: int  # frames removed by difficulty.frame_drop_fraction
+    duration_s: float  # [s] survey duration (sensor span)
+    path_length_m: float  # [m] horizontal path length of the body
+    tag_visible_frames: int  # frames whose tag corners are all in view and unoccluded
+    tag_range_median_m: float  # [m] camera-to-tag distance in those frames (NaN if none)
+    tag_max_gap_s: float  # [s] longest time between two tag-visible frames
+    imu_samples: int
+    dvl_samples: int
+    dvl_valid_fraction: float
+    pressure_samples: int
+    altitude_median_m: float  # [m] true DVL altitude, median
+    sparse_points: int  # reference/sparse points3D
+    sparse_observations: int
+    bytes_written: int
+    wall_s: float  # [s] generation time
+    stage_s: dict = field(default_factory=dict)  # [s] wall time per part
+
+
+def _check_out_dir(out_dir: Path) -> None:
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise SimulationError(f"output path {out_dir} exists and is not a folder")
+        if any(out_dir.iterdir()):
+            raise SimulationError(f"output folder {out_dir} exists and is not empty; choose a new --out or remove it")
+    parent = out_dir.parent
+    if parent.exists() and not os.access(parent, os.W_OK):
+        raise SimulationError(f"cannot write into {parent}")
+
+
+def _frame_times(cfg: SimulateConfig, duration_s: float, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    lead = min(cfg.trajectory.lead_s, duration_s / 4)
+    t = np.arange(lead, duration_s - lead, 1.0 / cfg.camera.rate_hz)
+    if cfg.max_frames is not None:
+        t = t[: cfg.max_frames]
+    keep = rng.random(len(t)) >= cfg.difficulty.frame_drop_fraction
+    keep[0] = True
+    return t[keep], int((~keep).sum())
+
+
+def _extrinsic_T(ext) -> np.ndarray:
+    return make_T(quat_wxyz_to_matrix(ext.rotation_wxyz), np.asarray(ext.translation, np.float64))
+
+
+def _validate(cfg: SimulateConfig, intr: Intrinsics, rays_raw: np.ndarray) -> None:
+    R_bc = quat_wxyz_to_matrix(cfg.camera.extrinsic.rotation_wxyz)
+    for name, ext in (("camera", cfg.camera.extrinsic), ("imu", cfg.imu.extrinsic), ("dvl", cfg.dvl.extrinsic)):
+        if abs(np.linalg.norm(ext.rotation_wxyz) - 1) > 1e-3:
+            raise SimulationError(f"{name}.extrinsic.rotation_wxyz {ext.rotation_wxyz} is not a unit quaternion")
+    axis_b = R_bc[:, 2]
+    if axis_b[2] > -0.5:
+        raise SimulationError(f"camera.extrinsic must make the camera look down (optical axis in body = {axis_b.round(3).tolist()})")
+    dirs_b = rays_raw.reshape(-1, 3) @ R_bc.T
+    tilt = np.deg2rad(cfg.trajectory.roll_pitch_amplitude_deg) * 1.2
+    worst = np.degrees(np.arccos(np.clip(-dirs_b[:, 2], -1, 1)).max() + tilt)  # [deg] from straight down
+    if worst > 84:
+        raise SimulationError(f"camera rays reach {worst:.1f} deg from straight down (limit 84): lower camera.hfov_deg")
+    n = 2 * int(np.ceil((cfg.trajectory.radius_m + cfg.scene.margin_m) / cfg.scene.texel_m)) + 1
+    gb = n * n * 40 / 1e9
+    if gb > 3.0:
+        raise SimulationError(f"scene grid {n}x{n} needs ~{gb:.1f} GB; raise scene.texel_m or lower radius_m/margin_m")
+
+
+def _write_csv(path: Path, header: list[str], cols: list[np.ndarray], fmts: list[str]) -> None:
+    cols = [np.asarray(c) for c in cols]
+    if all(c.dtype.kind == "f" for c in cols):
+        arr = np.column_stack(cols)
+    else:  # keep int64 columns (stamp_ns) exact: float64 cannot hold 1.7e18
+        arr = np.empty((len(cols[0]), len(cols)), object)
+        for j, c in enumerate(cols):
+            arr[:, j] = c
+    np.savetxt(path, arr, fmt=fmts, delimiter=",", header=",".join(header), comments="")
+
+
+def _pose_rows(T: np.ndarray) -> list[np.ndarray]:
+    q = matrix_to_quat_wxyz(T[:, :3, :3])
+    return [T[:, 0, 3], T[:, 1, 3], T[:, 2, 3], q[:, 0], q[:, 1], q[:, 2], q[:, 3]]
+
+
+def _tag_px_per_cell(cfg: SimulateConfig, intr: Intrinsics) -> int:
+    """Tag texture resolution ≈ 2 texels per image pixel at nadir (box-filtered, no aliasing)."""
+    cell_m = cfg.landmark.size_m / 8
+    px_per_cell = cell_m * intr.fx / max(cfg.trajectory.altitude_m - 0.2, 0.3)
+    return int(np.clip(round(2 * px_per_cell), 2, TAG_PX_PER_CELL))
+
+
+def survey_yaml(cfg: SimulateConfig, intr: Intrinsics) -> dict:
+    ext = lambda e: {"translation": [float(v) for v in e.translation], "rotation_wxyz": [float(v) for v in e.rotation_wxyz]}
+    return {
+        "name": cfg.name,
+        "camera": {
+            "model": intr.model,
+            "width": intr.width,
+            "height": intr.height,
+            "fx": float(intr.K[0, 0]),
+            "fy": float(intr.K[1, 1]),
+            "cx": float(intr.K[0, 2]),
+            "cy": float(intr.K[1, 2]),
+            "distortion": [float(v) for v in intr.D] if intr.model != "pinhole" else [0.0, 0.0, 0.0, 0.0, 0.0],
+        },
+        "extrinsics": {"camera": ext(cfg.camera.extrinsic), "imu": ext(cfg.imu.extrinsic), "dvl": ext(cfg.dvl.extrinsic)},
+        "clock_offsets_s": {"camera": cfg.camera.clock_offset_s, "imu": cfg.imu.clock_offset_s,
+                            "dvl": cfg.dvl.clock_offset_s, "pressure": cfg.pressure.clock_offset_s},
+        "landmark": {"family": cfg.landmark.family, "id": cfg.landmark.id, "size_m": cfg.landmark.size_m},
+        "water": {"density_kg_m3": cfg.water.density_kg_m3, "surface_pressure_pa": cfg.water.surface_pressure_pa},
+    }
+
+
+_SURVEY_HEADER = """\
+# Synthetic survey written by `reefmap simulate` (stages/simulate).
+# Frames: world = tag frame (origin = tag centre on the seafloor, x = tag bitmap right,
+#   y = tag bitmap up, z up out of the seafloor); body = x forward, y left, z up (FLU);
+#   camera = OpenCV (x right, y down, z forward). extrinsics are T_body_sensor.
+# Pixel centres at integer coordinates (OpenCV). Stamps: each stream's own clock;
+#   true time = stamp + clock_offsets_s[stream]. pressure depth_m is the body origin's.
+# DVL: velocity of the DVL point in the DVL frame; valid=0 rows carry 0 velocity;
+#   altitude_m = range along the DVL's -z axis.
+"""
+
+
+def simulate(cfg: SimulateConfig, out_dir: Path, seed: int,
+             progress: Callable[[int, int], None] | None = None) -> SimulationSummary:
+    """Write one survey folder (see DESIGN.md "The survey folder") plus truth/ to ``out_dir``."""
+    wall0 = time.perf_counter()
+    stage_s: dict[str, float] = {}
+    out_dir = Path(out_dir)
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise SimulationError(f"seed must be a non-negative integer, got {seed!r}")
+    _check_out_dir(out_dir)
+    intr = intrinsics_from_config(cfg.camera)
+    rays_raw = distorted_rays(intr)  # [H, W, 3]
+    _validate(cfg, intr, rays_raw)
+    rngs = dict(zip(_STREAMS, (np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(len(_STREAMS)))))
+
+    t = time.perf_counter()
+    scene = make_scene(cfg.scene, cfg.landmark, cfg.difficulty, cfg.trajectory.radius_m, rngs["scene"],
+                       tag_px_per_cell=_tag_px_per_cell(cfg, intr))
+    stage_s["scene"] = time.perf_counter() - t
+    t = time.perf_counter()
+    traj = Trajectory(cfg.trajectory, scene, rngs["trajectory"])
+    frame_t, n_dropped = _frame_times(cfg, traj.duration_s, rngs["frames"])
+    if len(frame_t) < 2:
+        raise SimulationError(f"the survey yields {len(frame_t)} frame(s) (duration {traj.duration_s:.1f} s at "
+                              f"{cfg.camera.rate_hz} Hz, max_frames={cfg.max_frames}); need at least 2")
+    epoch = cfg.trajectory.start_epoch_s
+    imu = simulate_imu(traj, cfg.imu, epoch, rngs["imu"])
+    dvl = simulate_dvl(traj, scene, cfg.dvl, epoch, rngs["dvl"])
+    prs = simulate_pressure(traj, cfg.pressure, cfg.scene.site_depth_m, epoch, rngs["pressure"])
+    stage_s["trajectory_sensors"] = time.perf_counter() - t
+
+    tmp = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        summary = _write_all(cfg, seed, tmp, intr, rays_raw, scene, traj, frame_t, n_dropped,
+                             imu, dvl, prs, rngs, progress, stage_s)
+        if out_dir.exists():
+            out_dir.rmdir()  # empty (checked above)
+        os.rename(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    summary = SimulationSummary(**{**asdict(summary), "out_dir": str(out_dir), "wall_s": time.perf_counter() - wall0})
+    logger.info("simulated %d frames, %.0f m, %.0f s survey into %s in %.1f s", summary.frames,
+                summary.path_length_m, summary.duration_s, out_dir, summary.wall_s)
+    return summary
+
+
+def _render_view(scene: Scene, cfg: SimulateConfig, intr: Intrinsics, rays: np.ndarray, T_wc: np.ndarray,
+                 light: Lighting, blur_poses: tuple[np.ndarray, np.ndarray] | None):
+    """Radiance [H, W, 3] (incl. vignetting, blur) and z-depth [H, W] of one view."""
+    R, c = T_wc[:3, :3], T_wc[:3, 3]
+    dirs = (rays[..., 0:1] * R[:, 0] + rays[..., 1:2] * R[:, 1] + rays[..., 2:3] * R[:, 2]).astype(np.float32)  # no BLAS
+    rng_m = cast(scene, c, dirs)
+    I = shade(scene, cfg.water, cfg.difficulty, light, c, dirs, rays, rng_m)
+    I *= vignette(rays, cfg.camera.vignetting)[..., None]
+    if blur_poses is not None:  # image motion over the exposure, on a 1/8 grid (it is smooth)
+        st = 8
+        P = (c + np.nan_to_num(rng_m[::st, ::st], nan=50.0)[..., None] * dirs[::st, ::st]).reshape(-1, 3)
+        uvs = []
+        for T in blur_poses:
+            Tcw = invert_T(T)
+            pc = P @ Tcw[:3, :3].T + Tcw[:3, 3]
+            pc[:, 2] = np.maximum(pc[:, 2], 1e-3)
+            uvs.append(project(intr, pc))
+        H, W = rng_m.shape
+        d = (uvs[1] - uvs[0]).reshape(-(-H // st), -(-W // st), 2).astype(np.float32)
+        d = cv2.resize(d, (d.shape[1] * st, d.shape[0] * st), interpolation=cv2.INTER_LINEAR)[:H, :W]
+        I = motion_blur(I, d)
+    return I, (rng_m * rays[..., 2]).astype(np.float32)
+
+
+def _write_all(cfg, seed, root: Path, intr, rays_raw, scene, traj, frame_t, n_dropped,
+               imu, dvl, prs, rngs, progress, stage_s) -> SimulationSummary:
+    t = time.perf_counter()
+    for sub in ("images", "sensors", "reference", "truth"):
+        (root / sub).mkdir(parents=True)
+    if cfg.truth.clean:
+        (root / "truth" / "clean").mkdir()
+    if cfg.truth.depth:
+        (root / "truth" / "depth").mkdir()
+    epoch = cfg.trajectory.start_epoch_s
+    with open(root / "survey.yaml", "w") as f:
+        f.write(_SURVEY_HEADER)
+        yaml.safe_dump(survey_yaml(cfg, intr), f, sort_keys=False, default_flow_style=None)
+
+    # ---- sensors/ ------------------------------------------------------------------
+    f9, f6 = "%.9f", "%.6f"
+    _write_csv(root / "sensors" / "imu.csv", ["stamp_s", "gyro_x", "gyro_y", "gyro_z", "acc_x", "acc_y", "acc_z"],
+               [imu.stamp_s, *imu.gyro.T, *imu.acc.T], [f6] + ["%.7e"] * 6)
+    _write_csv(root / "sensors" / "dvl.csv", ["stamp_s", "vel_x", "vel_y", "vel_z", "valid", "altitude_m"],
+               [dvl.stamp_s, *dvl.vel.T, dvl.valid.astype(int), dvl.altitude_m], [f6, "%.5f", "%.5f", "%.5f", "%d", "%.4f"])
+    _write_csv(root / "sensors" / "pressure.csv", ["stamp_s", "depth_m"], [prs.stamp_s, prs.depth_m], [f6, "%.5f"])
+    stage_s["sensor_files"] = time.perf_counter() - t
+
+    # ---- frames ----------------------------------------------------------------------
+    T_bc = _extrinsic_T(cfg.camera.extrinsic)
+    col = colour_model(cfg.water)
+    dng = DngWriter(cfg.camera, col, root / "images")
+    e = cfg.camera.exposure_gain
+    crng, frng = rngs["camera"], rngs["frames"]
+    caustic_phase = frng.uniform(0, 2 * np.pi, (2, 3))
+    sparse = SparseBuilder(cfg.reference, scene, rays_raw, rngs["reference"])
+    n = len(frame_t)
+    st_all = traj.sample(frame_t)
+    T_wc_all = make_T(st_all.R_wb, st_all.p) @ T_bc
+    jitter = crng.normal(0, cfg.camera.stamp_jitter_s, n) if cfg.camera.stamp_jitter_s > 0 else 0.0
+    # integer ns (float64 cannot hold 1.7e18 ns exactly): epoch part + small part
+    epoch_ns = int(np.floor(epoch)) * 10**9 + int(round((epoch - np.floor(epoch)) * 1e9))
+    stamp_ns = epoch_ns + np.rint((frame_t - cfg.camera.clock_offset_s + jitter) * 1e9).astype(np.int64)
+    if np.any(np.diff(stamp_ns) <= 0):
+        raise SimulationError("camera stamps are not strictly increasing; lower camera.stamp_jitter_s")
+    names = [f"{s}.dng" for s in stamp_ns]
+    s_tag = cfg.landmark.size_m / 2
+    tag_c = np.array([[-s_tag, s_tag, 0], [s_tag, s_tag, 0], [s_tag, -s_tag, 0], [-s_tag, -s_tag, 0]])
+    tag_visible = np.zeros(n, bool)
+    tag_range = np.full(n, np.nan)
+    half_exp = cfg.camera.exposure_s / 2
+    undist_maps = undistort_maps(intr)
+    t_render = t_io = 0.0
+    for k in range(n):
+        t0 = time.perf_counter()
+        T_wc = T_wc_all[k]
+        light = Lighting(gain=float(max(0.2, 1 + cfg.difficulty.flicker_std * frng.standard_normal())),
+                         caustic_phase=caustic_phase, time_s=float(frame_t[k]))
+        blur = None
+        if cfg.difficulty.motion_blur:
+            sb = traj.sample(np.array([frame_t[k] - half_exp, frame_t[k] + half_exp]))
+            Tb = make_T(sb.R_wb, sb.p) @ T_bc
+            blur = (Tb[0], Tb[1])
+        I_raw, depth_raw = _render_view(scene, cfg, intr, rays_raw, T_wc, light, blur)
+        if cfg.camera.psf_sigma_px > 0:  # optics (lens + dome port) before the sensor
+            I_raw = cv2.GaussianBlur(I_raw, (0, 0), cfg.camera.psf_sigma_px)
+        # the undistorted pinhole view (same K): resample the RAW view's rays, as rectify does
+        I_cl = cv2.remap(I_raw, *undist_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        depth_cl = cv2.remap(depth_raw, *undist_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=float("nan"))
+        raw = expose_raw(e * I_raw, cfg.camera, col, crng)
+        srgb_raw = (srgb_encode(develop_linear(e * I_raw, col)) * 255 + 0.5).astype(np.uint8)
+        clean8 = (srgb_encode(develop_linear(e * I_cl, col)) * 255 + 0.5).astype(np.uint8)
+        # tag visibility: all corners in the RAW frame and not hidden
+        T_cw = invert_T(T_wc)
+        pc = tag_c @ T_cw[:3, :3].T + T_cw[:3, 3]
+        if np.all(pc[:, 2] > 0.1):
+            uv = project(intr, pc)
+            ui, vi = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+            if np.all((ui >= 1) & (ui < intr.width - 1) & (vi >= 1) & (vi < intr.height - 1)):
+                d = depth_raw[vi, ui]
+                if np.all(np.abs(d - pc[:, 2]) < 0.05):
+                    tag_visible[k] = True
+                    tag_range[k] = float(np.linalg.norm(T_cw[:3, 3]))
+        t1 = time.perf_counter()
+        stem = str(stamp_ns[k])
+        dng.write(raw, stem)
+        if cfg.truth.clean:
+            cv2.imwrite(str(root / "truth" / "clean" / f"{stem}.png"), clean8[..., ::-1])
+        if cfg.truth.depth and k % cfg.truth.depth_every == 0:
+            np.save(root / "truth" / "depth" / f"{stem}.npy", depth_cl)
+        sparse.observe(intr, T_wc, depth_raw, srgb_raw)
+        t2 = time.perf_counter()
+        t_render += t1 - t0
+        t_io += t2 - t1
+        if progress is not None:
+            progress(k + 1, n)
+    stage_s["render"] = t_render
+    stage_s["frame_io"] = t_io
+
+    # ---- reference/ and truth/ --------------------------------------------------------
+    t = time.perf_counter()
+    true_stamp = epoch + frame_t
+    T_ref = noisy_poses(T_wc_all, cfg.reference, rngs["reference"])
+    pose_hdr = ["stamp_s", "x", "y", "z", "qw", "qx", "qy", "qz"]
+    pose_fmt = [f9] + ["%.6f"] * 3 + ["%.9f"] * 4
+    _write_csv(root / "reference" / "trajectory.csv", pose_hdr, [true_stamp, *_pose_rows(T_ref)], pose_fmt)
+    n_pts, n_obs = sparse.write(root / "reference" / "sparse", intr, names, T_ref)
+    tr = root / "truth"
+    _write_csv(tr / "trajectory.csv", pose_hdr, [true_stamp, *_pose_rows(T_wc_all)], pose_fmt)
+    _write_csv(tr / "frames.csv", ["stamp_ns", "stamp_s", "tag_visible", "tag_range_m"],
+               [stamp_ns, true_stamp, tag_visible.astype(int), tag_range], ["%d", f9, "%d", "%.4f"])
+    st = imu.state
+    T_wb = make_T(st.R_wb, st.p)
+    _write_csv(tr / "body.csv", ["stamp_s", "x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz", "wx", "wy", "wz",
+                                 "ax", "ay", "az"],
+               [epoch + st.t, *_pose_rows(T_wb), *st.v.T, *st.omega_b.T, *st.a.T], [f6] + ["%.7e"] * 16)
+    _write_csv(tr / "imu.csv", ["stamp_s", "stamp_true_s", "gyro_x", "gyro_y", "gyro_z", "acc_x", "acc_y", "acc_z",
+                                "bg_x", "bg_y", "bg_z", "ba_x", "ba_y", "ba_z"],
+               [imu.stamp_s, epoch + imu.t_true, *imu.gyro_true.T, *imu.acc_true.T, *imu.gyro_bias.T, *imu.acc_bias.T],
+               [f6, f6] + ["%.7e"] * 12)
+    _write_csv(tr / "dvl.csv", ["stamp_s", "stamp_true_s", "vel_x", "vel_y", "vel_z", "altitude_m"],
+               [dvl.stamp_s, epoch + dvl.t_true, *dvl.vel_true.T, dvl.altitude_true_m], [f6, f6] + ["%.6f"] * 4)
+    _write_csv(tr / "pressure.csv", ["stamp_s", "stamp_true_s", "depth_m"],
+               [prs.stamp_s, epoch + prs.t_true, prs.depth_true_m], [f6, f6, "%.6f"])
+    (tr / "tag_pose.json").write_text(json.dumps({
+        "frame": "world = tag frame; T_world_tag = identity",
+        "T_world_tag": np.eye(4).tolist(),
+        "family": cfg.landmark.family, "id": cfg.landmark.id, "size_m": cfg.landmark.size_m,
+        "corners_world_m": tag_c.tolist(),
+        "corner_order": "top-left, top-right, bottom-right, bottom-left of the bitmap (OpenCV ArUco / IPPE_SQUARE)",
+    }, indent=2))
+    (tr / "sensors.json").write_text(json.dumps({
+        "conventions": {
+            "stamps": "sensor files carry the sensor's clock: true = stamp + clock_offset_s; truth/*.csv stamp_s "
+                      "is true time except truth/{imu,dvl,pressure}.csv whose stamp_s matches the sensor file row",
+            "depth": "truth/depth/<stamp_ns>.npy float32 z-depth [m] of the UNDISTORTED pinhole view with the "
+                     "K of survey.yaml (NaN = no hit); truth/clean/<stamp_ns>.png the matching noise-free sRGB",
+            "body": "x forward, y left, z up; pressure depth is the body origin's",
+        },
+        "seed": int(seed),
+        "clock_offsets_s": survey_yaml(cfg, intr)["clock_offsets_s"],
+        "imu": {**cfg.imu.model_dump(mode="json"), "gyro_bias_initial": imu.gyro_bias[0].tolist(),
+                "acc_bias_initial": imu.acc_bias[0].tolist(),
+                "gyro_noise_std_discrete": cfg.imu.gyro_noise_density * np.sqrt(cfg.imu.rate_hz),
+                "acc_noise_std_discrete": cfg.imu.acc_noise_density * np.sqrt(cfg.imu.rate_hz)},
+        "dvl": {**cfg.dvl.model_dump(mode="json"), "dropout_true_s": None if dvl.dropout_s is None else
+                [epoch + dvl.dropout_s[0], epoch + dvl.dropout_s[1]]},
+        "pressure": cfg.pressure.model_dump(mode="json"),
+        "camera": {"K": intr.K.tolist(), "distortion": intr.D.tolist(), "model": intr.model,
+                   "black_level": cfg.camera.black_level_dn, "white_level": white_level(cfg.camera),
+                   "cfa": "RGGB", "exposure_gain": e, "full_well_e": cfg.camera.full_well_e,
+                   "read_noise_dn": cfg.camera.read_noise_dn,
+                   "cam_from_srgb_linear": col.cam_from_srgb.tolist(), "as_shot_neutral": col.neutral.tolist(),
+                   "srgb_linear_from_wb_cam": col.srgb_from_wbcam.tolist(),
+                   "white_srgb_linear": col.white_srgb.tolist(), "color_matrix1": col.color_matrix1.tolist()},
+    }, indent=2))
+    (tr / "config.yaml").write_text(yaml.safe_dump({"seed": int(seed), **cfg.model_dump(mode="json")}, sort_keys=False))
+    step = max(1, int(round(0.02 / scene.texel_m)))
+    np.savez(tr / "heightfield.npz", height_m=scene.height_m[::step, ::step],
+             x0_m=np.float64(-scene.extent_m), y0_m=np.float64(-scene.extent_m), spacing_m=np.float64(scene.texel_m * step))
+    stage_s["reference_truth"] = time.perf_counter() - t
+
+    vis_t = frame_t[tag_visible]
+    gaps = np.diff(np.concatenate([[frame_t[0]], vis_t, [frame_t[-1]]])) if len(vis_t) else np.array([frame_t[-1] - frame_t[0]])
+    nbytes = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+    return SimulationSummary(
+        out_dir=str(root), seed=int(seed), frames=n, frames_dropped=n_dropped, duration_s=traj.duration_s,
+        path_length_m=traj.path_length_m, tag_visible_frames=int(tag_visible.sum()),
+        tag_range_median_m=float(np.nanmedian(tag_range)) if tag_visible.any() else float("nan"),
+        tag_max_gap_s=float(gaps.max()), imu_samples=len(imu.t_true), dvl_samples=len(dvl.t_true),
+        dvl_valid_fraction=float(dvl.valid.mean()), pressure_samples=len(prs.t_true),
+        altitude_median_m=float(np.median(dvl.altitude_true_m)), sparse_points=n_pts, sparse_observations=n_obs,
+        bytes_written=int(nbytes), wall_s=0.0, stage_s=dict(stage_s))

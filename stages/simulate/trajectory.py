@@ -1,0 +1,134 @@
+"""Rosette trajectory: straight passes through the tag joined by U-turns at the petal tips.
+
+Construction (all steps smooth, so the IMU derived from it is consistent):
+1. polyline O -> B0 -> A1 -> B1 -> ... -> An -> O, pass j along direction
+   phi_j = j (pi + pi/lines): consecutive passes are pi/lines apart, so the 2*lines half
+   passes are evenly spaced (the geometry of the rose r = R cos(k theta));
+2. resampled every 1 cm and Gaussian-smoothed along arc length (rounds the tips);
+3. speed v(s) = min(cruise, yaw_rate_max / curvature), Gaussian-smoothed, ramped at the ends;
+   time t(s) = integral ds / v;
+4. positions sampled at 10 Hz in time, z = low-passed seafloor height + altitude, and
+   interpolated by a quintic spline (C4: position, velocity, acceleration all smooth).
+Heading = direction of the horizontal velocity; roll and pitch are slow sinusoids.
+Body frame: x forward, y left, z up; R_world_body = Rz(yaw) Ry(pitch) Rx(roll).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline, make_interp_spline
+from scipy.ndimage import gaussian_filter1d, minimum_filter1d
+
+from .config import TrajectoryConfig
+from .geometry import euler_zyx_rates_to_body_omega, euler_zyx_to_matrix
+from .scene import Scene, sample_height
+
+_DS = 0.01  # [m] arc-length resampling step
+_KNOT_HZ = 10.0  # [Hz] spline knot rate in time
+
+
+@dataclass(frozen=True)
+class BodyState:
+    """True body motion at T instants (world = tag frame, z up)."""
+
+    t: np.ndarray  # [T] s since survey start
+    p: np.ndarray  # [T, 3] m body origin in world
+    v: np.ndarray  # [T, 3] m/s world velocity
+    a: np.ndarray  # [T, 3] m/s² world acceleration
+    R_wb: np.ndarray  # [T, 3, 3] R_world_body
+    omega_b: np.ndarray  # [T, 3] rad/s body angular velocity (in body frame)
+    alpha_b: np.ndarray  # [T, 3] rad/s² body angular acceleration (in body frame)
+
+
+def rosette_polyline(cfg: TrajectoryConfig, radius_m: float) -> np.ndarray:
+    """Vertices [V, 2] of the rosette polyline (m)."""
+    delta = np.pi / cfg.lines
+    n = cfg.n_lines
+    phi = np.arange(n + 1) * (np.pi + delta)
+    u = lambda a: np.array([np.cos(a), np.sin(a)])
+    pts = [np.zeros(2), radius_m * u(phi[0])]
+    for j in range(1, n):
+        pts += [radius_m * u(phi[j] + np.pi), radius_m * u(phi[j])]
+    pts += [radius_m * u(phi[n] + np.pi), np.zeros(2)]
+    return np.array(pts)
+
+
+def _resample(poly: np.ndarray, ds: float) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    s = np.concatenate([[0], np.cumsum(seg)])
+    sq = np.arange(0, s[-1], ds)
+    return np.stack([np.interp(sq, s, poly[:, 0]), np.interp(sq, s, poly[:, 1])], axis=1)
+
+
+class Trajectory:
+    """A smooth rosette over [0, duration_s]; ``sample(t)`` gives the true body state."""
+
+    def __init__(self, cfg: TrajectoryConfig, scene: Scene, rng: np.random.Generator):
+        self.cfg = cfg
+        sig = cfg.corner_smoothing_m
+        poly = rosette_polyline(cfg, cfg.radius_m + 0.6 * sig)  # tips lose ~0.6 sigma to smoothing
+        dense = _resample(poly, _DS)
+        xy = gaussian_filter1d(dense, sig / _DS, axis=0, mode="nearest")
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        s = np.concatenate([[0], np.cumsum(seg)])
+        keep = np.concatenate([[True], seg > 1e-9])
+        s, xy = s[keep], xy[keep]
+        self.path_length_m = float(s[-1])
+        geo = CubicSpline(s, xy, axis=0)
+        d1, d2 = geo(s, 1), geo(s, 2)
+        kappa = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(np.linalg.norm(d1, axis=1) ** 3, 1e-12)
+        v = np.minimum(cfg.speed_mps, cfg.max_yaw_rate_radps / np.maximum(kappa, 1e-6))
+        # erode then smooth: the smoothed profile stays below the yaw-rate cap
+        v = gaussian_filter1d(minimum_filter1d(v, int(0.8 / _DS) | 1, mode="nearest"), 0.15 / _DS, mode="nearest")
+        ramp_m = min(1.0, s[-1] / 4)
+        lo = cfg.min_speed_mps / cfg.speed_mps
+        ramp = lo + (1 - lo) * np.minimum(_smooth01(s / ramp_m), _smooth01((s[-1] - s) / ramp_m))
+        v = np.maximum(v * ramp, cfg.min_speed_mps)
+        t_of_s = np.concatenate([[0], np.cumsum(np.diff(s) * 0.5 * (1 / v[1:] + 1 / v[:-1]))])
+        self.duration_s = float(t_of_s[-1])
+
+        tk = np.arange(0.0, self.duration_s, 1 / _KNOT_HZ)
+        tk = np.append(tk, self.duration_s) if self.duration_s - tk[-1] > 0.5 / _KNOT_HZ else np.append(tk[:-1], self.duration_s)
+        sk = np.interp(tk, t_of_s, s)
+        xyk = geo(sk)
+        floor = sample_height(scene, xyk[:, 0], xyk[:, 1])
+        zk = gaussian_filter1d(floor, cfg.terrain_follow_s * _KNOT_HZ, mode="nearest") + cfg.altitude_m
+        self._pos = make_interp_spline(tk, np.column_stack([xyk, zk]), k=5)
+        self._vel = self._pos.derivative(1)
+        self._acc = self._pos.derivative(2)
+        self._ph = rng.uniform(0, 2 * np.pi, size=2)
+        self._polyline = poly
+
+    def _euler(self, t: np.ndarray):
+        """Roll, pitch [T] rad and their rates (slow sinusoids, Fossen-style hover motion)."""
+        A = np.deg2rad(self.cfg.roll_pitch_amplitude_deg)
+        w1 = 2 * np.pi / self.cfg.roll_pitch_period_s
+        w2 = w1 / 1.37
+        roll = A * np.sin(w1 * t + self._ph[0])
+        pitch = 0.7 * A * np.sin(w2 * t + self._ph[1])
+        return roll, pitch, A * w1 * np.cos(w1 * t + self._ph[0]), 0.7 * A * w2 * np.cos(w2 * t + self._ph[1])
+
+    def _attitude(self, t: np.ndarray):
+        v, a = self._vel(t), self._acc(t)
+        yaw = np.arctan2(v[:, 1], v[:, 0])
+        yaw_dot = (v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]) / (v[:, 0] ** 2 + v[:, 1] ** 2)  # d/dt atan2(vy, vx)
+        roll, pitch, roll_dot, pitch_dot = self._euler(t)
+        R = euler_zyx_to_matrix(yaw, pitch, roll)
+        w = euler_zyx_rates_to_body_omega(pitch, roll, yaw_dot, pitch_dot, roll_dot)
+        return R, w
+
+    def sample(self, t) -> BodyState:
+        t = np.clip(np.atleast_1d(np.asarray(t, dtype=np.float64)), 0.0, self.duration_s)
+        R, w = self._attitude(t)
+        h = 1e-3
+        _, wp = self._attitude(np.clip(t + h, 0, self.duration_s))
+        _, wm = self._attitude(np.clip(t - h, 0, self.duration_s))
+        dt = np.clip(t + h, 0, self.duration_s) - np.clip(t - h, 0, self.duration_s)
+        alpha = (wp - wm) / dt[:, None]  # central difference of omega_b (= body-frame angular acceleration)
+        return BodyState(t, self._pos(t), self._vel(t), self._acc(t), R, w, alpha)
+
+
+def _smooth01(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0, 1)
+    return x * x * (3 - 2 * x)
