@@ -97,3 +97,40 @@ evaluate_trajectory:         # ATE (evo, Umeyama) + path length vs reference/ an
   align_ekf: se3             # se3 (metric) | sim3 (scale-free)
   align_graph: se3           # se3 | sim3
   plot: true                 # write topdown.png (paper Fig. 4)
+
+monodepth:                     # metric depth: reference cloud -> pseudo-GT -> fine-tuned Depth Anything V2 -> depth maps (EXR)
+  relative_weights:       null      # local Depth Anything V2 *relative* folder (save_pretrained layout); null = none
+  weights:                null      # local *metric* checkpoint folder (an earlier run's model/); null = start from relative_weights or random init
+  finetune:               true      # fine-tune on this survey's pseudo-GT; false = inference only (needs weights)
+  random_init_hidden:     64        # backbone hidden size of the random-init model (multiple of heads*8)
+  random_init_layers:     4         # transformer layers of the random-init model
+  random_init_heads:      2         # attention heads of the random-init model
+  input_width:            168       # [px] model input width (multiple of 14); height keeps the crop aspect
+  max_depth_m:            10        # [m] metric head range: sigmoid × max_depth (DA-V2 metric); int in transformers 5
+  min_depth_m:            0.1       # [m] depths below this are invalid
+  pseudo_gt:              auto      # auto: align when a pretrained relative model is given, else interpolate
+  min_sparse_points:      20        # frames with fewer reference points are left out of training
+  align_inlier_rel:       0.05      # RANSAC inlier threshold: |residual| < this × |target| (disparity)
+  align_ransac_iters:     200       # RANSAC 2-point samples before the Huber IRLS refinement
+  align_huber_k:          1.345     # Huber threshold in robust sigmas (1.345: 95 % efficiency)
+  interp_max_gap_frac:    0.08      # interpolate: valid within this × crop width [px] of a sparse point
+  outlier_rel:            0.08      # sparse point rejected when its depth differs from its neighbours' median by > this fraction
+  train_budget_s:         300.0     # [s] wall-clock budget of fine-tuning (checked every step; the best epoch is kept)
+  max_epochs:             100       # epochs at most
+  patience_epochs:        15        # early stopping: epochs without a better validation SiLog
+  batch_size:             4         # frames per step
+  lr_encoder:             5e-06     # AdamW lr of a pretrained encoder (DA-V2 metric recipe)
+  lr_head_factor:         10.0      # decoder/head lr = this × lr_encoder (DA-V2 metric recipe)
+  lr_random_init:         0.001     # AdamW lr of every parameter of a random-init model (no pretrained features to keep)
+  weight_decay:           0.01      # AdamW weight decay (DA-V2)
+  silog_lambda:           0.5       # SiLog variance weight λ (Eigen et al. 2014; DA-V2 uses 0.5)
+  val_fraction:           0.2       # fraction of frames held out for validation / evaluation
+  split_block_frames:     8         # frames are split in blocks of this many consecutive frames (neighbours overlap)
+  max_train_frames:       400       # training frames at most (evenly subsampled)
+  flip_augment:           true      # random horizontal / vertical flips during training
+  seed:                   0         # training and RANSAC seed
+  torch_threads:          2         # CPU threads torch may use
+  dvl_anchor:             true      # scale each predicted map so its depth at the DVL beam's footprint equals the DVL range; frames without a DVL altitude keep the raw output
+  dvl_anchor_radius_frac: 0.03      # window radius at the footprint, × crop width [px]
+  no_reference:           dvl_scale # dvl_scale: relative depth scaled to the DVL altitude (a plane when no pretrained model); fail: raise
+  min_altitude_m:         0.3       # [m] DVL altitudes below this are glitches and ignored

@@ -17,6 +17,7 @@ from pydantic import Field, ValidationError
 from stages.attitude import AttitudeSection
 from stages.develop import DevelopSection
 from stages.landmark import LandmarkSection
+from stages.monodepth.config import MonodepthSection
 from stages.rectify import RectifySection
 from stages.ekf import EkfSection
 from stages.evaluate_trajectory import EvaluateTrajectorySection
@@ -54,6 +55,7 @@ class ReefMapConfig(Section):
     ekf: EkfSection = EkfSection()
     graph: GraphSection = GraphSection()
     evaluate_trajectory: EvaluateTrajectorySection = EvaluateTrajectorySection()
+    monodepth: MonodepthSection = MonodepthSection()
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> ReefMapConfig:

@@ -20,6 +20,7 @@ from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 from flows.config import ReefMapConfig, dump_config  # noqa: E402
 from flows.nodes.imaging import imaging  # noqa: E402
 from flows.nodes.ingest import ingest  # noqa: E402
+from flows.nodes.monodepth import monodepth  # noqa: E402
 from flows.nodes.navigation import navigation  # noqa: E402
 from flows.runs import RunContext, finish_run, mark_pid, new_run  # noqa: E402
 from storage.hashing import use_digest_cache  # noqa: E402
@@ -28,7 +29,8 @@ from storage.store import ArtifactStore, Manifest  # noqa: E402
 logger = logging.getLogger("reefmap.flow")
 
 # The stages this flow executes, in order (status lists them as pending until they run).
-PLAN = ("ingest", "develop", "rectify", "landmark", "attitude", "ekf", "graph", "evaluate_trajectory")
+PLAN = ("ingest", "develop", "rectify", "landmark", "attitude", "ekf", "graph", "evaluate_trajectory",
+        "monodepth.pseudo_gt", "monodepth.train", "monodepth")
 
 
 def task_runner(cfg: ReefMapConfig):
@@ -51,6 +53,7 @@ def reconstruct_flow(ctx: RunContext, cfg: ReefMapConfig, survey: str) -> dict[s
                         on_bad_frame=cfg.run.on_bad_frame))
     arts.update(navigation(ctx, cfg.attitude, cfg.ekf, cfg.graph, cfg.evaluate_trajectory,
                            ingest=arts["ingest"], landmark=arts["landmark"]))
+    arts["monodepth"] = monodepth(ctx, cfg.monodepth, ingest=arts["ingest"], rectify=arts["rectify"])
     return arts
 
 

@@ -1,0 +1,424 @@
+"""monodepth nodes: reference cloud -> pseudo-GT -> fine-tuned metric Depth Anything -> depth maps.
+
+Three cached stages, wired by :func:`monodepth`:
+
+- ``monodepth.pseudo_gt``  per rectified crop: sparse metric depth from the reference cloud and
+  poses, densified (aligned relative model, or interpolation) -> ``pgt/<stem>.npz``; DVL
+  altitude at each frame; ``frames.parquet``.
+- ``monodepth.train``      fine-tunes the metric model on the pseudo-GT of the training frames
+  -> ``model/`` (save_pretrained), ``split.json``, ``history.parquet``.
+- ``monodepth``            metric depth of every crop -> ``depth/<stem>.exr`` (float32 m, 0 =
+  invalid), ``mask/<stem>.png`` (255 = valid), ``frames.parquet`` (stamp_s, name, ok, reason,
+  depth, mask [paths relative to the artifact: ``manifest.path(row.depth)``], source); figures incl. held-out AbsRel / δ1 against truth/ when the survey has it.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from flows.progress import Progress
+from flows.stage import stage
+from stages.monodepth import geometry as geo
+from stages.monodepth import model as mdl
+from stages.monodepth.config import MonodepthSection
+from stages.monodepth.errors import DepthError
+from stages.monodepth.metrics import depth_metrics, pooled
+from stages.monodepth.pseudo_gt import frame_pseudo_gt, frame_sparse, interpolate_altitude
+from stages.monodepth.reference import image_key, load_sparse, load_trajectory, pose_for_frame
+from stages.monodepth.train import finetune, split_frames
+from storage import formats
+from storage.store import Manifest
+
+logger = logging.getLogger(__name__)
+
+RANDOM_INIT = "random-init, trained on this survey"
+
+
+# -- helpers (I/O) ----------------------------------------------------------------
+def _rectified(rectify: Manifest) -> pd.DataFrame:
+    df = formats.read_table(rectify.path("frames.parquet"))
+    return df.sort_values("stamp_s", kind="stable").reset_index(drop=True)
+
+
+def _crop(artifact: str) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """(rgb [H, W, 3], K_crop [3, 3], width, height) of one rectified frame artifact."""
+    a = Path(artifact)
+    intr = formats.read_json(a / "intrinsics.json")["crop"]
+    return formats.read_png(a / "crop.png"), np.asarray(intr["K"], np.float64), int(intr["width"]), int(intr["height"])
+
+
+def _extrinsic(survey: dict, sensor: str) -> np.ndarray:
+    e = survey["extrinsics"].get(sensor) or {"translation": [0, 0, 0], "rotation_wxyz": [1, 0, 0, 0]}
+    return geo.make_T(geo.quat_wxyz_to_R(e["rotation_wxyz"]), np.asarray(e["translation"], np.float64))
+
+
+def _dvl_altitude(ingest: Manifest, stamps_s: np.ndarray, min_alt: float) -> np.ndarray:
+    p = ingest.path("sensors/dvl.parquet")
+    if not p.is_file():
+        return np.full(len(stamps_s), np.nan)
+    dvl = formats.read_table(p)
+    if "altitude_m" not in dvl.columns:
+        return np.full(len(stamps_s), np.nan)
+    return interpolate_altitude(stamps_s, dvl["stamp_s"].to_numpy(float), dvl["altitude_m"].to_numpy(float),
+                                dvl["valid"].to_numpy(bool), min_alt)
+
+
+def _plane(survey: dict, K: np.ndarray, w: int, h: int, alt_m: float) -> np.ndarray:
+    """Baseline (a): the floor as a horizontal plane at the DVL altitude below the DVL (level vehicle)."""
+    if not np.isfinite(alt_m):
+        return np.zeros((h, w), np.float32)
+    floor_z = _extrinsic(survey, "dvl")[2, 3] - alt_m
+    return geo.plane_depth(K, w, h, _extrinsic(survey, "camera"), floor_z)
+
+
+def _mode(cfg: MonodepthSection) -> str:
+    if cfg.pseudo_gt != "auto":
+        return cfg.pseudo_gt
+    return "align" if cfg.relative_weights else "interpolate"
+
+
+def _relative_model(cfg: MonodepthSection):
+    return mdl.load_folder(cfg.relative_weights, "relative_weights") if cfg.relative_weights else None
+
+
+def _set_threads(cfg: MonodepthSection) -> None:
+    import torch
+
+    torch.set_num_threads(cfg.torch_threads)
+
+
+def _truth_depth(survey: dict, name: str, K_crop: np.ndarray, w: int, h: int) -> np.ndarray | None:
+    """truth/depth/<stem>.npy (undistorted full pinhole view, K of survey.yaml) seen through the crop K."""
+    p = Path(survey["root"]) / "truth" / "depth" / f"{image_key(name)}.npy"
+    if not p.is_file():
+        return None
+    cam = survey["camera"]
+    K_full = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]])
+    return geo.resample_depth(np.load(p).astype(np.float32), K_full, K_crop, w, h)
+
+
+# -- stage 1: pseudo ground truth ------------------------------------------------------
+@stage("monodepth.pseudo_gt", version="1")
+def monodepth_pseudo_gt(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify: Manifest,
+                        reference: Path | None = None, relative_dir: Path | None = None) -> dict:
+    """``reference`` / ``relative_dir`` are passed only so their bytes key the cache."""
+    _set_threads(cfg)
+    survey = formats.read_json(ingest.path("survey.json"))
+    frames = _rectified(rectify)
+    raw = formats.read_table(ingest.path("frames.parquet")).set_index("name")["stamp_raw_s"]
+    stamps = frames["stamp_s"].to_numpy(float)
+    alt = _dvl_altitude(ingest, stamps, cfg.min_altitude_m)
+    ref = load_sparse(survey["reference_sparse"]) if survey.get("reference_sparse") else None
+    traj = load_trajectory(survey["reference_trajectory"]) if survey.get("reference_trajectory") else None
+    method = _mode(cfg)
+    rel = _relative_model(cfg) if (ref is not None and method == "align") else None
+    if method == "align" and ref is not None and rel is None:
+        raise DepthError("monodepth.pseudo_gt: align needs monodepth.relative_weights (a local Depth Anything V2 "
+                         "relative folder); set monodepth.pseudo_gt: interpolate to densify the sparse depth instead")
+    tol = 0.5 * float(np.median(np.diff(stamps))) if len(stamps) > 1 else 0.05
+    (out / "pgt").mkdir()
+    rows = []
+    with Progress(len(frames), "monodepth.pseudo_gt") as prog:
+        for i, fr in enumerate(frames.itertuples(index=False)):
+            row = {"stamp_s": fr.stamp_s, "name": fr.name, "dvl_altitude_m": float(alt[i]), "ok": False,
+                   "reason": "", "n_sparse": 0, "n_inliers": 0, "coverage": 0.0, "method": "none",
+                   "visibility": "", "pose_source": "none", "reproj_px": float("nan"), "scale": float("nan"),
+                   "shift": float("nan"), "file": ""}
+            prog.update(1)
+            if not bool(fr.ok):
+                rows.append({**row, "reason": f"rectify: {fr.reason}"})
+                continue
+            if ref is None:
+                rows.append({**row, "reason": "survey has no reference/sparse cloud"})
+                continue
+            T, src = pose_for_frame(ref, traj, fr.name, (fr.stamp_s, float(raw.get(fr.name, np.nan))), tol)
+            if T is None:
+                rows.append({**row, "reason": "no reference pose (not in the COLMAP model or trajectory)"})
+                continue
+            rgb, K, w, h = _crop(fr.artifact)
+            fs = frame_sparse(ref, fr.name, T, K, w, h, cfg.min_depth_m)
+            disp = None
+            if rel is not None:
+                size = mdl.input_size(w, h, cfg.input_width)
+                disp = mdl.predict(rel, mdl.preprocess(rgb, size)[None], (h, w))[0]
+            pg = frame_pseudo_gt(fs.sparse, (h, w), method, disparity=disp, min_points=cfg.min_sparse_points,
+                                 outlier_rel=cfg.outlier_rel, max_gap_px=cfg.interp_max_gap_frac * w,
+                                 min_depth_m=cfg.min_depth_m, max_depth_m=float(cfg.max_depth_m),
+                                 inlier_rel=cfg.align_inlier_rel, ransac_iters=cfg.align_ransac_iters,
+                                 huber_k=cfg.align_huber_k, seed=cfg.seed)
+            row.update(n_sparse=pg.n_sparse, n_inliers=pg.n_inliers, coverage=float(pg.mask.mean()),
+                       method=pg.method, visibility=fs.visibility, pose_source=src, reproj_px=fs.reproj_px,
+                       scale=pg.scale, shift=pg.shift)
+            if pg.method == "none":
+                rows.append({**row, "reason": f"{pg.n_sparse} reference points (< {cfg.min_sparse_points})"})
+                continue
+            rel_path = f"pgt/{image_key(fr.name)}.npz"
+            np.savez_compressed(out / rel_path, depth_m=pg.depth_m, mask=pg.mask, uv=fs.sparse.uv.astype(np.float32),
+                                z_m=fs.sparse.z_m.astype(np.float32))
+            rows.append({**row, "ok": True, "file": rel_path})
+    df = pd.DataFrame(rows)
+    formats.write_table(out / "frames.parquet", df)
+    good = df[df["ok"]]
+    if ref is not None and len(good) == 0:
+        logger.warning("monodepth.pseudo_gt: no frame got pseudo ground truth (%s)",
+                       df["reason"].value_counts().head(3).to_dict())
+    figures = {
+        "frames": int(len(df)), "frames_with_pgt": int(len(good)),
+        "reference": bool(ref is not None),
+        "method": (method if ref is not None else "none (no reference cloud)"),
+        "pseudo_gt": ("relative DA-V2 aligned per frame (robust scale+shift in disparity)" if method == "align" else
+                      "reference sparse depth interpolated (Delaunay, linear in inverse depth); no relative model"),
+        "relative_model": cfg.relative_weights or "none",
+        "coverage_mean": round(float(good["coverage"].mean()), 4) if len(good) else 0.0,
+        "sparse_points_median": int(good["n_sparse"].median()) if len(good) else 0,
+        "reproj_check_px": (round(float(np.nanmedian(good["reproj_px"])), 3)
+                            if len(good) and np.isfinite(good["reproj_px"]).any() else None),
+        "dvl_altitude_frames": int(np.isfinite(alt).sum()),
+    }
+    logger.info("monodepth.pseudo_gt: %d of %d frames, coverage %.1f %%, crop-K reprojection check %s px",
+                figures["frames_with_pgt"], figures["frames"], 100 * figures["coverage_mean"], figures["reproj_check_px"])
+    return figures
+
+
+# -- stage 2: fine-tuning --------------------------------------------------------------
+def _initial_model(cfg: MonodepthSection):
+    """(model, source, pretrained) for fine-tuning / inference."""
+    if cfg.weights:
+        return mdl.load_folder(cfg.weights, "weights"), f"checkpoint {cfg.weights}", True
+    if cfg.relative_weights:
+        m = mdl.load_folder(cfg.relative_weights, "relative_weights", as_metric_max_depth=cfg.max_depth_m)
+        return m, f"pretrained relative {cfg.relative_weights}, fine-tuned on this survey", True
+    m = mdl.build_random(cfg.random_init_hidden, cfg.random_init_layers, cfg.random_init_heads, cfg.max_depth_m, cfg.seed)
+    return m, RANDOM_INIT, False
+
+
+def _train_arrays(pgt: Manifest, rectify: Manifest, rows: pd.DataFrame, cfg: MonodepthSection):
+    import cv2
+
+    art = _rectified(rectify).set_index("name")["artifact"]
+    X, D, M = [], [], []
+    for r in rows.itertuples(index=False):
+        rgb, K, w, h = _crop(art[r.name])
+        size = mdl.input_size(w, h, cfg.input_width)
+        X.append(mdl.preprocess(rgb, size))
+        z = np.load(pgt.path(r.file))
+        m = z["mask"].astype(np.float32)
+        # mask-aware area downsampling of the target: mean depth over the valid part of each cell
+        num = cv2.resize(z["depth_m"] * m, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+        den = cv2.resize(m, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+        ok = den > 0.5
+        D.append(np.where(ok, num / np.maximum(den, 1e-6), 0.0).astype(np.float32))
+        M.append(ok)
+    return np.stack(X), np.stack(D), np.stack(M)
+
+
+@stage("monodepth.train", version="1")
+def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, rectify: Manifest,
+                    weights_dir: Path | None = None, relative_dir: Path | None = None) -> dict:
+    _set_threads(cfg)
+    df = formats.read_table(pseudo_gt.path("frames.parquet"))
+    good = df[df["ok"]].reset_index(drop=True)
+    if len(good) < 2 or not cfg.finetune:
+        why = "finetune: false" if not cfg.finetune else f"{len(good)} frames with pseudo-GT (need 2)"
+        formats.write_json(out / "split.json", {"train": [], "val": [], "trained": False, "reason": why})
+        if cfg.weights:   # inference-only: the given checkpoint is the model
+            mdl.save(mdl.load_folder(cfg.weights, "weights"), out / "model")
+        logger.info("monodepth.train: not fine-tuning (%s)", why)
+        return {"trained": False, "reason": why, "model_source": f"checkpoint {cfg.weights}" if cfg.weights else "none"}
+    val = split_frames(len(good), cfg.val_fraction, cfg.split_block_frames)
+    tr = np.flatnonzero(~val)
+    if len(tr) > cfg.max_train_frames:
+        keep = tr[np.round(np.linspace(0, len(tr) - 1, cfg.max_train_frames)).astype(int)]
+        use = np.zeros(len(good), bool)
+        use[keep] = True
+        use |= val
+    else:
+        use = np.ones(len(good), bool)
+    rows = good[use].reset_index(drop=True)
+    val_rows = val[use]
+    X, D, M = _train_arrays(pseudo_gt, rectify, rows, cfg)
+    model, source, pretrained = _initial_model(cfg)
+    logger.info("monodepth.train: %d train / %d validation frames at %dx%d, model %s", int((~val_rows).sum()),
+                int(val_rows.sum()), X.shape[3], X.shape[2], source)
+    with Progress(cfg.max_epochs, "monodepth.train", unit="epochs") as prog:
+        res = finetune(model, X, D, M, val_rows, pretrained=pretrained, budget_s=cfg.train_budget_s,
+                       max_epochs=cfg.max_epochs, patience=cfg.patience_epochs, batch_size=cfg.batch_size,
+                       lr_encoder=cfg.lr_encoder, lr_head_factor=cfg.lr_head_factor,
+                       lr_random_init=cfg.lr_random_init, weight_decay=cfg.weight_decay,
+                       silog_lambda=cfg.silog_lambda, flip=cfg.flip_augment, seed=cfg.seed, progress=prog)
+    mdl.save(res.model, out / "model")
+    formats.write_json(out / "split.json", {
+        "train": rows["name"][~val_rows].tolist(), "val": good["name"][val].tolist(), "trained": True,
+        "lr": ({"encoder": cfg.lr_encoder, "decoder": cfg.lr_encoder * cfg.lr_head_factor} if pretrained
+               else {"all": cfg.lr_random_init}),
+    })
+    formats.write_table(out / "history.parquet", pd.DataFrame(res.history))
+    return {
+        "trained": True, "model_source": source, "train_frames": int((~val_rows).sum()),
+        "val_frames": int(val.sum()), "epochs": res.epochs, "steps": res.steps, "stopped": res.stopped,
+        "train_s": round(res.train_s, 2), "best_val_silog": round(res.best_val_silog, 5),
+        "best_epoch": res.best_epoch, "input_hw": [int(X.shape[2]), int(X.shape[3])],
+        "lr_schedule": ("DA-V2: encoder %g, decoder %g, poly 0.9" % (cfg.lr_encoder, cfg.lr_encoder * cfg.lr_head_factor)
+                        if pretrained else "random init: all %g, poly 0.9 (DA-V2's 5e-6 is for pretrained encoders)"
+                        % cfg.lr_random_init),
+    }
+
+
+# -- stage 3: inference + evaluation ----------------------------------------------------
+@stage("monodepth", version="1")
+def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify: Manifest, pseudo_gt: Manifest,
+                    train: Manifest) -> dict:
+    import time
+
+    _set_threads(cfg)
+    survey = formats.read_json(ingest.path("survey.json"))
+    frames = _rectified(rectify)
+    pg = formats.read_table(pseudo_gt.path("frames.parquet")).set_index("name")
+    split = formats.read_json(train.path("split.json"))
+    val_names = set(split.get("val", []))
+    model, rel, source = None, None, ""
+    if train.path("model/config.json").is_file():
+        model = mdl.load_folder(train.path("model"), "weights")
+        source = train.figures.get("model_source", "checkpoint")
+    elif cfg.no_reference == "fail":
+        raise DepthError(f"monodepth: no metric model (no reference cloud in {survey.get('root')}/reference/sparse "
+                         f"and monodepth.weights is null) and monodepth.no_reference is 'fail'; give a reference "
+                         f"model or set no_reference: dvl_scale")
+    else:
+        rel = _relative_model(cfg)
+        source = ("relative DA-V2 scaled to the DVL altitude (no reference cloud)" if rel is not None else
+                  "plane at the DVL altitude (no reference cloud, no pretrained model)")
+        logger.warning("monodepth: %s", source)
+    (out / "depth").mkdir()
+    (out / "mask").mkdir()
+    rows, ev = [], {"plane": [], "pseudo_gt": [], "model": [], "model_raw": [], "model_dvl_anchor": []}
+    n_anchored = 0
+    point_err: list[np.ndarray] = []
+    t_pred, n_pred = 0.0, 0
+    with Progress(len(frames), "monodepth") as prog:
+        for fr in frames.itertuples(index=False):
+            prog.update(1)
+            row = {"stamp_s": fr.stamp_s, "name": fr.name, "ok": False, "reason": "", "depth": "", "mask": "",
+                   "source": source}
+            if not bool(fr.ok):
+                rows.append({**row, "reason": f"rectify: {fr.reason}"})
+                continue
+            rgb, K, w, h = _crop(fr.artifact)
+            alt = float(pg["dvl_altitude_m"].get(fr.name, np.nan)) if fr.name in pg.index else float("nan")
+            plane = _plane(survey, K, w, h, alt)
+            if model is not None or rel is not None:
+                t0 = time.perf_counter()
+                out_raw = mdl.predict(model if model is not None else rel,
+                                      mdl.preprocess(rgb, mdl.input_size(w, h, cfg.input_width))[None], (h, w))[0]
+                t_pred += time.perf_counter() - t0
+                n_pred += 1
+            anchor = geo.dvl_footprint(K, w, h, _extrinsic(survey, "camera"), _extrinsic(survey, "dvl"), alt)
+            anchored = None
+            if model is not None:
+                depth = out_raw
+                if anchor is not None:
+                    s = geo.anchor_scale(out_raw, anchor[0], anchor[1], cfg.dvl_anchor_radius_frac * w)
+                    anchored = (out_raw * s).astype(np.float32) if np.isfinite(s) else None
+                if cfg.dvl_anchor:
+                    if anchored is not None:
+                        depth = anchored
+                        n_anchored += 1
+            elif rel is not None:
+                # fallback: metric depth = s / disparity with s such that the median matches the DVL plane
+                disp = np.maximum(out_raw, 1e-6)
+                s = float(np.median(plane[plane > 0])) * float(np.median(disp)) if (plane > 0).any() else 0.0
+                depth = (s / disp).astype(np.float32)
+            else:
+                depth = plane
+            mask = (depth > cfg.min_depth_m) & (depth < 0.999 * cfg.max_depth_m) & np.isfinite(depth)
+            depth = np.where(mask, depth, 0.0).astype(np.float32)
+            stem = image_key(fr.name)
+            formats.write_exr_depth(out / "depth" / f"{stem}.exr", depth)
+            formats.write_png(out / "mask" / f"{stem}.png", (mask * 255).astype(np.uint8))
+            rows.append({**row, "ok": bool(mask.any()), "reason": "" if mask.any() else "no valid depth",
+                         "depth": f"depth/{stem}.exr", "mask": f"mask/{stem}.png"})
+            # held-out frames when this run trained; otherwise no frame of this survey was trained on
+            if fr.name in val_names or not split.get("trained"):
+                truth = _truth_depth(survey, fr.name, K, w, h)
+                if truth is not None:
+                    ev["plane"].append(depth_metrics(plane, truth))
+                    ev["model"].append(depth_metrics(depth, truth, mask))
+                    if model is not None:
+                        ev["model_raw"].append(depth_metrics(out_raw, truth, mask))
+                    if anchored is not None:
+                        ev["model_dvl_anchor"].append(depth_metrics(anchored, truth, mask))
+                    if fr.name in pg.index and bool(pg.loc[fr.name, "ok"]):
+                        z = np.load(pseudo_gt.path(pg.loc[fr.name, "file"]))
+                        ev["pseudo_gt"].append(depth_metrics(z["depth_m"], truth, z["mask"]))
+                    both = mask & (truth > 0)
+                    ray = np.linalg.norm(geo.pixel_rays(K, w, h), axis=-1)
+                    point_err.append((np.abs(depth - truth) * ray)[both])
+    df = pd.DataFrame(rows)
+    # figures keep the artifact's manifest small: aggregate numbers only
+    formats.write_table(out / "frames.parquet", df)
+    figures: dict = {"frames": int(len(df)), "frames_ok": int(df["ok"].sum()) if len(df) else 0,
+                     "depth_source": source,
+                     "model_source": source if model is not None else "none",
+                     "frames_per_s": round(n_pred / t_pred, 3) if t_pred > 0 else None,
+                     "eval_frames": len(ev["model"]),
+                     "dvl_anchor": bool(cfg.dvl_anchor and model is not None), "dvl_anchored_frames": n_anchored}
+    for k, lst in ev.items():
+        m = pooled(lst)
+        figures[f"absrel_{k}"] = round(m.absrel, 4) if m.pixels else None
+        figures[f"delta1_{k}"] = round(m.delta1, 4) if m.pixels else None
+    if figures["dvl_anchor"]:
+        figures["depth_source"] += f" + per-frame scale anchored to the DVL range ({n_anchored} frames)"
+    figures["absrel"] = figures["absrel_model"]
+    figures["delta1"] = figures["delta1_model"]
+    if figures["absrel_model"] is not None and figures["absrel_plane"]:
+        figures["absrel_gain_vs_plane"] = round(1.0 - figures["absrel_model"] / figures["absrel_plane"], 4)
+        if figures["absrel_model_raw"] is not None:
+            figures["absrel_gain_raw_vs_plane"] = round(1.0 - figures["absrel_model_raw"] / figures["absrel_plane"], 4)
+    if point_err:
+        figures["point_error_median_m"] = round(float(np.median(np.concatenate(point_err))), 4)
+    pgf = pseudo_gt.figures
+    figures["pseudo_gt_coverage"] = pgf.get("coverage_mean")
+    figures["train_s"] = train.figures.get("train_s")
+    if not ev["model"]:
+        figures["eval"] = "n/a (no truth/depth in the survey or no held-out frames)"
+    logger.info("monodepth: %d depth maps (%s); held-out AbsRel model %s / pseudo-GT %s / DVL plane %s",
+                figures["frames_ok"], source, figures["absrel_model"], figures["absrel_pseudo_gt"], figures["absrel_plane"])
+    return figures
+
+
+# -- wiring ------------------------------------------------------------------------
+def _opt_path(p) -> Path | None:
+    return Path(p) if p else None
+
+
+def monodepth(ctx, cfg_monodepth: MonodepthSection, ingest: Manifest, rectify: Manifest) -> Manifest:
+    """pseudo_gt -> train -> inference. Returns the ``monodepth`` manifest (depth/, mask/,
+    frames.parquet). Works both inside a Prefect flow (tasks) and without it (``.run``)."""
+    survey = formats.read_json(ingest.path("survey.json"))
+    for field in ("weights", "relative_weights"):
+        v = getattr(cfg_monodepth, field)
+        if v:
+            mdl.check_folder(v, field)      # fail before any work, naming the path
+    ref = _opt_path(survey.get("reference_sparse"))
+    rel = _opt_path(cfg_monodepth.relative_weights)
+    wts = _opt_path(cfg_monodepth.weights)
+    call = _call()
+    pg = call(monodepth_pseudo_gt, ctx, cfg_monodepth, ingest=ingest, rectify=rectify, reference=ref, relative_dir=rel)
+    tr = call(monodepth_train, ctx, cfg_monodepth, pseudo_gt=pg, rectify=rectify, weights_dir=wts, relative_dir=rel)
+    return call(monodepth_infer, ctx, cfg_monodepth, ingest=ingest, rectify=rectify, pseudo_gt=pg, train=tr)
+
+
+def _call():
+    """Inside a Prefect flow run: submit as tasks (states, logs, retries); otherwise run directly."""
+    try:
+        from prefect.context import FlowRunContext
+
+        in_flow = FlowRunContext.get() is not None
+    except Exception:  # pragma: no cover
+        in_flow = False
+    if in_flow:
+        return lambda spec, ctx, cfg, **kw: spec.task(ctx, cfg, **kw)
+    return lambda spec, ctx, cfg, **kw: spec.run(ctx, cfg, **kw)

@@ -1,0 +1,67 @@
+"""Config section of the monodepth stage (metric monocular depth, DESIGN.md table row "monodepth")."""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from storage.config_base import Section
+
+
+class MonodepthSection(Section):
+    """Metric depth: pseudo ground truth from the reference cloud, fine-tuning, inference."""
+
+    # -- models (never downloaded: local folders only, DESIGN.md "Models without a hub")
+    relative_weights: str | None = None  # local Depth Anything V2 *relative* folder (save_pretrained layout); null = none
+    weights: str | None = None  # local *metric* checkpoint folder (an earlier run's model/); null = start from relative_weights or random init
+    finetune: bool = True  # fine-tune on this survey's pseudo-GT; false = inference only (needs weights)
+    random_init_hidden: int = Field(64, ge=24, le=384)  # backbone hidden size of the random-init model (multiple of heads*8)
+    random_init_layers: int = Field(4, ge=4, le=12)  # transformer layers of the random-init model
+    random_init_heads: int = Field(2, ge=1, le=12)  # attention heads of the random-init model
+    input_width: int = Field(168, ge=56, le=1036)  # [px] model input width (multiple of 14); height keeps the crop aspect
+    max_depth_m: int = Field(10, ge=1, le=80)  # [m] metric head range: sigmoid × max_depth (DA-V2 metric); int in transformers 5
+    min_depth_m: float = Field(0.1, gt=0)  # [m] depths below this are invalid
+
+    # -- pseudo ground truth
+    pseudo_gt: Literal["auto", "align", "interpolate"] = "auto"  # auto: align when a pretrained relative model is given, else interpolate
+    min_sparse_points: int = Field(20, ge=3)  # frames with fewer reference points are left out of training
+    align_inlier_rel: float = Field(0.05, gt=0, lt=1)  # RANSAC inlier threshold: |residual| < this × |target| (disparity)
+    align_ransac_iters: int = Field(200, ge=1)  # RANSAC 2-point samples before the Huber IRLS refinement
+    align_huber_k: float = Field(1.345, gt=0)  # Huber threshold in robust sigmas (1.345: 95 % efficiency)
+    interp_max_gap_frac: float = Field(0.08, gt=0, le=1)  # interpolate: valid within this × crop width [px] of a sparse point
+    outlier_rel: float = Field(0.08, gt=0)  # sparse point rejected when its depth differs from its neighbours' median by > this fraction
+
+    # -- fine-tuning (Depth-Anything-V2 metric_depth/train.py recipe; adapted for random init)
+    train_budget_s: float = Field(300.0, gt=0)  # [s] wall-clock budget of fine-tuning (checked every step; the best epoch is kept)
+    max_epochs: int = Field(100, ge=1)  # epochs at most
+    patience_epochs: int = Field(15, ge=1)  # early stopping: epochs without a better validation SiLog
+    batch_size: int = Field(4, ge=1)  # frames per step
+    lr_encoder: float = Field(5e-6, gt=0)  # AdamW lr of a pretrained encoder (DA-V2 metric recipe)
+    lr_head_factor: float = Field(10.0, gt=0)  # decoder/head lr = this × lr_encoder (DA-V2 metric recipe)
+    lr_random_init: float = Field(1e-3, gt=0)  # AdamW lr of every parameter of a random-init model (no pretrained features to keep)
+    weight_decay: float = Field(0.01, ge=0)  # AdamW weight decay (DA-V2)
+    silog_lambda: float = Field(0.5, ge=0, le=1)  # SiLog variance weight λ (Eigen et al. 2014; DA-V2 uses 0.5)
+    val_fraction: float = Field(0.2, gt=0, lt=1)  # fraction of frames held out for validation / evaluation
+    split_block_frames: int = Field(8, ge=1)  # frames are split in blocks of this many consecutive frames (neighbours overlap)
+    max_train_frames: int = Field(400, ge=1)  # training frames at most (evenly subsampled)
+    flip_augment: bool = True  # random horizontal / vertical flips during training
+    seed: int = 0  # training and RANSAC seed
+    torch_threads: int = Field(2, ge=1)  # CPU threads torch may use
+
+    # -- DVL scale anchor (inference)
+    dvl_anchor: bool = True  # scale each predicted map so its depth at the DVL beam's footprint equals the DVL range (the model's per-frame scale is its weakest part); frames without a DVL altitude keep the raw output
+    dvl_anchor_radius_frac: float = Field(0.03, gt=0, le=0.5)  # window radius at the footprint, × crop width [px]
+
+    # -- no reference cloud
+    no_reference: Literal["dvl_scale", "fail"] = "dvl_scale"  # dvl_scale: relative depth scaled to the DVL altitude (a plane when no pretrained model); fail: raise
+    min_altitude_m: float = Field(0.3, gt=0)  # [m] DVL altitudes below this are glitches and ignored
+
+    @model_validator(mode="after")
+    def _check(self) -> "MonodepthSection":
+        if self.input_width % 14:
+            raise ValueError(f"input_width must be a multiple of 14 (the ViT patch), got {self.input_width}")
+        if self.random_init_hidden % (self.random_init_heads * 8):
+            raise ValueError(f"random_init_hidden {self.random_init_hidden} must be a multiple of 8 × random_init_heads ({self.random_init_heads})")
+        if not self.finetune and self.weights is None:
+            raise ValueError("finetune: false needs weights: a metric checkpoint folder to run")
+        return self

@@ -1,0 +1,8 @@
+"""The monodepth stage's error (STYLE.md rule 6: one subclass per area)."""
+from __future__ import annotations
+
+from storage.errors import ReefMapError
+
+
+class DepthError(ReefMapError):
+    """Metric depth cannot be computed: missing/invalid model folder, no usable frames, bad inputs."""

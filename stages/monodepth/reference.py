@@ -1,0 +1,90 @@
+"""The reference reconstruction (reference/sparse COLMAP model, reference/trajectory.csv) as
+arrays: points, per-image poses and the points each image observes.
+
+pycolmap's quaternions are x, y, z, w; we only take matrices from it (``cam_from_world().matrix()``),
+so no quaternion convention crosses this module. Trajectory rows are T_world_cam, w x y z.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from stages.monodepth.errors import DepthError
+from stages.monodepth.geometry import make_T, quat_wxyz_to_R
+
+logger = logging.getLogger(__name__)
+
+
+class ImageObs(NamedTuple):
+    T_cam_world: np.ndarray    # [4, 4]
+    point_ids: np.ndarray      # [M] int64 ids of the 3D points this image observes
+    xy_norm: np.ndarray        # [M, 2] observations in normalised (undistorted) camera coordinates
+
+
+class ReferenceModel(NamedTuple):
+    points_world: np.ndarray   # [P, 3] m
+    point_ids: np.ndarray      # [P] int64
+    images: dict               # image key (file stem) -> ImageObs
+
+
+def image_key(name: str) -> str:
+    """Frames and COLMAP images are matched by file stem (``12345.dng`` ~ ``images/12345.png``)."""
+    return Path(str(name)).stem
+
+
+def load_sparse(sparse_dir: str | Path) -> ReferenceModel:
+    import pycolmap
+
+    d = Path(sparse_dir)
+    try:
+        rec = pycolmap.Reconstruction(str(d))
+    except Exception as e:  # pycolmap raises RuntimeError / ValueError on bad models
+        raise DepthError(f"cannot read the reference COLMAP model {d}: {e}") from e
+    ids = np.array(sorted(rec.point3D_ids()), np.int64) if hasattr(rec, "point3D_ids") else np.array(sorted(rec.points3D), np.int64)
+    pts = np.array([rec.points3D[int(i)].xyz for i in ids], np.float64).reshape(-1, 3)
+    images = {}
+    for _, im in rec.images.items():
+        if not im.has_pose:
+            continue
+        T = np.eye(4)
+        T[:3, :] = np.asarray(im.cam_from_world().matrix())
+        obs = [(p.xy, p.point3D_id) for p in im.points2D if p.has_point3D()]
+        if obs:
+            xy = np.array([o[0] for o in obs], np.float64)
+            pid = np.array([o[1] for o in obs], np.int64)
+            xn = np.asarray(im.camera.cam_from_img(xy), np.float64)
+            ok = np.isfinite(xn).all(axis=1)
+            xy_norm, pid = xn[ok], pid[ok]
+        else:
+            xy_norm, pid = np.zeros((0, 2)), np.zeros(0, np.int64)
+        images[image_key(im.name)] = ImageObs(T, pid, xy_norm)
+    logger.info("reference model %s: %d points, %d posed images", d, len(ids), len(images))
+    return ReferenceModel(pts, ids, images)
+
+
+def load_trajectory(csv: str | Path):
+    """reference/trajectory.csv -> (stamp_s [T], T_world_cam [T, 4, 4])."""
+    import pandas as pd
+
+    df = pd.read_csv(csv, skipinitialspace=True)
+    df.columns = [c.strip() for c in df.columns]
+    T = np.stack([make_T(quat_wxyz_to_R(r[["qw", "qx", "qy", "qz"]].to_numpy(float)), r[["x", "y", "z"]].to_numpy(float))
+                  for _, r in df.iterrows()]) if len(df) else np.zeros((0, 4, 4))
+    return df["stamp_s"].to_numpy(np.float64), T
+
+
+def pose_for_frame(ref: ReferenceModel | None, traj, name: str, stamps_s: tuple[float, ...], tol_s: float):
+    """T_cam_world of a frame: the COLMAP image of the same stem, else the trajectory row nearest in
+    time (any of ``stamps_s``: common clock, file clock) within tol_s. Returns (T or None, source)."""
+    if ref is not None and image_key(name) in ref.images:
+        return ref.images[image_key(name)].T_cam_world, "colmap"
+    if traj is not None and len(traj[0]):
+        st, Tw = traj
+        for s in stamps_s:
+            i = int(np.argmin(np.abs(st - s)))
+            if abs(st[i] - s) <= tol_s:
+                return np.linalg.inv(Tw[i]), "trajectory"
+    return None, "none"

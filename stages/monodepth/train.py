@@ -1,0 +1,162 @@
+"""Fine-tuning a metric Depth Anything model on pseudo ground truth.
+
+Recipe of Depth-Anything-V2 metric_depth/train.py (Yang et al. 2024): SiLog loss with λ = 0.5,
+AdamW (β = 0.9, 0.999; weight decay 0.01), encoder lr 5e-6 and decoder 10×, poly decay
+lr = lr₀ (1 − progress)^0.9. Adapted here: a random-init model trains every parameter at
+``lr_random_init`` (there are no pretrained features to preserve); progress is the larger of
+iterations / planned iterations and elapsed / time budget, so the schedule ends with the budget;
+early stopping on the validation SiLog keeps the best weights.
+"""
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from typing import NamedTuple, Protocol
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+
+class ProgressLike(Protocol):
+    def update(self, k: int = 1, **postfix) -> None: ...
+
+
+class TrainResult(NamedTuple):
+    model: object                  # the best model (eval mode)
+    epochs: int
+    steps: int
+    train_s: float                 # [s] wall clock of the loop
+    best_val_silog: float
+    best_epoch: int
+    history: list[dict]            # per epoch: epoch, train_silog, val_silog, lr, elapsed_s
+    stopped: str                   # "early-stop" | "budget" | "max-epochs"
+
+
+def silog_loss(pred, target, mask, lam: float = 0.5, eps: float = 1e-6):
+    """Scale-invariant log loss (Eigen et al. 2014, eq. 4; DA-V2 util/loss.py SiLogLoss):
+    g = log d − log d*,  L = sqrt(mean(g²) − λ mean(g)²). pred, target: [B, H, W] m; mask: [B, H, W] bool."""
+    import torch
+
+    g = torch.log(pred[mask].clamp_min(eps)) - torch.log(target[mask].clamp_min(eps))
+    if g.numel() == 0:
+        return pred.sum() * 0.0
+    return torch.sqrt(torch.clamp((g ** 2).mean() - lam * g.mean() ** 2, min=1e-12))
+
+
+def split_frames(n: int, val_fraction: float, block: int) -> np.ndarray:
+    """[n] bool, True = validation. Consecutive frames overlap, so frames are split in blocks of
+    ``block``; every k-th block (k = round(1 / val_fraction)) is held out, starting with block k//2."""
+    k = max(2, int(round(1.0 / val_fraction)))
+    b = np.arange(n) // block
+    return (b % k) == (k // 2)
+
+
+def param_groups(model, lr_encoder: float, lr_head_factor: float, pretrained: bool, lr_random_init: float):
+    """DA-V2: encoder (backbone) at lr, the rest at 10× lr; random init: everything at lr_random_init."""
+    if not pretrained:
+        return [{"params": [p for p in model.parameters() if p.requires_grad], "lr": lr_random_init, "name": "all"}]
+    enc = [p for n, p in model.named_parameters() if n.startswith("backbone.") and p.requires_grad]
+    rest = [p for n, p in model.named_parameters() if not n.startswith("backbone.") and p.requires_grad]
+    return [{"params": enc, "lr": lr_encoder, "name": "encoder"},
+            {"params": rest, "lr": lr_encoder * lr_head_factor, "name": "decoder"}]
+
+
+def init_head_bias(model, depth_m: np.ndarray, mask: np.ndarray) -> float:
+    """Random init only: set the metric head's last bias so the untrained model predicts the median
+    training depth everywhere (sigmoid(b) × max_depth = median): training starts from the best
+    constant instead of max_depth / 2. Returns that depth [m]."""
+    import torch
+
+    med = float(np.median(depth_m[mask])) if mask.any() else 0.5 * float(model.config.max_depth)
+    p = min(max(med / float(model.config.max_depth), 1e-3), 1 - 1e-3)
+    with torch.no_grad():
+        model.head.conv3.bias.fill_(float(np.log(p / (1 - p))))
+    return med
+
+
+def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, val: np.ndarray, *,
+             pretrained: bool, budget_s: float, max_epochs: int, patience: int, batch_size: int,
+             lr_encoder: float, lr_head_factor: float, lr_random_init: float, weight_decay: float,
+             silog_lambda: float, flip: bool, seed: int, progress: ProgressLike | None = None) -> TrainResult:
+    """images: [N, 3, H, W] float32 preprocessed; depth_m: [N, H, W] m; mask: [N, H, W] bool;
+    val: [N] bool (held-out frames). Returns the model with the best validation SiLog."""
+    import torch
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    tr_idx, va_idx = np.flatnonzero(~val), np.flatnonzero(val)
+    if len(tr_idx) == 0:
+        raise ValueError("no training frames (all frames are held out)")
+    if not pretrained:
+        init_head_bias(model, depth_m[tr_idx], mask[tr_idx])
+    X = torch.from_numpy(images)
+    D = torch.from_numpy(depth_m)
+    M = torch.from_numpy(mask)
+    groups = param_groups(model, lr_encoder, lr_head_factor, pretrained, lr_random_init)
+    for g in groups:
+        g["lr0"] = g["lr"]
+    opt = torch.optim.AdamW(groups, betas=(0.9, 0.999), weight_decay=weight_decay)
+    steps_per_epoch = int(np.ceil(len(tr_idx) / batch_size))
+    total_iters = max_epochs * steps_per_epoch
+
+    def evaluate(idx: np.ndarray) -> float:
+        model.eval()
+        losses, w = [], []
+        with torch.no_grad():
+            for i in range(0, len(idx), 8):
+                j = idx[i:i + 8]
+                pred = model(pixel_values=X[j]).predicted_depth
+                losses.append(float(silog_loss(pred, D[j], M[j], silog_lambda)))
+                w.append(len(j))
+        return float(np.average(losses, weights=w)) if losses else float("nan")
+
+    t0 = time.perf_counter()
+    best, best_state, best_epoch, bad = float("inf"), None, -1, 0
+    it, history, stopped = 0, [], "max-epochs"
+    for epoch in range(max_epochs):
+        model.train()
+        order = rng.permutation(tr_idx)
+        run_loss = []
+        for s in range(steps_per_epoch):
+            if run_loss and time.perf_counter() - t0 >= budget_s:
+                break                                       # budget spent mid-epoch: validate and stop
+            j = np.sort(order[s * batch_size:(s + 1) * batch_size])
+            x, d, m = X[j], D[j], M[j]
+            if flip and rng.random() < 0.5:
+                x, d, m = x.flip(-1), d.flip(-1), m.flip(-1)
+            if flip and rng.random() < 0.5:
+                x, d, m = x.flip(-2), d.flip(-2), m.flip(-2)
+            frac = min(1.0, max(it / total_iters, (time.perf_counter() - t0) / budget_s))
+            for g in opt.param_groups:
+                g["lr"] = g["lr0"] * (1.0 - frac) ** 0.9      # DA-V2 poly decay
+            loss = silog_loss(model(pixel_values=x).predicted_depth, d, m, silog_lambda)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            run_loss.append(loss.item())
+            it += 1
+        elapsed = time.perf_counter() - t0
+        v = evaluate(va_idx) if len(va_idx) else float(np.mean(run_loss))
+        history.append({"epoch": epoch, "train_silog": float(np.mean(run_loss)), "val_silog": v,
+                        "lr": float(opt.param_groups[0]["lr"]), "elapsed_s": round(elapsed, 2)})
+        if progress is not None:
+            progress.update(1, train=f"{np.mean(run_loss):.4f}", val=f"{v:.4f}")
+        if v < best:
+            best, best_epoch, bad = v, epoch, 0
+            best_state = copy.deepcopy(model.state_dict())
+        else:
+            bad += 1
+        if bad >= patience:
+            stopped = "early-stop"
+            break
+        if elapsed >= budget_s:
+            stopped = "budget"
+            break
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    train_s = time.perf_counter() - t0
+    logger.info("fine-tuning: %d epochs, %d steps in %.1f s (%s); best validation SiLog %.4f at epoch %d",
+                len(history), it, train_s, stopped, best, best_epoch)
+    return TrainResult(model.eval(), len(history), it, train_s, best, best_epoch, history, stopped)
