@@ -139,12 +139,22 @@ def print_summary(summary: dict, out) -> None:
         by[s["state"]] = by.get(s["state"], 0) + 1
     counts = ", ".join(f"{n} {k}" for k, n in sorted(by.items()))
     out.write(f"run {summary.get('run_id')}: {summary.get('state')} in {summary.get('wall_s', 0):.1f} s ({counts})\n")
+    width = max((len(n) for n in stages), default=12)
     for name, s in stages.items():
-        figs = " ".join(f"{k}={v}" for k, v in list(s.get("figures", {}).items())[:6])
+        figs = " ".join(f"{k}={_fmt(v)}" for k, v in list(s.get("figures", {}).items())[:6])
         err = f"  ERROR {s['error']}" if s.get("error") else ""
-        out.write(f"  {name:<12} {s['state']:<11} {s.get('wall_s', 0):8.2f} s  {figs}{err}\n")
+        out.write(f"  {name:<{width}} {s['state']:<11} {s.get('wall_s', 0):8.2f} s  {figs}{err}\n")
     if summary.get("error"):
         out.write(f"error: {summary['error']}\n")
+
+
+def _fmt(v) -> str:
+    """A figure for the terminal; a missing one reads n/a (the JSON keeps null)."""
+    if v is None:
+        return "n/a"
+    if isinstance(v, str) and len(v) > 40:
+        return repr(v[:37] + "...")
+    return str(v)
 
 
 def print_status(st: dict, out) -> None:

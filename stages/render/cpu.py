@@ -147,21 +147,26 @@ class _Rasterize(torch.autograd.Function):
         out = ext.raster_forward(means2d, conics, opac, colors, depths, radii, background,
                                  camera.width, camera.height, _threads())
         color, depth, alpha = out[:3]
-        ctx.state = out[3:]  # packed, sorted ids, tile offsets/lists, gmaj, goff, T, last
+        ctx.state = out[3:]  # packed, sorted ids, tile offsets/lists, gmaj, goff, T, last, blocks
         ctx.n = means2d.shape[0]
         ctx.save_for_backward(background)
+        ctx.set_materialize_grads(False)  # unused outputs arrive as None (no zero fills)
         return color, depth, alpha
 
     @staticmethod
     def backward(ctx, g_color, g_depth, g_alpha):
         (background,) = ctx.saved_tensors
-        packed, sid, toff, tlist, gmaj, goff, tfin, last = ctx.state
+        packed, sid, toff, tlist, gmaj, goff, tfin, last, blk, boff = ctx.state
         h, w = tfin.shape
-        z = lambda g, shape: (torch.zeros(shape) if g is None else g.contiguous())  # noqa
-        g_color, g_depth, g_alpha = z(g_color, (h, w, 3)), z(g_depth, (h, w)), z(g_alpha, (h, w))
+        # An output without a gradient goes in as an empty tensor (read as zeros by the
+        # kernel), saving an [H, W] fill per unused output.
+        none = torch.empty(0)
+        g_color = torch.zeros((h, w, 3)) if g_color is None else g_color.contiguous()
+        g_depth = none if g_depth is None else g_depth.contiguous()
+        g_alpha = none if g_alpha is None else g_alpha.contiguous()
         g_m2, g_con, g_op, g_col, g_z = load_extension().raster_backward(
-            packed, sid, toff, tlist, gmaj, goff, tfin, last, background, g_color, g_depth,
-            g_alpha, ctx.n, _threads())
+            packed, sid, toff, tlist, gmaj, goff, tfin, last, blk, boff, background, g_color,
+            g_depth, g_alpha, ctx.n, _threads())
         g_bg = None
         if ctx.needs_input_grad[6]:
             g_bg = (tfin[..., None] * g_color).sum((0, 1))  # d color / d bg = T_final

@@ -104,13 +104,39 @@ AI vf vexp(vf x) {
   return y * (vf)e;
 }
 
+// 1 / x. AVX-512: rcp14 + one Newton step (~1 ulp, vs. a 16-lane divide that stalls the
+// backward loop); elsewhere an exact divide.
+#if REEF_ISA == 512
+AI vf vrcp(vf x) {
+  vf r = (vf)_mm512_rcp14_ps((__m512)x);
+  return r * (2.f - x * r);
+}
+#else
+AI vf vrcp(vf x) { return 1.f / x; }
+#endif
+
+// Copies the tile's K packed Gaussians (scattered over the depth-sorted array) into the
+// contiguous scratch lpk, so the block loops below read them from L1/L2 by local index.
+static void gather_tile(const float* pk, const int* tl, int K, float* lpk) {
+  for (int k = 0; k < K; ++k) {
+    if (k + 16 < K) {
+      const float* f = pk + (long)tl[k + 16] * PK;
+      __builtin_prefetch(f);
+      __builtin_prefetch(f + PK - 1);
+    }
+    const float* g = pk + (long)tl[k] * PK;
+    float* o = lpk + (long)k * PK;
+    for (int j = 0; j < PK; ++j) o[j] = g[j];
+  }
+}
+
 // Which 4x4 blocks of the tile each Gaussian's alpha >= 1/255 box can reach; appends the
 // Gaussian's position in the tile list to those blocks' lists. blist: [16][K], bcount[16].
-static void build_block_lists(const float* pk, const int* tl, int K, float tile_x, float tile_y,
+static void build_block_lists(const float* lpk, int K, float tile_x, float tile_y,
                               int* blist, int* bcount) {
   for (int b = 0; b < 16; ++b) bcount[b] = 0;
   for (int k = 0; k < K; ++k) {
-    const float* g = pk + (long)tl[k] * PK;
+    const float* g = lpk + (long)k * PK;
     // block j covers pixel centres tile + 4j + 0.5 ... tile + 4j + 3.5
     float lox = g[0] - g[10] - tile_x - 0.5f, hix = g[0] + g[10] - tile_x - 0.5f;
     float loy = g[1] - g[11] - tile_y - 0.5f, hiy = g[1] + g[11] - tile_y - 0.5f;
@@ -147,8 +173,9 @@ AI void block_pixels(int x0, int y0, int W, int H, BlockPix& bp) {
 // Writes color [H*W*3], depth, alpha, t_final, last (index into the block list).
 void tile_forward(const float* pk, const int* tl, int K, int tile_px, int tile_py, int W, int H,
                   const float* bg, float* color, float* depth, float* alpha, float* t_final,
-                  int* last, int* blist, int* bcount) {
-  build_block_lists(pk, tl, K, (float)tile_px, (float)tile_py, blist, bcount);
+                  int* last, int* blist, int* bcount, float* lpk) {
+  gather_tile(pk, tl, K, lpk);
+  build_block_lists(lpk, K, (float)tile_px, (float)tile_py, blist, bcount);
   for (int b = 0; b < 16; ++b) {
     int x0 = tile_px + 4 * (b & 3), y0 = tile_py + 4 * (b >> 2);
     if (x0 >= W || y0 >= H) continue;
@@ -159,7 +186,7 @@ void tile_forward(const float* pk, const int* tl, int K, int tile_px, int tile_p
     const int* L = blist + b * K;
     const int M = bcount[b];
     for (int m = 0; m < M; ++m) {
-      const float* g = pk + (long)tl[L[m]] * PK;
+      const float* g = lpk + (long)L[m] * PK;
       vf dx = bp.px - g[0], dy = bp.py - g[1];
       vf q = g[2] * dx * dx + 2.f * g[3] * dx * dy + g[4] * dy * dy;
       vf al = vmin(vsplat(ALPHA_MAX_F), g[5] * vexp(-0.5f * q));
@@ -193,11 +220,14 @@ void tile_forward(const float* pk, const int* tl, int K, int tile_px, int tile_p
 
 // Backward over one tile; accumulates into the tile's pair slots grad[(k) * NG + j],
 // j = (u, v, A, B, C, opacity, r, g, b, z).
+// blk + boff[b]: block b's list, as built (and saved) by the forward.
+// Zeroes the tile's K slots first (cache-hot here, instead of one big cold memset).
 void tile_backward(const float* pk, const int* tl, int K, int tile_px, int tile_py, int W, int H,
                    const float* bg, const float* g_color, const float* g_depth,
                    const float* g_alpha, const float* t_final, const int* last, float* grad,
-                   int* blist, int* bcount) {
-  build_block_lists(pk, tl, K, (float)tile_px, (float)tile_py, blist, bcount);
+                   const int* blk, const int* boff, float* lpk) {
+  gather_tile(pk, tl, K, lpk);
+  for (long k = 0; k < (long)K * NG; k += 16) *(vfu*)(grad + k) = vf{};
   for (int b = 0; b < 16; ++b) {
     int x0 = tile_px + 4 * (b & 3), y0 = tile_py + 4 * (b >> 2);
     if (x0 >= W || y0 >= H) continue;
@@ -211,17 +241,17 @@ void tile_backward(const float* pk, const int* tl, int K, int tile_px, int tile_
       gc0[l] = in ? g_color[3 * p] : 0.f;
       gc1[l] = in ? g_color[3 * p + 1] : 0.f;
       gc2[l] = in ? g_color[3 * p + 2] : 0.f;
-      gd[l] = in ? g_depth[p] : 0.f;
-      ga[l] = in ? g_alpha[p] : 0.f;
+      gd[l] = (in && g_depth) ? g_depth[p] : 0.f;  // null: no gradient for that output
+      ga[l] = (in && g_alpha) ? g_alpha[p] : 0.f;
       T[l] = in ? t_final[p] : 1.f;
       lastv[l] = in ? last[p] : -1;
     }
     // dL/da_k from the background and alpha outputs: T_N / (1 - a_k) (g_alpha - bg . g_color)
     const vf gtn = T * (ga - (bg[0] * gc0 + bg[1] * gc1 + bg[2] * gc2));
     vf s0 = {}, s1 = {}, s2 = {}, sz = {};
-    const int* L = blist + b * K;
+    const int* L = blk + boff[b];
     for (int m = hmax(lastv); m >= 0; --m) {
-      const float* g = pk + (long)tl[L[m]] * PK;
+      const float* g = lpk + (long)L[m] * PK;
       vf dx = bp.px - g[0], dy = bp.py - g[1];
       vf q = g[2] * dx * dx + 2.f * g[3] * dx * dy + g[4] * dy * dy;
       vf G = vexp(-0.5f * q);
@@ -230,7 +260,7 @@ void tile_backward(const float* pk, const int* tl, int K, int tile_px, int tile_
       vi ok = (al >= ALPHA_MIN_F) & (q >= 0.f) & (isplat(m) <= lastv);
       if (!any_lane(ok)) continue;
       vf one_m = 1.f - al;
-      vf inv = 1.f / one_m;
+      vf inv = vrcp(one_m);
       T = ok ? T * inv : T;  // T_k, before Gaussian k
       vf w = ok ? al * T : vf{};
       vf gal = T * ((g[6] - s0) * gc0 + (g[7] - s1) * gc1 + (g[8] - s2) * gc2 +

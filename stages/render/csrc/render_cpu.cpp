@@ -13,6 +13,7 @@
 #include <cstdio>
 #include <ctime>
 #include <cstring>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -52,10 +53,10 @@ namespace k_generic {
 namespace {
 
 typedef void (*tile_fwd_t)(const float*, const int*, int, int, int, int, int, const float*,
-                           float*, float*, float*, float*, int*, int*, int*);
+                           float*, float*, float*, float*, int*, int*, int*, float*);
 typedef void (*tile_bwd_t)(const float*, const int*, int, int, int, int, int, const float*,
                            const float*, const float*, const float*, const float*, const int*,
-                           float*, int*, int*);
+                           float*, const int*, const int*, float*);
 
 struct Kernels {
   tile_fwd_t fwd;
@@ -149,10 +150,11 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor sc
   const Cam k = make_cam(cam);
   const int64_t N = means.size(0);
   auto opt = means.options();
-  auto means2d = torch::zeros({N, 2}, opt);
-  auto conics = torch::zeros({N, 3}, opt);
-  auto depths = torch::zeros({N}, opt);
-  auto radii = torch::zeros({N}, opt.dtype(torch::kInt32));
+  // empty, not zeros: torch's fill would be one more (intra-op) parallel region per call
+  auto means2d = torch::empty({N, 2}, opt);
+  auto conics = torch::empty({N, 3}, opt);
+  auto depths = torch::empty({N}, opt);
+  auto radii = torch::empty({N}, opt.dtype(torch::kInt32));
   const float* m = means.data_ptr<float>();
   const float* s2 = scale2.data_ptr<float>();
   const float* r = R.data_ptr<float>();
@@ -168,7 +170,12 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor sc
     float x = r[0] * mi[0] + r[1] * mi[1] + r[2] * mi[2] + tt[0];
     float y = r[3] * mi[0] + r[4] * mi[1] + r[5] * mi[2] + tt[1];
     float z = r[6] * mi[0] + r[7] * mi[1] + r[8] * mi[2] + tt[2];
-    if (!(z >= k.near_ && z <= k.far_)) continue;
+    if (!(z >= k.near_ && z <= k.far_)) {
+      o2[2 * i] = 0.f; o2[2 * i + 1] = 0.f;
+      oc[3 * i] = 0.f; oc[3 * i + 1] = 0.f; oc[3 * i + 2] = 0.f;
+      od[i] = 0.f; orad[i] = 0;
+      continue;
+    }
     float xz = x / z, yz = y / z;
     float a = clampf(xz, -k.lxn, k.lxp), b = clampf(yz, -k.lyn, k.lyp);
     float u = k.fx * xz + k.cx, v = k.fy * yz + k.cy;
@@ -202,8 +209,8 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor s
   check_f32(g_depths, "g_depths");
   const Cam k = make_cam(cam);
   const int64_t N = means.size(0);
-  auto g_means = torch::zeros({N, 3}, means.options());
-  auto g_ls = torch::zeros({N}, means.options());  // dL / d scale2
+  auto g_means = torch::empty({N, 3}, means.options());
+  auto g_ls = torch::empty({N}, means.options());  // dL / d scale2
   const float* m = means.data_ptr<float>();
   const float* s2 = scale2.data_ptr<float>();
   const float* r = R.data_ptr<float>();
@@ -224,11 +231,13 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor s
       float x = r[0] * mi[0] + r[1] * mi[1] + r[2] * mi[2] + tt[0];
       float y = r[3] * mi[0] + r[4] * mi[1] + r[5] * mi[2] + tt[1];
       float z = r[6] * mi[0] + r[7] * mi[1] + r[8] * mi[2] + tt[2];
-      if (!(z >= k.near_ && z <= k.far_)) continue;
       float gA = gc[3 * i], gB = gc[3 * i + 1], gC = gc[3 * i + 2];
       float gu = g2[2 * i], gv = g2[2 * i + 1];
-      if (gA == 0.f && gB == 0.f && gC == 0.f && gu == 0.f && gv == 0.f && gz[i] == 0.f)
+      if (!(z >= k.near_ && z <= k.far_) ||
+          (gA == 0.f && gB == 0.f && gC == 0.f && gu == 0.f && gv == 0.f && gz[i] == 0.f)) {
+        gm[3 * i] = 0.f; gm[3 * i + 1] = 0.f; gm[3 * i + 2] = 0.f; gl[i] = 0.f;
         continue;
+      }
       float xz = x / z, yz = y / z;
       bool ina = xz >= -k.lxn && xz <= k.lxp, inb = yz >= -k.lyn && yz <= k.lyp;
       float a = clampf(xz, -k.lxn, k.lxp), b = clampf(yz, -k.lyn, k.lyp);
@@ -274,26 +283,35 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor s
 }
 
 // ---------------------------------------------------------------- binning --------------
-// Stable LSD radix sort of (positive) float depths: for z > 0 the IEEE bit pattern is
-// monotone as uint32 (replaces 3DGS's cub::DeviceRadixSort over [tile | depth] keys).
-static void radix_sort_depth(const float* depth, std::vector<int>& ids) {
-  const size_t V = ids.size();
-  std::vector<uint32_t> key(V), key2(V);
-  std::vector<int> ids2(V);
-  for (size_t j = 0; j < V; ++j) std::memcpy(&key[j], &depth[ids[j]], 4);
+// Contiguous static chunk [lo, hi) of n items for thread th of nt.
+static inline void chunk(int64_t n, int th, int nt, int64_t& lo, int64_t& hi) {
+  lo = n * th / nt;
+  hi = n * (th + 1) / nt;
+}
+
+// Stable LSD radix sort of (positive) float depth keys (bit patterns), 8-bit digits: for
+// z > 0 the IEEE bit pattern is monotone as uint32 (replaces 3DGS's cub::DeviceRadixSort
+// over [tile | depth] keys). Stable, so ties keep index order (torch.sort(stable=True)).
+// Serial: ~0.3 ms at 30k, cheaper than the barriers a parallel version needs. Returns the
+// buffer holding the sorted ids (ids or ids2).
+static int* radix_sort_depth(uint32_t* key, int* ids, uint32_t* key2, int* ids2, size_t V) {
   for (int shift = 0; shift < 32; shift += 8) {
     size_t cnt[257] = {0};
     for (size_t j = 0; j < V; ++j) cnt[((key[j] >> shift) & 255u) + 1]++;
-    if (cnt[1] == V) continue;  // all keys share this byte (checked for digit 0 only)
+    bool same = false;
+    for (int d = 1; d <= 256; ++d)
+      if (cnt[d]) { same = cnt[d] == V; break; }
+    if (same) continue;  // all keys share this digit
     for (int d = 0; d < 256; ++d) cnt[d + 1] += cnt[d];
     for (size_t j = 0; j < V; ++j) {
       size_t pos = cnt[(key[j] >> shift) & 255u]++;
       key2[pos] = key[j];
       ids2[pos] = ids[j];
     }
-    key.swap(key2);
-    ids.swap(ids2);
+    std::swap(key, key2);
+    std::swap(ids, ids2);
   }
+  return ids;
 }
 
 // Forward rasterisation. Returns color, depth, alpha and the state the backward needs.
@@ -313,15 +331,21 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   const int* rd = radii.data_ptr<int>();
   const int tiles_x = (int)((W + TILE - 1) / TILE), tiles_y = (int)((H + TILE - 1) / TILE);
   const int n_tiles = tiles_x * tiles_y;
-  const double t_start = thread_cpu_s();
+  const int nt = (int)std::max<int64_t>(1, nthreads);
+  const bool prof = std::getenv("REEFMAP_RENDER_PROFILE") != nullptr;
+  const double w_start = omp_get_wtime();
   // 1. visible Gaussians, tile rectangle = 3-sigma rect (reference.tile_rects) intersected
   //    with the box where alpha >= 1/255 can hold: o exp(-q/2) >= 1/255 <=> q <= 2 ln(255 o),
   //    whose ellipse has half-widths sqrt(q_max Sigma_xx), sqrt(q_max Sigma_yy) (exact cull).
-  std::vector<int> vis;
-  vis.reserve(N);
-  std::vector<float> ex(N), ey(N);
-  std::vector<int> rect(4 * N);
+  std::unique_ptr<float[]> exy(new float[2 * N]);
+  std::unique_ptr<int[]> rect(new int[4 * N]);
+  std::unique_ptr<uint8_t[]> keep(new uint8_t[N]);
+  std::unique_ptr<uint32_t[]> keyA(new uint32_t[N]), keyB(new uint32_t[N]);
+  std::unique_ptr<int[]> idsA(new int[N]), idsB(new int[N]);
+  double w_a = 0, w_b = 0;
+#pragma omp parallel for num_threads(nt) schedule(static)
   for (int64_t i = 0; i < N; ++i) {
+    keep[i] = 0;
     if (rd[i] <= 0 || !(op[i] >= ALPHA_MIN_F)) continue;
     float qmax = 2.f * std::log(255.f * op[i]);
     float A = cn[3 * i], B = cn[3 * i + 1], C = cn[3 * i + 2];
@@ -338,155 +362,247 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
     y0 = std::max(y0, (int)clampf(ffloor((v - e_y - 0.5f) / TILE), 0, tiles_y));
     y1 = std::min(y1, (int)clampf(ffloor((v + e_y - 0.5f) / TILE) + 1, 0, tiles_y));
     if (x1 <= x0 || y1 <= y0) continue;
-    ex[i] = e_x; ey[i] = e_y;
+    exy[2 * i] = e_x; exy[2 * i + 1] = e_y;
     rect[4 * i] = x0; rect[4 * i + 1] = x1; rect[4 * i + 2] = y0; rect[4 * i + 3] = y1;
-    vis.push_back((int)i);
+    keep[i] = 1;
   }
+  w_a = omp_get_wtime();
   // 2. depth order (stable: ties keep index order, as torch.sort(stable=True)).
-  radix_sort_depth(dp, vis);
-  const int V = (int)vis.size();
+  int V = 0;
+  for (int64_t i = 0; i < N; ++i)
+    if (keep[i]) {
+      std::memcpy(&keyA[V], &dp[i], 4);
+      idsA[V++] = (int)i;
+    }
+  const int* vis = radix_sort_depth(keyA.get(), idsA.get(), keyB.get(), idsB.get(), V);
+  w_b = omp_get_wtime();
   auto iopt = torch::TensorOptions().dtype(torch::kInt32);
   auto sorted_ids = torch::empty({V}, iopt);
   auto packed = torch::empty({V, PK}, means2d.options());
   auto goff_t = torch::empty({V + 1}, iopt);
+  auto toff_t = torch::empty({n_tiles + 1}, iopt);
   int* sid = sorted_ids.data_ptr<int>();
   float* pk = packed.data_ptr<float>();
   int* goff = goff_t.data_ptr<int>();
-  std::vector<int> tcount(n_tiles + 1, 0);
-  goff[0] = 0;
-  for (int s = 0; s < V; ++s) {
-    int i = vis[s];
-    sid[s] = i;
-    float* g = pk + (int64_t)s * PK;
-    g[0] = m2[2 * i]; g[1] = m2[2 * i + 1];
-    g[2] = cn[3 * i]; g[3] = cn[3 * i + 1]; g[4] = cn[3 * i + 2];
-    g[5] = op[i]; g[6] = cl[3 * i]; g[7] = cl[3 * i + 1]; g[8] = cl[3 * i + 2];
-    g[9] = dp[i]; g[10] = ex[i]; g[11] = ey[i];
-    const int* rc = &rect[4 * i];
-    goff[s + 1] = goff[s] + (rc[1] - rc[0]) * (rc[3] - rc[2]);
-    for (int ty = rc[2]; ty < rc[3]; ++ty)
-      for (int tx = rc[0]; tx < rc[1]; ++tx) tcount[ty * tiles_x + tx + 1]++;
-  }
-  const int P = goff[V];
-  // 3. per-tile lists in depth order, and for each (Gaussian, tile) pair its position in
-  //    the tile-major list (Gaussian-major index gmaj) for the gradient reduction.
-  auto toff_t = torch::empty({n_tiles + 1}, iopt);
-  auto tlist_t = torch::empty({P}, iopt);
-  auto gmaj_t = torch::empty({P}, iopt);
   int* toff = toff_t.data_ptr<int>();
-  int* tlist = tlist_t.data_ptr<int>();
-  int* gmaj = gmaj_t.data_ptr<int>();
-  for (int j = 0; j < n_tiles; ++j) tcount[j + 1] += tcount[j];
-  std::memcpy(toff, tcount.data(), sizeof(int) * (n_tiles + 1));
+  // per-thread tile histograms of their chunk of the depth-sorted list
+  std::vector<int> thist((size_t)nt * n_tiles, 0);
+  std::vector<int64_t> pcnt(nt + 1, 0);
+  std::unique_ptr<int[]> npair(new int[std::max(V, 1)]);
+  torch::Tensor tlist_t, gmaj_t;
+  int* tlist = nullptr;
+  int* gmaj = nullptr;
   int kmax = 0;
-  for (int j = 0; j < n_tiles; ++j) kmax = std::max(kmax, toff[j + 1] - toff[j]);
-  for (int s = 0; s < V; ++s) {
-    const int* rc = &rect[4 * vis[s]];
-    int q = goff[s];
-    for (int ty = rc[2]; ty < rc[3]; ++ty)
-      for (int tx = rc[0]; tx < rc[1]; ++tx) {
-        int pos = tcount[ty * tiles_x + tx]++;
-        tlist[pos] = s;
-        gmaj[q++] = pos;
+#pragma omp parallel num_threads(nt)
+  {
+    const int th = omp_get_thread_num();
+    int64_t lo, hi;
+    chunk(V, th, nt, lo, hi);
+    int* hcount = thist.data() + (size_t)th * n_tiles;
+    int64_t pairs = 0;
+    for (int64_t s = lo; s < hi; ++s) {
+      int i = vis[s];
+      sid[s] = i;
+      float* g = pk + s * PK;
+      g[0] = m2[2 * i]; g[1] = m2[2 * i + 1];
+      g[2] = cn[3 * i]; g[3] = cn[3 * i + 1]; g[4] = cn[3 * i + 2];
+      g[5] = op[i]; g[6] = cl[3 * i]; g[7] = cl[3 * i + 1]; g[8] = cl[3 * i + 2];
+      g[9] = dp[i]; g[10] = exy[2 * i]; g[11] = exy[2 * i + 1];
+      const int* rc = &rect[4 * i];
+      int np = (rc[1] - rc[0]) * (rc[3] - rc[2]);
+      npair[s] = np;
+      pairs += np;
+      for (int ty = rc[2]; ty < rc[3]; ++ty)
+        for (int tx = rc[0]; tx < rc[1]; ++tx) hcount[ty * tiles_x + tx]++;
+    }
+    pcnt[th + 1] = pairs;
+#pragma omp barrier
+#pragma omp single
+    {
+      for (int t = 0; t < nt; ++t) pcnt[t + 1] += pcnt[t];
+      const int P = (int)pcnt[nt];
+      tlist_t = torch::empty({P}, iopt);
+      gmaj_t = torch::empty({P}, iopt);
+      tlist = tlist_t.data_ptr<int>();
+      gmaj = gmaj_t.data_ptr<int>();
+      // tile offsets, and each thread's start inside each tile (thread order = depth order)
+      int base = 0;
+      toff[0] = 0;
+      for (int j = 0; j < n_tiles; ++j) {
+        int start = base;
+        for (int t = 0; t < nt; ++t) {
+          int c = thist[(size_t)t * n_tiles + j];
+          thist[(size_t)t * n_tiles + j] = base;
+          base += c;
+        }
+        toff[j + 1] = base;
+        kmax = std::max(kmax, base - start);
       }
+    }
+    // goff prefix: thread-local running sum from the thread's pair base
+    {
+      int run = (int)pcnt[th];
+      for (int64_t s = lo; s < hi; ++s) {
+        goff[s] = run;
+        run += npair[s];
+      }
+      if (th == nt - 1) goff[V] = (int)pcnt[nt];
+    }
+    // 3. per-tile lists in depth order, and for each (Gaussian, tile) pair its position in
+    //    the tile-major list (Gaussian-major index gmaj) for the gradient reduction.
+    for (int64_t s = lo; s < hi; ++s) {
+      const int* rc = &rect[4 * vis[s]];
+      int q = goff[s];
+      for (int ty = rc[2]; ty < rc[3]; ++ty)
+        for (int tx = rc[0]; tx < rc[1]; ++tx) {
+          int pos = hcount[ty * tiles_x + tx]++;
+          tlist[pos] = (int)s;
+          gmaj[q++] = pos;
+        }
+    }
   }
-  const double t_binned = thread_cpu_s();
-  // 4. rasterise tiles.
+  const double w_binned = omp_get_wtime();
+  // 4. rasterise tiles; keep each tile's 16 block lists (compacted) for the backward.
   auto opt = means2d.options();
   auto color = torch::empty({H, W, 3}, opt);
   auto depth = torch::empty({H, W}, opt);
   auto alpha = torch::empty({H, W}, opt);
   auto tfin = torch::empty({H, W}, opt);
   auto last = torch::empty({H, W}, iopt);
+  // Block lists of all tiles, bump-allocated (atomic cursor) in one buffer sized for the
+  // worst case (every pair in all 16 blocks: 16 P ints); pages past the cursor are never
+  // touched, so the resident size is the ~4 P ints actually used. boff[17 j + b]: start of
+  // tile j's block b list, boff[17 j + 16]: its end.
+  auto boff_t = torch::empty({17 * (int64_t)n_tiles}, iopt);
+  auto blk_t = torch::empty({std::max<int64_t>(16 * (int64_t)toff[n_tiles], 1)}, iopt);
   float* pc = color.data_ptr<float>();
   float* pd = depth.data_ptr<float>();
   float* pa = alpha.data_ptr<float>();
   float* pt = tfin.data_ptr<float>();
   int* pl = last.data_ptr<int>();
+  int* boff = boff_t.data_ptr<int>();
+  int* blk = blk_t.data_ptr<int>();
   const float* bgp = bg.data_ptr<float>();
   const Kernels kern = g_kernels;
-#pragma omp parallel num_threads(nthreads)
+  int64_t cursor = 0;
+#pragma omp parallel num_threads(nt)
   {
     std::vector<int> blist(16 * (size_t)std::max(kmax, 1)), bcount(16);
+    std::vector<float> lpk((size_t)std::max(kmax, 1) * PK);
 #pragma omp for schedule(dynamic, 1)
     for (int j = 0; j < n_tiles; ++j) {
-      kern.fwd(pk, tlist + toff[j], toff[j + 1] - toff[j], (j % tiles_x) * TILE,
+      const int K = toff[j + 1] - toff[j];
+      kern.fwd(pk, tlist + toff[j], K, (j % tiles_x) * TILE,
                (j / tiles_x) * TILE, (int)W, (int)H, bgp, pc, pd, pa, pt, pl, blist.data(),
-               bcount.data());
+               bcount.data(), lpk.data());
+      int tot = 0;
+      for (int b = 0; b < 16; ++b) tot += bcount[b];
+      int64_t at;
+#pragma omp atomic capture
+      { at = cursor; cursor += tot; }
+      int* bo = boff + 17 * j;
+      for (int b = 0; b < 16; ++b) {
+        bo[b] = (int)at;
+        std::memcpy(blk + at, blist.data() + (size_t)b * K, sizeof(int) * bcount[b]);
+        at += bcount[b];
+      }
+      bo[16] = (int)at;
     }
   }
-  if (std::getenv("REEFMAP_RENDER_PROFILE"))
-    fprintf(stderr, "raster_forward (thread CPU time): binning %.3f ms, tiles (this thread) %.3f ms (%d Gaussians, %d pairs)\n",
-            1e3 * (t_binned - t_start), 1e3 * (thread_cpu_s() - t_binned), V, P);
-  return {color, depth, alpha, packed, sorted_ids, toff_t, tlist_t, gmaj_t, goff_t, tfin, last};
+  if (prof)
+    fprintf(stderr, "raster_forward (wall): vis %.3f sort %.3f lists %.3f binning %.3f ms, tiles %.3f ms (%d Gaussians, %d pairs, %d block pairs)\n",
+            1e3 * (w_a - w_start), 1e3 * (w_b - w_a), 1e3 * (w_binned - w_b), 1e3 * (w_binned - w_start), 1e3 * (omp_get_wtime() - w_binned), V, toff[n_tiles],
+            (int)cursor);
+  return {color, depth, alpha, packed, sorted_ids, toff_t, tlist_t, gmaj_t, goff_t, tfin, last,
+          blk_t, boff_t};
 }
 
 std::vector<torch::Tensor> raster_backward(torch::Tensor packed, torch::Tensor sorted_ids,
                                            torch::Tensor toff_t, torch::Tensor tlist_t,
                                            torch::Tensor gmaj_t, torch::Tensor goff_t,
                                            torch::Tensor tfin, torch::Tensor last,
+                                           torch::Tensor blk_t, torch::Tensor boff_t,
                                            torch::Tensor bg, torch::Tensor g_color,
                                            torch::Tensor g_depth, torch::Tensor g_alpha,
                                            int64_t N, int64_t nthreads) {
+  // g_depth / g_alpha may be empty (numel 0): that output got no gradient (zero)
   check_f32(g_color, "grad color"); check_f32(g_depth, "grad depth");
   check_f32(g_alpha, "grad alpha");
   const int64_t H = tfin.size(0), W = tfin.size(1);
   const int tiles_x = (int)((W + TILE - 1) / TILE), tiles_y = (int)((H + TILE - 1) / TILE);
   const int n_tiles = tiles_x * tiles_y;
+  const int nt = (int)std::max<int64_t>(1, nthreads);
   const int V = (int)sorted_ids.size(0);
   const int* toff = toff_t.data_ptr<int>();
   const int* tlist = tlist_t.data_ptr<int>();
   const int* gmaj = gmaj_t.data_ptr<int>();
   const int* goff = goff_t.data_ptr<int>();
   const int* sid = sorted_ids.data_ptr<int>();
+  const int* blk = blk_t.data_ptr<int>();
+  const int* boff = boff_t.data_ptr<int>();
   const float* pk = packed.data_ptr<float>();
   const int P = toff[n_tiles];
-  int kmax = 0;
-  for (int j = 0; j < n_tiles; ++j) kmax = std::max(kmax, toff[j + 1] - toff[j]);
-  std::vector<float> slots_v((size_t)P * NG, 0.f);
-  float* slots = slots_v.data();  // one gradient slot per (tile, Gaussian)
+  const bool prof = std::getenv("REEFMAP_RENDER_PROFILE") != nullptr;
+  const double w0 = omp_get_wtime();
+  // one gradient slot per (tile, Gaussian); each tile kernel zeroes its own slots
+  std::unique_ptr<float[]> slots_v(new float[(size_t)std::max(P, 1) * NG + 16]);
+  float* slots = (float*)(((uintptr_t)slots_v.get() + 63) & ~(uintptr_t)63);
   const Kernels kern = g_kernels;
   const float* bgp = bg.data_ptr<float>();
   const float* gcp = g_color.data_ptr<float>();
-  const float* gdp = g_depth.data_ptr<float>();
-  const float* gap = g_alpha.data_ptr<float>();
+  const float* gdp = g_depth.numel() ? g_depth.data_ptr<float>() : nullptr;
+  const float* gap = g_alpha.numel() ? g_alpha.data_ptr<float>() : nullptr;
   const float* ptf = tfin.data_ptr<float>();
   const int* plast = last.data_ptr<int>();
-#pragma omp parallel num_threads(nthreads)
-  {
-    std::vector<int> blist(16 * (size_t)std::max(kmax, 1)), bcount(16);
-#pragma omp for schedule(dynamic, 1)
-    for (int j = 0; j < n_tiles; ++j) {
-      kern.bwd(pk, tlist + toff[j], toff[j + 1] - toff[j], (j % tiles_x) * TILE,
-               (j / tiles_x) * TILE, (int)W, (int)H, bgp, gcp, gdp, gap, ptf, plast,
-               slots + (size_t)toff[j] * NG, blist.data(), bcount.data());
-    }
-  }
   auto opt = packed.options();
-  auto g_m2 = torch::zeros({N, 2}, opt);
-  auto g_con = torch::zeros({N, 3}, opt);
-  auto g_op = torch::zeros({N}, opt);
-  auto g_col = torch::zeros({N, 3}, opt);
-  auto g_z = torch::zeros({N}, opt);
+  auto g_m2 = torch::empty({N, 2}, opt);
+  auto g_con = torch::empty({N, 3}, opt);
+  auto g_op = torch::empty({N}, opt);
+  auto g_col = torch::empty({N, 3}, opt);
+  auto g_z = torch::empty({N}, opt);
   float* a2 = g_m2.data_ptr<float>();
   float* ac = g_con.data_ptr<float>();
   float* ao = g_op.data_ptr<float>();
   float* acl = g_col.data_ptr<float>();
   float* az = g_z.data_ptr<float>();
-#pragma omp parallel for num_threads(nthreads) schedule(static)
-  for (int s = 0; s < V; ++s) {
-    float acc[NG] = {0};
-    for (int q = goff[s]; q < goff[s + 1]; ++q) {
-      const float* sl = slots + (size_t)gmaj[q] * NG;
-      for (int j = 0; j < NG; ++j) acc[j] += sl[j];
+  double w1 = 0;
+  int kmax = 0;
+  for (int j = 0; j < n_tiles; ++j) kmax = std::max(kmax, toff[j + 1] - toff[j]);
+#pragma omp parallel num_threads(nt)
+  {
+    std::vector<float> lpk((size_t)std::max(kmax, 1) * PK);
+#pragma omp for schedule(static) nowait
+    for (int64_t i = 0; i < N; ++i) {
+      a2[2 * i] = 0.f; a2[2 * i + 1] = 0.f;
+      ac[3 * i] = 0.f; ac[3 * i + 1] = 0.f; ac[3 * i + 2] = 0.f;
+      ao[i] = 0.f; acl[3 * i] = 0.f; acl[3 * i + 1] = 0.f; acl[3 * i + 2] = 0.f; az[i] = 0.f;
     }
-    int i = sid[s];
-    a2[2 * i] = acc[0]; a2[2 * i + 1] = acc[1];
-    ac[3 * i] = acc[2]; ac[3 * i + 1] = acc[3]; ac[3 * i + 2] = acc[4];
-    ao[i] = acc[5];
-    acl[3 * i] = acc[6]; acl[3 * i + 1] = acc[7]; acl[3 * i + 2] = acc[8];
-    az[i] = acc[9];
+#pragma omp for schedule(dynamic, 1)
+    for (int j = 0; j < n_tiles; ++j) {
+      kern.bwd(pk, tlist + toff[j], toff[j + 1] - toff[j], (j % tiles_x) * TILE,
+               (j / tiles_x) * TILE, (int)W, (int)H, bgp, gcp, gdp, gap, ptf, plast,
+               slots + (size_t)toff[j] * NG, blk, boff + 17 * j, lpk.data());
+    }  // implicit barrier (also orders the zeroing before the scatter below)
+#pragma omp master
+    w1 = omp_get_wtime();
+#pragma omp for schedule(static)
+    for (int s = 0; s < V; ++s) {
+      float acc[NG] = {0};
+      for (int q = goff[s]; q < goff[s + 1]; ++q) {
+        const float* sl = slots + (size_t)gmaj[q] * NG;
+        for (int j = 0; j < NG; ++j) acc[j] += sl[j];
+      }
+      int i = sid[s];
+      a2[2 * i] = acc[0]; a2[2 * i + 1] = acc[1];
+      ac[3 * i] = acc[2]; ac[3 * i + 1] = acc[3]; ac[3 * i + 2] = acc[4];
+      ao[i] = acc[5];
+      acl[3 * i] = acc[6]; acl[3 * i + 1] = acc[7]; acl[3 * i + 2] = acc[8];
+      az[i] = acc[9];
+    }
   }
+  if (prof)
+    fprintf(stderr, "raster_backward (wall): tiles %.3f ms, reduce %.3f ms\n",
+            1e3 * (w1 - w0), 1e3 * (omp_get_wtime() - w1));
   return {g_m2, g_con, g_op, g_col, g_z};
 }
 
