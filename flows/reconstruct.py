@@ -18,6 +18,7 @@ from prefect import flow  # noqa: E402
 from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 
 from flows.config import ReefMapConfig, dump_config  # noqa: E402
+from flows.nodes.evaluate import evaluate_landmark  # noqa: E402
 from flows.nodes.imaging import imaging  # noqa: E402
 from flows.nodes.ingest import ingest  # noqa: E402
 from flows.nodes.monodepth import monodepth  # noqa: E402
@@ -29,7 +30,7 @@ from storage.store import ArtifactStore, Manifest  # noqa: E402
 logger = logging.getLogger("reefmap.flow")
 
 # The stages this flow executes, in order (status lists them as pending until they run).
-PLAN = ("ingest", "develop", "rectify", "landmark", "attitude", "ekf", "graph", "evaluate_trajectory",
+PLAN = ("ingest", "develop", "rectify", "landmark", "evaluate_landmark", "attitude", "ekf", "graph", "evaluate_trajectory",
         "monodepth.pseudo_gt", "monodepth.train", "monodepth")
 
 
@@ -51,6 +52,8 @@ def reconstruct_flow(ctx: RunContext, cfg: ReefMapConfig, survey: str) -> dict[s
     arts["ingest"] = ingest.task(ctx, cfg.ingest, survey=Path(survey))
     arts.update(imaging(ctx, cfg.develop, cfg.rectify, cfg.landmark, arts["ingest"],
                         on_bad_frame=cfg.run.on_bad_frame))
+    arts["evaluate_landmark"] = evaluate_landmark.task(ctx, None, ingest=arts["ingest"], landmark=arts["landmark"],
+                                                       rectify=arts["rectify"])
     arts.update(navigation(ctx, cfg.attitude, cfg.ekf, cfg.graph, cfg.evaluate_trajectory,
                            ingest=arts["ingest"], landmark=arts["landmark"]))
     arts["monodepth"] = monodepth(ctx, cfg.monodepth, ingest=arts["ingest"], rectify=arts["rectify"])
