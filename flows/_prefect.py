@@ -41,3 +41,52 @@ def configure(home: str | os.PathLike | None = None) -> Path:
     for name in ("prefect", "prefect.events", "prefect._internal", "uvicorn", "httpx", "docket"):
         logging.getLogger(name).setLevel(logging.ERROR)
     return home
+
+
+def find_orphaned_servers(home: str | os.PathLike | None = None) -> list[int]:
+    """Pids of temporary Prefect servers of this PREFECT_HOME whose run is gone.
+
+    A run killed with ``kill -9`` cannot stop the temporary server it started: the
+    server is re-parented (to init, or to a sub-reaper that is not Python) and keeps a
+    core busy (DESIGN.md "Prefect, as measured here"). Linux /proc only; elsewhere [].
+    """
+    home = str(Path(home or os.environ.get("PREFECT_HOME", "")).resolve())
+    proc = Path("/proc")
+    found: list[int] = []
+    if not proc.is_dir():
+        return found
+    for d in proc.iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes()
+            if b"prefect.server" not in cmd or b"uvicorn" not in cmd:
+                continue
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            env = dict(kv.split(b"=", 1) for kv in (d / "environ").read_bytes().split(b"\0") if b"=" in kv)
+            parent_cmd = b"" if ppid <= 1 else (proc / str(ppid) / "cmdline").read_bytes()
+        except (OSError, ValueError, IndexError):
+            continue
+        if b"python" in parent_cmd:
+            continue  # a live run owns it
+        if str(Path(env.get(b"PREFECT_HOME", b"").decode()).resolve()) == home:
+            found.append(int(d.name))
+    return found
+
+
+def reap_orphaned_servers(home: str | os.PathLike | None = None) -> list[int]:
+    """Stop the servers :func:`find_orphaned_servers` finds, before a new run starts its own."""
+    import signal
+
+    stopped = []
+    for pid in find_orphaned_servers(home):
+        try:
+            os.kill(pid, signal.SIGTERM)
+            stopped.append(pid)
+        except OSError:
+            continue
+    if stopped:
+        logging.getLogger("reefmap.flow").warning(
+            "stopped %d temporary Prefect server(s) left running by a killed run (pid %s)",
+            len(stopped), ", ".join(map(str, stopped)))
+    return stopped

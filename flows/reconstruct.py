@@ -63,6 +63,7 @@ def reconstruct_flow(ctx: RunContext, cfg: ReefMapConfig, survey: str) -> dict[s
 def run_reconstruction(survey: Path, workdir: Path, cfg: ReefMapConfig, command: list[str]) -> dict[str, Any]:
     """Start a run record, execute the flow, write the summary. Returns the summary."""
     workdir.mkdir(parents=True, exist_ok=True)
+    _prefect.reap_orphaned_servers()
     ArtifactStore(workdir).clean_stale_tmp()
     ctx = new_run(workdir, dump_config(cfg), PLAN, command, cfg.run.verify_artifacts)
     mark_pid(ctx)

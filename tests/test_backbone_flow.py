@@ -98,8 +98,11 @@ def test_kill_9_mid_stage_then_resume(tmp_path, source):
         assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
         assert time.time() < deadline, "stage c never started"
         time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)               # the run and its temporary Prefect server
+    os.kill(proc.pid, signal.SIGKILL)                 # the run only: its temporary server is orphaned
     proc.wait()
+    time.sleep(0.5)
+    orphans = _orphaned_servers()
+    assert orphans, "expected the killed run to leave its temporary Prefect server behind"
     assert computed(wd) == ["a", "b", "c"]
     tmp_dirs = list((wd / "artifacts" / ".tmp").iterdir())
     assert tmp_dirs and (tmp_dirs[0] / "partial.txt").exists()   # half-written, never published
@@ -109,10 +112,18 @@ def test_kill_9_mid_stage_then_resume(tmp_path, source):
     assert st["stages"]["b"]["state"] == "done"
 
     _, out = run_toy(wd, source)                        # same command again, no hang
+    time.sleep(0.5)
+    assert not (orphans & _orphaned_servers())          # the orphaned server was stopped
     assert computed(wd)[:4] == ["a", "b", "c", "c"]     # only c (and the rings) recomputed
     assert computed(wd)[4:] == [f"ring{r}" for r in range(out["rings"])]
     assert not list((wd / "artifacts" / ".tmp").iterdir())  # the half-written folder was removed
     assert out["c"].path("c.txt").exists()
+
+
+def _orphaned_servers() -> set[int]:
+    from flows._prefect import find_orphaned_servers
+
+    return set(find_orphaned_servers())
 
 
 def test_helper_change_invalidates_stage(tmp_path):

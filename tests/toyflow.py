@@ -106,6 +106,7 @@ def toy_flow(ctx: RunContext, cfg: ToyConfig, source: str):
 
 def run_toy(workdir: Path, source: Path, cfg: ToyConfig | None = None):
     cfg = cfg or ToyConfig()
+    _prefect.reap_orphaned_servers()
     ArtifactStore(workdir).clean_stale_tmp()
     ctx = new_run(workdir, cfg.model_dump_json(), ["a", "b", "c", "ring"], ["toy"])
     t0 = time.perf_counter()
