@@ -28,6 +28,20 @@ AI vf4 hi4(vf8 x) { return __builtin_shufflevector(x, x, 4, 5, 6, 7); }
 AI vi4 lo4(vi8 x) { return __builtin_shufflevector(x, x, 0, 1, 2, 3); }
 AI vi4 hi4(vi8 x) { return __builtin_shufflevector(x, x, 4, 5, 6, 7); }
 #if REEF_ISA == 512
+AI unsigned lane_bits(vi m) { return _mm512_test_epi32_mask((__m512i)m, (__m512i)m); }
+#elif REEF_ISA == 2
+AI unsigned lane_bits(vi m) {
+  return (unsigned)_mm256_movemask_ps((__m256)lo8(m)) |
+         ((unsigned)_mm256_movemask_ps((__m256)hi8(m)) << 8);
+}
+#else
+AI unsigned lane_bits(vi m) {
+  unsigned r = 0;
+  for (int l = 0; l < 16; ++l) r |= (m[l] != 0 ? 1u : 0u) << l;
+  return r;
+}
+#endif
+#if REEF_ISA == 512
 AI bool any_lane(vi m) { return _mm512_test_epi32_mask((__m512i)m, (__m512i)m) != 0; }
 AI float hsum(vf x) { return _mm512_reduce_add_ps((__m512)x); }
 AI int hmax(vi x) { return _mm512_reduce_max_epi32((__m512i)x); }
@@ -119,11 +133,7 @@ AI vf vrcp(vf x) { return 1.f / x; }
 // contiguous scratch lpk, so the block loops below read them from L1/L2 by local index.
 static void gather_tile(const float* pk, const int* tl, int K, float* lpk) {
   for (int k = 0; k < K; ++k) {
-    if (k + 16 < K) {
-      const float* f = pk + (long)tl[k + 16] * PK;
-      __builtin_prefetch(f);
-      __builtin_prefetch(f + PK - 1);
-    }
+    if (k + 16 < K) __builtin_prefetch(pk + (long)tl[k + 16] * PK);
     const float* g = pk + (long)tl[k] * PK;
     float* o = lpk + (long)k * PK;
     for (int j = 0; j < PK; ++j) o[j] = g[j];
@@ -131,10 +141,20 @@ static void gather_tile(const float* pk, const int* tl, int K, float* lpk) {
 }
 
 // Which 4x4 blocks of the tile each Gaussian's alpha >= 1/255 box can reach; appends the
-// Gaussian's position in the tile list to those blocks' lists. blist: [16][K], bcount[16].
+// Gaussian's position in the tile list to those blocks' lists, in tile-list (depth) order.
+// blist: [16][K] (+16 ints of padding); bcount: [16] counts, then K + 16 ints of scratch.
+// Pass 1: a 16-bit block mask per Gaussian (branch-free); pass 2: per block, compress the
+// positions whose mask has that block's bit (AVX-512: vpcompressd, 16 at a time).
 static void build_block_lists(const float* lpk, int K, float tile_x, float tile_y,
                               int* blist, int* bcount) {
-  for (int b = 0; b < 16; ++b) bcount[b] = 0;
+  unsigned* mask = (unsigned*)(bcount + 16);
+  // lane b = block b: the rectangle of its pixel centres
+  vf bx0, by0;
+  for (int l = 0; l < 16; ++l) {
+    bx0[l] = tile_x + 4.f * (l & 3) + 0.5f;
+    by0[l] = tile_y + 4.f * (l >> 2) + 0.5f;
+  }
+  const vf bx1 = bx0 + 3.f, by1 = by0 + 3.f;
   for (int k = 0; k < K; ++k) {
     const float* g = lpk + (long)k * PK;
     // block j covers pixel centres tile + 4j + 0.5 ... tile + 4j + 3.5
@@ -144,12 +164,44 @@ static void build_block_lists(const float* lpk, int K, float tile_x, float tile_
     int jy0 = (int)__builtin_ceilf((loy - 3.f) * 0.25f), jy1 = (int)__builtin_floorf(hiy * 0.25f);
     jx0 = jx0 < 0 ? 0 : jx0; jy0 = jy0 < 0 ? 0 : jy0;
     jx1 = jx1 > 3 ? 3 : jx1; jy1 = jy1 > 3 ? 3 : jy1;
-    for (int jy = jy0; jy <= jy1; ++jy)
-      for (int jx = jx0; jx <= jx1; ++jx) {
-        int b = jy * 4 + jx;
-        blist[b * K + bcount[b]++] = k;
-      }
+    unsigned cols = jx1 >= jx0 ? (2u << jx1) - (1u << jx0) : 0u;               // bits jx0..jx1
+    unsigned rows = jy1 >= jy0 ? ((1u << (4 * jy1 + 4)) - (1u << (4 * jy0))) & 0x1111u : 0u;
+    unsigned box = cols * rows;  // = OR over rows jy of cols << 4 jy (no carries)
+    // drop the blocks whose nearest pixel centre is outside the ellipse (see qcut, lmin)
+    vf ddx = vmax(vmax(bx0 - g[0], g[0] - bx1), vf{});
+    vf ddy = vmax(vmax(by0 - g[1], g[1] - by1), vf{});
+    vi far = g[13] * (ddx * ddx + ddy * ddy) > g[12];
+    mask[k] = box & ~lane_bits(far);
   }
+  for (int k = K; k < K + 16; ++k) mask[k] = 0;
+#if REEF_ISA == 512
+  for (int b = 0; b < 16; ++b) {
+    int* out = blist + b * K;
+    int c = 0;
+    const __m512i bit = _mm512_set1_epi32(1 << b), step = _mm512_set1_epi32(16);
+    __m512i kk = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    for (int k = 0; k < K; k += 16) {
+      __m512i mv = _mm512_loadu_si512((const void*)(mask + k));
+      __mmask16 sel = _mm512_test_epi32_mask(mv, bit);
+      // compress in a register, store all 16 lanes: the tail spills into the next block's
+      // area (written after this one) or the padding
+      _mm512_storeu_si512((void*)(out + c), _mm512_maskz_compress_epi32(sel, kk));
+      c += __builtin_popcount((unsigned)sel);
+      kk = _mm512_add_epi32(kk, step);
+    }
+    bcount[b] = c;
+  }
+#else
+  for (int b = 0; b < 16; ++b) {
+    int* out = blist + b * K;
+    int c = 0;
+    for (int k = 0; k < K; ++k) {
+      out[c] = k;  // branch-free: kept only when the bit is set
+      c += (mask[k] >> b) & 1u;
+    }
+    bcount[b] = c;
+  }
+#endif
 }
 
 struct BlockPix {
@@ -270,12 +322,15 @@ void tile_backward(const float* pk, const int* tl, int K, int tile_px, int tile_
       s2 = ok ? al * g[8] + one_m * s2 : s2;
       sz = ok ? al * g[9] + one_m * sz : sz;
       gal = (ok & (raw <= ALPHA_MAX_F)) ? gal : vf{};  // clamp: zero gradient (autograd)
-      vf gq = -0.5f * gal * al;                          // dL/dq, q = d^T conic d
+      // dL/dq = -0.5 gqa, q = d^T conic d. The power-of-two factors of the conic gradients
+      // (-0.5, -1, -0.5) are applied after the reduction (raster_backward): scaling by a
+      // power of two is exact, so the sums are bit-for-bit those of the scaled terms.
+      vf gqa = gal * al;
       // Sum the 10 per-lane gradient vectors across lanes at once (transpose-reduce) and
       // add them to the Gaussian's 16-float slot with one vector add.
-      vf r = reduce10(-2.f * gq * (g[2] * dx + g[3] * dy),  // dq/du = -2 (A dx + B dy)
-                      -2.f * gq * (g[3] * dx + g[4] * dy),  // dq/dv
-                      gq * dx * dx, 2.f * gq * dx * dy, gq * dy * dy,  // dq/dA, dB, dC
+      vf r = reduce10(gqa * (g[2] * dx + g[3] * dy),  // dL/du = -2 dL/dq (A dx + B dy)
+                      gqa * (g[3] * dx + g[4] * dy),  // dL/dv
+                      gqa * dx * dx, gqa * dx * dy, gqa * dy * dy,  // x (-0.5, -1, -0.5): dA, dB, dC
                       gal * G,                               // d alpha / d opacity
                       w * gc0, w * gc1, w * gc2, w * gd);    // colours, depth
       vfu* gr = (vfu*)(grad + (long)L[m] * NG);

@@ -21,12 +21,13 @@ typedef float vf __attribute__((vector_size(64)));  // 16 lanes = one 4x4 pixel 
 typedef int vi __attribute__((vector_size(64)));
 typedef float vfu __attribute__((vector_size(64), aligned(4)));  // unaligned access
 
-#define PK 12  // packed Gaussian: u v A B C opacity r g b z ex ey
+#define PK 16  // packed Gaussian: u v A B C opacity r g b z ex ey qcut lmin - - (64 B)
 #define NG 16  // gradient slot: u v A B C opacity r g b z, padded to one vector
 #define ALPHA_MAX_F 0.99f
 #define ALPHA_MIN_F (1.0f / 255.0f)
 #define T_MIN_F 1e-4f
 #define TILE 16
+#define BLK_CAP 6  // block-list ints reserved per (Gaussian, tile) pair (16 = worst case)
 
 #if defined(__x86_64__) || defined(__i386__)
 #define REEF_X86 1
@@ -337,7 +338,7 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   // 1. visible Gaussians, tile rectangle = 3-sigma rect (reference.tile_rects) intersected
   //    with the box where alpha >= 1/255 can hold: o exp(-q/2) >= 1/255 <=> q <= 2 ln(255 o),
   //    whose ellipse has half-widths sqrt(q_max Sigma_xx), sqrt(q_max Sigma_yy) (exact cull).
-  std::unique_ptr<float[]> exy(new float[2 * N]);
+  std::unique_ptr<float[]> exy(new float[4 * N]);  // ex ey qcut lmin
   std::unique_ptr<int[]> rect(new int[4 * N]);
   std::unique_ptr<uint8_t[]> keep(new uint8_t[N]);
   std::unique_ptr<uint32_t[]> keyA(new uint32_t[N]), keyB(new uint32_t[N]);
@@ -362,7 +363,14 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
     y0 = std::max(y0, (int)clampf(ffloor((v - e_y - 0.5f) / TILE), 0, tiles_y));
     y1 = std::min(y1, (int)clampf(ffloor((v + e_y - 0.5f) / TILE) + 1, 0, tiles_y));
     if (x1 <= x0 || y1 <= y0) continue;
-    exy[2 * i] = e_x; exy[2 * i + 1] = e_y;
+    // Block cull (raster_kernel build_block_lists): q(d) >= lmin |d|^2, lmin = smallest
+    // eigenvalue of the conic (shrunk by 1e-4 of the scale), so a block whose nearest pixel
+    // centre has lmin |d|^2 > qcut (qmax + 1 %) has alpha < 1/255 at every pixel.
+    float mid = 0.5f * (A + C), hd = 0.5f * (A - C);
+    float lmin = mid - std::sqrt(hd * hd + B * B) - 1e-4f * std::fabs(mid);
+    exy[4 * i] = e_x; exy[4 * i + 1] = e_y;
+    exy[4 * i + 2] = qmax * 1.01f + 1e-3f;
+    exy[4 * i + 3] = lmin > 0.f ? lmin : 0.f;
     rect[4 * i] = x0; rect[4 * i + 1] = x1; rect[4 * i + 2] = y0; rect[4 * i + 3] = y1;
     keep[i] = 1;
   }
@@ -407,7 +415,8 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
       g[0] = m2[2 * i]; g[1] = m2[2 * i + 1];
       g[2] = cn[3 * i]; g[3] = cn[3 * i + 1]; g[4] = cn[3 * i + 2];
       g[5] = op[i]; g[6] = cl[3 * i]; g[7] = cl[3 * i + 1]; g[8] = cl[3 * i + 2];
-      g[9] = dp[i]; g[10] = exy[2 * i]; g[11] = exy[2 * i + 1];
+      g[9] = dp[i]; g[10] = exy[4 * i]; g[11] = exy[4 * i + 1];
+      g[12] = exy[4 * i + 2]; g[13] = exy[4 * i + 3]; g[14] = 0.f; g[15] = 0.f;
       const int* rc = &rect[4 * i];
       int np = (rc[1] - rc[0]) * (rc[3] - rc[2]);
       npair[s] = np;
@@ -469,12 +478,13 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   auto alpha = torch::empty({H, W}, opt);
   auto tfin = torch::empty({H, W}, opt);
   auto last = torch::empty({H, W}, iopt);
-  // Block lists of all tiles, bump-allocated (atomic cursor) in one buffer sized for the
-  // worst case (every pair in all 16 blocks: 16 P ints); pages past the cursor are never
-  // touched, so the resident size is the ~4 P ints actually used. boff[17 j + b]: start of
-  // tile j's block b list, boff[17 j + 16]: its end.
+  // Block lists of all tiles, bump-allocated (atomic cursor) in one buffer of BLK_CAP ints
+  // per (Gaussian, tile) pair (typically ~3.5 are used). A tile that does not fit goes to
+  // its thread's overflow buffer and everything is moved into an exact buffer afterwards
+  // (rare). boff[17 j + b]: start of tile j's block b list, boff[17 j + 16]: its end.
+  const int64_t cap = BLK_CAP * (int64_t)toff[n_tiles] + 16;
   auto boff_t = torch::empty({17 * (int64_t)n_tiles}, iopt);
-  auto blk_t = torch::empty({std::max<int64_t>(16 * (int64_t)toff[n_tiles], 1)}, iopt);
+  auto blk_t = torch::empty({cap}, iopt);
   float* pc = color.data_ptr<float>();
   float* pd = depth.data_ptr<float>();
   float* pa = alpha.data_ptr<float>();
@@ -485,9 +495,13 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   const float* bgp = bg.data_ptr<float>();
   const Kernels kern = g_kernels;
   int64_t cursor = 0;
+  std::vector<std::vector<int>> ovf(nt);        // per thread: spilled tiles' lists
+  std::vector<std::pair<int, int64_t>> spill_at(n_tiles, {-1, 0});  // (thread, offset)
 #pragma omp parallel num_threads(nt)
   {
-    std::vector<int> blist(16 * (size_t)std::max(kmax, 1)), bcount(16);
+    const int th = omp_get_thread_num();
+    // build_block_lists scratch: lists [16][K] + 16 padding; counts [16] + K + 16 scratch
+    std::vector<int> blist(16 * (size_t)std::max(kmax, 1) + 16), bcount(16 + std::max(kmax, 1) + 16);
     std::vector<float> lpk((size_t)std::max(kmax, 1) * PK);
 #pragma omp for schedule(dynamic, 1)
     for (int j = 0; j < n_tiles; ++j) {
@@ -500,14 +514,33 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
       int64_t at;
 #pragma omp atomic capture
       { at = cursor; cursor += tot; }
+      int* dst;
+      if (at + tot <= cap) {
+        dst = blk + at;
+      } else {
+        spill_at[j] = {th, (int64_t)ovf[th].size()};
+        ovf[th].resize(ovf[th].size() + tot);
+        dst = ovf[th].data() + spill_at[j].second;
+      }
       int* bo = boff + 17 * j;
       for (int b = 0; b < 16; ++b) {
         bo[b] = (int)at;
-        std::memcpy(blk + at, blist.data() + (size_t)b * K, sizeof(int) * bcount[b]);
+        std::memcpy(dst, blist.data() + (size_t)b * K, sizeof(int) * bcount[b]);
+        dst += bcount[b];
         at += bcount[b];
       }
       bo[16] = (int)at;
     }
+  }
+  if (cursor > cap) {  // overflow: one exact buffer, same offsets
+    auto big = torch::empty({cursor}, iopt);
+    int* pb = big.data_ptr<int>();
+    std::memcpy(pb, blk, sizeof(int) * cap);
+    for (int j = 0; j < n_tiles; ++j)
+      if (spill_at[j].first >= 0)
+        std::memcpy(pb + boff[17 * j], ovf[spill_at[j].first].data() + spill_at[j].second,
+                    sizeof(int) * (boff[17 * j + 16] - boff[17 * j]));
+    blk_t = big;
   }
   if (prof)
     fprintf(stderr, "raster_forward (wall): vis %.3f sort %.3f lists %.3f binning %.3f ms, tiles %.3f ms (%d Gaussians, %d pairs, %d block pairs)\n",
@@ -594,7 +627,8 @@ std::vector<torch::Tensor> raster_backward(torch::Tensor packed, torch::Tensor s
       }
       int i = sid[s];
       a2[2 * i] = acc[0]; a2[2 * i + 1] = acc[1];
-      ac[3 * i] = acc[2]; ac[3 * i + 1] = acc[3]; ac[3 * i + 2] = acc[4];
+      // the kernel leaves out the exact power-of-two factors of the conic gradients
+      ac[3 * i] = -0.5f * acc[2]; ac[3 * i + 1] = -acc[3]; ac[3 * i + 2] = -0.5f * acc[4];
       ao[i] = acc[5];
       acl[3 * i] = acc[6]; acl[3 * i + 1] = acc[7]; acl[3 * i + 2] = acc[8];
       az[i] = acc[9];
