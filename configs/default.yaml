@@ -68,6 +68,7 @@ ekf:                         # error-state EKF: attitude + DVL + depth -> T_odom
   initial_velocity_sigma_mps: 0.2    # [m/s] prior std of the initial body velocity
   initial_attitude_sigma_rad: 0.02   # [rad] prior std of the initial roll/pitch
   estimate_gyro_bias: false      # true: update the bias states | false: they only widen the covariance
+  observability_constrained: true   # true: yaw + horizontal position never updated (unobservable; OC-EKF)
 
 graph:                       # GTSAM pose graph (world = tag frame)
   robust_kernel: huber       # huber (paper) | geman_mcclure | cauchy | none, on the tag factors
@@ -91,6 +92,8 @@ graph:                       # GTSAM pose graph (world = tag frame)
   gravity_factors: false     # beyond the paper: roll/pitch factor from gravity on every pose (tag assumed level)
   gravity_sigma_rad: 0.01    # [rad]
   marginals: true            # marginal covariance of every pose
+  yaw_drift_correction: true # fit the heading drift (z-gyro bias) to the tag sightings, remove it from the odometry
+  yaw_drift_min_span_s: 30.0 # [s] detections must span this long to fit the drift
 
 evaluate_trajectory:         # ATE (evo, Umeyama) + path length vs reference/ and truth/
   max_time_diff_s: 0.02      # [s] stamps closer than this are associated

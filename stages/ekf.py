@@ -42,6 +42,7 @@ logger = logging.getLogger(__name__)
 NX = 15          # error state without the clone
 NA = NX + 6      # with the clone of the previous frame's pose error
 E_Z = np.array([0.0, 0.0, 1.0])
+UNOBSERVABLE = [2, 3, 4]   # δθ_z (world yaw), δp_x, δp_y
 
 
 class EkfSection(Section):
@@ -65,6 +66,9 @@ class EkfSection(Section):
                                                          # states (their uncertainty grows the covariance, never
                                                          # updated: the attitude filter's gravity direction shares the
                                                          # gyro's errors and would make a spurious z-bias)
+    observability_constrained: bool = True               # true: yaw and horizontal position are consider states
+                                                         # (never updated: unobservable without a heading / position
+                                                         # fix; cf. Huang et al. 2010 OC-EKF) | false: plain update
 
 
 @dataclass(frozen=True)
@@ -237,7 +241,15 @@ def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = N
         K = PHt @ Si
         if not cfg.estimate_gyro_bias:
             K[9:15] = 0.0                      # Schmidt-Kalman: consider states keep their mean
-        if cfg.estimate_gyro_bias:
+        if cfg.observability_constrained:
+            # yaw and horizontal position are unobservable here (no magnetometer, no position fix):
+            # no measurement may move them. Their cross-covariances with tilt / depth / velocity are
+            # linearisation artefacts once the yaw sigma reaches radians (the z-bias prior over a long
+            # survey) and would make every attitude / depth update kick the position (a zig-zag
+            # track twice as long as the true one). Consider states (Schmidt) for those three.
+            K[UNOBSERVABLE] = 0.0
+            K[NX:] = 0.0                       # the clone is a copy of the previous pose error
+        if cfg.estimate_gyro_bias and not cfg.observability_constrained:
             kf.update(z, lambda _x: H, lambda _x: h, R=Rm)   # filterpy's optimal-gain update
         else:
             IKH = np.eye(NA) - K @ H           # Joseph form: valid for the suboptimal gain

@@ -73,6 +73,9 @@ class GraphSection(Section):
     gravity_factors: bool = False                      # beyond the paper: roll/pitch from gravity on every pose
     gravity_sigma_rad: float = Field(0.01, gt=0)       # [rad] std of a gravity-direction factor
     marginals: bool = True                             # compute marginal covariances of every pose
+    yaw_drift_correction: bool = True                  # fit a constant heading drift (z-gyro bias) to the tag
+                                                       # sightings and remove it from the odometry before solving
+    yaw_drift_min_span_s: float = Field(30.0, gt=0)    # [s] detections must span this long to fit the drift
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,7 @@ class GraphSolution:
     error_final: float
     solve_s: float
     anchored: bool
+    yaw_drift_radps: float = 0.0  # heading drift removed from the odometry (0: none fitted)
 
 
 def kernel(name: str, k: float):
@@ -121,6 +125,58 @@ def _pose(T: np.ndarray) -> gtsam.Pose3:
     return gtsam.Pose3(np.asarray(T, np.float64))
 
 
+def _anchor_candidates(T_odom_body, T_body_cam, det: TagDetections) -> np.ndarray:
+    """[M, 4, 4] T_world_odom implied by each detection (T_cam_tag⁻¹ T_body_cam⁻¹ T_odom_body⁻¹)."""
+    return invert_T(det.T_cam_tag) @ invert_T(T_body_cam) @ invert_T(T_odom_body[det.frame_index])
+
+
+def fit_yaw_drift(T_odom_body: np.ndarray, T_body_cam: np.ndarray, det: TagDetections, stamp_s: np.ndarray,
+                  min_span_s: float) -> float:
+    """Heading drift rate [rad/s] of the odometry frame: the yaw of T_world_odom implied by each
+    detection is ψ_j = a + s (t_j − t_0) when the odometry yaw carries a constant z-gyro bias −s
+    (no magnetometer: the EKF cannot see it, only the tag can). Least squares on the unwrapped
+    yaws with 3·MAD outlier rejection (a few iterations); 0 when the sightings span < min_span_s."""
+    if len(det.frame_index) < 3:
+        return 0.0
+    C = _anchor_candidates(T_odom_body, T_body_cam, det)
+    t = stamp_s[det.frame_index]
+    o = np.argsort(t, kind="stable")
+    t, psi = t[o], np.unwrap(np.arctan2(C[o, 1, 0], C[o, 0, 0]))
+    if t[-1] - t[0] < min_span_s:
+        return 0.0
+    keep = np.ones(len(t), bool)
+    s = 0.0
+    for _ in range(5):
+        if keep.sum() < 3 or np.ptp(t[keep]) < min_span_s:
+            break
+        A = np.stack([np.ones(keep.sum()), t[keep] - t[0]], 1)
+        a, s = np.linalg.lstsq(A, psi[keep], rcond=None)[0]
+        r = psi - a - s * (t - t[0])
+        mad = 1.4826 * np.median(np.abs(r[keep])) + 1e-3
+        new = np.abs(r) < 3 * mad
+        if (new == keep).all():
+            break
+        keep = new
+    return float(s)
+
+
+def remove_yaw_drift(T_odom_body: np.ndarray, stamp_s: np.ndarray, rate_radps: float) -> np.ndarray:
+    """[N, 4, 4] odometry with the heading drift removed: R'_i = Rz(s (t_i − t_0)) R_i and the
+    position increments rotated by the drift at their midpoint (frame 0 unchanged)."""
+    if rate_radps == 0.0 or len(T_odom_body) == 0:
+        return T_odom_body
+    from stages.geometry import yaw_rotation
+
+    out = np.array(T_odom_body, np.float64, copy=True)
+    dt = stamp_s - stamp_s[0]
+    for i in range(len(out)):
+        out[i, :3, :3] = yaw_rotation(rate_radps * dt[i]) @ T_odom_body[i, :3, :3]
+        if i:
+            dp = T_odom_body[i, :3, 3] - T_odom_body[i - 1, :3, 3]
+            out[i, :3, 3] = out[i - 1, :3, 3] + yaw_rotation(rate_radps * 0.5 * (dt[i] + dt[i - 1])) @ dp
+    return out
+
+
 def anchor_from_detections(T_odom_body: np.ndarray, T_body_cam: np.ndarray, det: TagDetections,
                            k: int) -> np.ndarray:
     """T_world_odom [4, 4]: the medoid of the candidates of the first ``k`` detections,
@@ -144,15 +200,26 @@ class PoseGraph:
 
     def __init__(self, cfg: GraphSection, T_odom_body: np.ndarray, rel_cov_body: np.ndarray,
                  T_body_cam: np.ndarray, det: TagDetections, depth_m: np.ndarray | None = None,
-                 up_in_body: np.ndarray | None = None):
+                 up_in_body: np.ndarray | None = None, stamp_s: np.ndarray | None = None):
         """T_odom_body [N, 4, 4] EKF poses at the frames; rel_cov_body [N, 6, 6] covariance of
         T_{i-1}⁻¹ T_i (row 0 unused); det: tag detections; depth_m [N] body depth (depth
-        factors); up_in_body [N, 3] gravity-up direction in the body (gravity factors)."""
+        factors); up_in_body [N, 3] gravity-up direction in the body (gravity factors); stamp_s [N]
+        frame stamps [s] for the yaw-drift fit (default: the frame index, i.e. uniform frames)."""
         self.cfg = cfg
         self.N = len(T_odom_body)
         self.T_body_cam = np.asarray(T_body_cam, np.float64)
-        self.T_odom_body = T_odom_body
+        self.stamp_s = np.arange(self.N, dtype=np.float64) if stamp_s is None else np.asarray(stamp_s, np.float64)
         self.det = det
+        self.yaw_drift_radps = 0.0
+        if cfg.yaw_drift_correction and len(det.frame_index) > 0:
+            self.yaw_drift_radps = fit_yaw_drift(T_odom_body, self.T_body_cam, det, self.stamp_s,
+                                                 cfg.yaw_drift_min_span_s)
+            if self.yaw_drift_radps:
+                logger.info("graph: odometry heading drift %.5f rad/s (%.1f deg over the survey) removed",
+                            self.yaw_drift_radps,
+                            np.degrees(self.yaw_drift_radps * (self.stamp_s[-1] - self.stamp_s[0])))
+                T_odom_body = remove_yaw_drift(T_odom_body, self.stamp_s, self.yaw_drift_radps)
+        self.T_odom_body = T_odom_body
         self.depth_m = depth_m
         self.up_in_body = up_in_body
         self.anchored = len(det.frame_index) > 0
@@ -293,7 +360,8 @@ class PoseGraph:
         m2 = self.tag_mahalanobis2(values)
         T_world_odom = T[0] @ invert_T(self.T_body_cam) @ invert_T(self.T_odom_body[0])
         sol = GraphSolution(T, cov, sigma, T_world_odom, len(m2), m2 > cfg.outlier_chi2, m2, it, float(err0),
-                            float(graph.error(values)), time.perf_counter() - t0, self.anchored)
+                            float(graph.error(values)), time.perf_counter() - t0, self.anchored,
+                            self.yaw_drift_radps)
         logger.info("graph: %d poses, %d tag factors (%d beyond χ² %.1f), %d LM iterations, error %.3g -> %.3g, "
                     "%.2f s", self.N, sol.tag_factors, sol.outliers.sum(), cfg.outlier_chi2, it, sol.error_initial,
                     sol.error_final, sol.solve_s)

@@ -307,3 +307,42 @@ def test_depth_and_gravity_factors_run_and_do_not_hurt(nav):
                     detections(d), depth, up).solve()
     e_base, e_ext = rmse(base.T_world_cam, d.truth_T_world_cam), rmse(ext.T_world_cam, d.truth_T_world_cam)
     assert e_ext < 1.2 * e_base + 0.005, (e_base, e_ext)
+
+
+# -- long survey, moving start (tektite-like): unremoved z-gyro bias ------------------------
+@pytest.fixture(scope="module")
+def drifting():
+    """No static start, so the attitude stage removes no bias: the z-gyro bias makes the odometry
+    heading drift by radians, and the EKF's yaw sigma reaches radians too. Without the fixes:
+    EKF path +19 %, graph ATE 1.3 m with 62 % of the tag factors beyond χ²."""
+    d = make_nav_data(SynthConfig(radius_m=10.0, petals=8, seed=2, static_s=0.0, gyro_bias=(0.002, -0.0015, 0.008),
+                                  hfov_deg=60.0, vfov_deg=40.0))   # ~14 min, sparse tag sightings
+    att, r = run_nav(d)
+    return d, att, r
+
+
+def test_ekf_path_length_not_inflated_by_yaw_uncertainty(drifting):
+    """Regression (tektite: EKF path 611 m vs 333 m): updates must not kick the unobservable
+    yaw / horizontal position through linearisation-artefact cross-covariances."""
+    d, att, r = drifting
+    assert not att.static_start
+    assert np.sqrt(r.cov[-1, 2, 2]) > 1.0            # yaw sigma in radians: the hard case
+    a = ate(est_traj(d, r.T_odom_body @ T_BODY_CAM), truth_traj(d), "se3")
+    assert abs(a.path_length_m - a.ref_path_length_m) / a.ref_path_length_m < 0.03, (a.path_length_m,
+                                                                                      a.ref_path_length_m)
+
+
+def test_graph_removes_heading_drift(drifting):
+    """Regression (tektite: all tag factors rejected): the graph fits the heading drift to the
+    tag sightings, so the tag factors agree with the odometry and the solution is accurate."""
+    d, _, r = drifting
+    sol = PoseGraph(GraphSection(), r.T_odom_body, r.rel_cov, T_BODY_CAM, detections(d),
+                    stamp_s=d.frames["stamp_s"].to_numpy()).solve()
+    assert abs(sol.yaw_drift_radps + 0.008) < 0.001, sol.yaw_drift_radps
+    ref = truth_traj(d)
+    a_graph = ate(est_traj(d, sol.T_world_cam), ref, "se3")
+    a_ekf = ate(est_traj(d, r.T_odom_body @ T_BODY_CAM), ref, "se3")
+    assert a_graph.ate_rmse_m < a_ekf.ate_rmse_m and a_graph.ate_rmse_m < 0.1, (a_graph.ate_rmse_m, a_ekf.ate_rmse_m)
+    assert abs(a_graph.path_length_m - a_graph.ref_path_length_m) / a_graph.ref_path_length_m < 0.03
+    assert sol.outliers.mean() < 0.05
+    assert uncertainty_distance_spearman(sol.sigma_pos_m, sol.T_world_cam[:, :3, 3]) > 0.5

@@ -149,7 +149,7 @@ def build_pose_graph(cfg: graph_alg.GraphSection, ingest: Manifest, ekf_m: Manif
         j = np.clip(np.searchsorted(a["stamp_s"].to_numpy(), odo["stamp_s"].to_numpy()), 0, len(a) - 1)
         up = quat_wxyz_to_matrix(a[["qw", "qx", "qy", "qz"]].to_numpy(float)[j])[:, 2, :]
     pg = graph_alg.PoseGraph(cfg, _poses(odo), rel, _extrinsic(survey, "camera"),
-                             tag_detections(det_df, frames), depth, up)
+                             tag_detections(det_df, frames), depth, up, odo["stamp_s"].to_numpy(float))
     return pg, odo
 
 
@@ -168,7 +168,8 @@ def graph(out: Path, cfg: graph_alg.GraphSection, ingest: Manifest, ekf: Manifes
     return {"poses": int(pg.N), "tag_factors": sol.tag_factors, "outliers_rejected": int(sol.outliers.sum()),
             "solve_s": round(sol.solve_s, 3), "iterations": sol.iterations, "anchored": sol.anchored,
             "error_initial": round(sol.error_initial, 3), "error_final": round(sol.error_final, 3),
-            "kernel": cfg.robust_kernel, "mean_sigma_pos_m": round(float(np.nanmean(sol.sigma_pos_m)), 4)}
+            "kernel": cfg.robust_kernel, "yaw_drift_radps": round(sol.yaw_drift_radps, 6),
+            "mean_sigma_pos_m": round(float(np.nanmean(sol.sigma_pos_m)), 4)}
 
 
 # -- evaluate_trajectory ------------------------------------------------------------------
