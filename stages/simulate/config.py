@@ -188,6 +188,10 @@ class ReferenceConfig(Section):
 
     pose_noise_m: float = Field(0.01, ge=0)  # [m] position noise of the reference poses
     pose_noise_deg: float = Field(0.1, ge=0)  # [deg] rotation noise
+    # [frames] correlation length of the position noise: a bundle-adjusted reference
+    # (Metashape/COLMAP) errs smoothly along the path, not independently per frame;
+    # white noise of 1 cm per frame would add ~5 % to the path length at 3 Hz. 0 = white.
+    pose_noise_corr_frames: float = Field(30.0, ge=0)
     points: int = Field(20000, ge=0)  # 3D points sampled on the seafloor
     point_noise_m: float = Field(0.015, ge=0)  # [m] point noise (≈1-2 cm)
     obs_noise_px: float = Field(0.3, ge=0)  # [px] 2D observation noise

@@ -114,5 +114,11 @@ def noisy_poses(T_world_cam: np.ndarray, cfg: ReferenceConfig, rng: np.random.Ge
     """Reference poses [F, 4, 4]: truth with position noise and a small rotation perturbation."""
     out = T_world_cam.copy()
     out[:, :3, :3] = T_world_cam[:, :3, :3] @ small_rotation_noise(rng, len(out), np.deg2rad(cfg.pose_noise_deg))
-    out[:, :3, 3] += rng.normal(0, cfg.pose_noise_m, (len(out), 3))
+    noise = rng.normal(0, 1.0, (len(out), 3))
+    if cfg.pose_noise_corr_frames > 0 and len(out) > 1:
+        from scipy.ndimage import gaussian_filter1d
+
+        noise = gaussian_filter1d(noise, cfg.pose_noise_corr_frames, axis=0, mode="nearest")
+        noise /= max(float(noise.std()), 1e-12)       # keep the configured std per axis
+    out[:, :3, 3] += cfg.pose_noise_m * noise
     return out
