@@ -21,6 +21,12 @@ from typing import Any, Callable, Iterable
 
 _CHUNK = 1 << 20
 PROJECT_PACKAGES = ("flows", "stages", "storage")
+# The caching and orchestration machinery: it decides *whether* a stage runs, never what
+# the stage computes, so a change in it must not invalidate every artifact of a survey.
+INFRASTRUCTURE = frozenset({
+    "flows", "flows.stage", "flows._prefect", "flows.runs", "flows.progress",
+    "storage", "storage.store", "storage.hashing", "storage.errors", "storage.config_base",
+})
 
 
 def sha256_bytes(data: bytes) -> str:
@@ -182,7 +188,7 @@ def _module_closure(name: str, roots: tuple[str, ...]) -> tuple[str, ...]:
         if n in seen:
             continue
         mod = sys.modules.get(n)
-        if mod is None or not _is_project_module(mod, roots):
+        if mod is None or not _is_project_module(mod, roots) or (n in INFRASTRUCTURE and n != name):
             continue
         seen.add(n)
         todo.extend(_referenced_modules(mod, roots) - seen)

@@ -94,3 +94,16 @@ def test_code_fingerprint_ignores_import_history():
                            env={**__import__("os").environ, "PYTHONPATH": f"{ROOT / 'tests'}:{ROOT}"}).stdout
             for mode in ("less", "more")]
     assert outs[0] and outs[0] == outs[1]
+
+
+def test_fingerprint_covers_algorithms_not_machinery():
+    import sys as _sys
+
+    import toyflow  # noqa: F401
+    from storage.hashing import _module_closure, PROJECT_PACKAGES
+
+    import flows.nodes.ingest  # noqa: F401
+
+    closure = _module_closure("flows.nodes.ingest", tuple(sorted(PROJECT_PACKAGES)))
+    assert "stages.ingest" in closure and "storage.survey" in closure and "storage.formats" in closure
+    assert not {"flows.stage", "flows._prefect", "storage.store"} & set(closure)
