@@ -38,7 +38,10 @@ def configure(home: str | os.PathLike | None = None) -> Path:
     os.environ["PREFECT_HOME"] = str(home)
     for k, v in _QUIET.items():
         os.environ.setdefault(k, v)
-    for name in ("prefect", "prefect.events", "prefect._internal", "uvicorn", "httpx", "docket"):
+    # asyncio: the temporary server's message consumers are cancelled at interpreter exit
+    # and asyncio reports it as an unretrieved exception (seen intermittently here).
+    for name in ("prefect", "prefect.events", "prefect._internal", "prefect.server", "uvicorn", "httpx",
+                 "docket", "asyncio"):
         logging.getLogger(name).setLevel(logging.ERROR)
     return home
 
