@@ -40,9 +40,10 @@ def configure(home: str | os.PathLike | None = None) -> Path:
         os.environ.setdefault(k, v)
     # asyncio: the temporary server's message consumers are cancelled at interpreter exit
     # and asyncio reports it as an unretrieved exception (seen intermittently here).
-    for name in ("prefect", "prefect.events", "prefect._internal", "prefect.server", "uvicorn", "httpx",
-                 "docket", "asyncio"):
+    for name in ("prefect", "prefect.events", "prefect._internal", "uvicorn", "httpx", "docket"):
         logging.getLogger(name).setLevel(logging.ERROR)
+    for name in ("prefect.server", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
     return home
 
 
