@@ -2,17 +2,10 @@
 from __future__ import annotations
 
 import numpy as np
+
+# One implementation of the shared SO(3)/SE(3) conversions, re-exported for the simulator.
+from stages.geometry import invert_T, make_T, matrix_to_quat_wxyz, quat_wxyz_to_matrix  # noqa: F401
 from scipy.spatial.transform import Rotation
-
-
-def quat_wxyz_to_matrix(q_wxyz) -> np.ndarray:  # [..., 4] -> [..., 3, 3]
-    q = np.asarray(q_wxyz, dtype=np.float64)
-    return Rotation.from_quat(q[..., [1, 2, 3, 0]]).as_matrix()
-
-
-def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:  # [..., 3, 3] -> [..., 4], w >= 0
-    q = Rotation.from_matrix(R).as_quat()[..., [3, 0, 1, 2]]
-    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
 
 
 def euler_zyx_to_matrix(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
@@ -36,21 +29,6 @@ def euler_zyx_rates_to_body_omega(pitch, roll, yaw_dot, pitch_dot, roll_dot) -> 
         ],
         axis=-1,
     )
-
-
-def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:  # [...,3,3], [...,3] -> [...,4,4]
-    T = np.zeros(R.shape[:-2] + (4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = t
-    T[..., 3, 3] = 1.0
-    return T
-
-
-def invert_T(T: np.ndarray) -> np.ndarray:  # [..., 4, 4]
-    R = T[..., :3, :3]
-    t = T[..., :3, 3]
-    Rt = np.swapaxes(R, -1, -2)
-    return make_T(Rt, -np.einsum("...ij,...j->...i", Rt, t))
 
 
 def small_rotation_noise(rng: np.random.Generator, n: int, std_rad: float) -> np.ndarray:
