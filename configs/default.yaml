@@ -124,7 +124,7 @@ monodepth:                     # metric depth: reference cloud -> pseudo-GT -> f
   batch_size:             4         # frames per step
   lr_encoder:             5e-06     # AdamW lr of a pretrained encoder (DA-V2 metric recipe)
   lr_head_factor:         10.0      # decoder/head lr = this × lr_encoder (DA-V2 metric recipe)
-  lr_random_init:         0.001     # AdamW lr of every parameter of a random-init model (no pretrained features to keep)
+  lr_random_init:         0.0001    # AdamW lr of every parameter of a random-init model (no pretrained features to keep); 1e-3 collapses it to a constant map
   weight_decay:           0.01      # AdamW weight decay (DA-V2)
   silog_lambda:           0.5       # SiLog variance weight λ (Eigen et al. 2014; DA-V2 uses 0.5)
   val_fraction:           0.2       # fraction of frames held out for validation / evaluation

@@ -38,7 +38,7 @@ class MonodepthSection(Section):
     batch_size: int = Field(4, ge=1)  # frames per step
     lr_encoder: float = Field(5e-6, gt=0)  # AdamW lr of a pretrained encoder (DA-V2 metric recipe)
     lr_head_factor: float = Field(10.0, gt=0)  # decoder/head lr = this × lr_encoder (DA-V2 metric recipe)
-    lr_random_init: float = Field(1e-3, gt=0)  # AdamW lr of every parameter of a random-init model (no pretrained features to keep)
+    lr_random_init: float = Field(1e-4, gt=0)  # AdamW lr of every parameter of a random-init model (no pretrained features to keep); 1e-3 kills the head's ReLUs within an epoch and the model collapses to a constant map
     weight_decay: float = Field(0.01, ge=0)  # AdamW weight decay (DA-V2)
     silog_lambda: float = Field(0.5, ge=0, le=1)  # SiLog variance weight λ (Eigen et al. 2014; DA-V2 uses 0.5)
     val_fraction: float = Field(0.2, gt=0, lt=1)  # fraction of frames held out for validation / evaluation
