@@ -63,18 +63,11 @@ def make_scene(width: int, height: int, n: int, seed: int = 0):
     return gs, cam, torch.eye(4), torch.tensor([0.05, 0.25, 0.35])
 
 
-def _vm_hwm_kb() -> int:
+def _proc_status_kb(field: str) -> int:
+    """A memory figure of this process from /proc/self/status (VmHWM, VmRSS) [kB]."""
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1])
-    return 0
-
-
-def _vm_rss_kb() -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1])
     return 0
 
@@ -91,7 +84,7 @@ def time_case(backend: str, width: int, height: int, n: int, repeats: int) -> di
     T_target[0, 3] += 0.01
     with torch.no_grad():
         target = render(gs, cam, T_target, bg, backend=backend).color
-    base = _vm_rss_kb()
+    base = _proc_status_kb("VmRSS")
     params = [t.clone().requires_grad_(True) for t in gs]
     pose = torch.zeros(6, requires_grad=True)
 
@@ -115,7 +108,7 @@ def time_case(backend: str, width: int, height: int, n: int, repeats: int) -> di
         t0 = time.perf_counter()
         fwd_bwd()
         fb_ms.append(1e3 * (time.perf_counter() - t0))
-    peak = _vm_hwm_kb() - base
+    peak = _proc_status_kb("VmHWM") - base
     return {
         "backend": backend, "width": width, "height": height, "gaussians": n,
         "forward_ms": round(statistics.median(f_ms), 2),

@@ -22,7 +22,7 @@ from stages.rectify import RectifySection
 from stages.ekf import EkfSection
 from stages.evaluate_trajectory import EvaluateTrajectorySection
 from stages.graph import GraphSection
-from storage.config_base import Section, format_validation_error
+from storage.config_base import Section, format_validation_error, read_yaml_mapping
 from storage.errors import ConfigError
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
@@ -67,13 +67,7 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
         source = str(path)
         if not path.is_file():
             raise ConfigError(f"config file {path} not found (see configs/default.yaml for every knob)")
-        try:
-            loaded = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"config file {path} is not valid YAML: {e}") from e
-        if not isinstance(loaded, dict):
-            raise ConfigError(f"config file {path} must be a mapping of sections, got {type(loaded).__name__}")
-        data = loaded
+        data = read_yaml_mapping(path, ConfigError, "config file", "a mapping of sections")
     data = apply_overrides(data, overrides)
     try:
         return ReefMapConfig.model_validate(data)

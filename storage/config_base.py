@@ -7,6 +7,8 @@ error into one message naming the key, the value and what is allowed.
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 
@@ -29,3 +31,16 @@ def format_validation_error(err: ValidationError, prefix: str = "", source: str 
         lines.append(f"{key}: got {val!r}; {msg}")
     where = f" in {source}" if source else ""
     return f"invalid configuration{where}:\n" + "\n".join(f"  - {l}" for l in lines)
+
+
+def read_yaml_mapping(path: Path, error: type[Exception], what: str, expected: str = "a mapping") -> dict:
+    """The mapping in a YAML file (empty file = {}); ``error`` names the file otherwise."""
+    import yaml
+
+    try:
+        loaded = yaml.safe_load(Path(path).read_text()) or {}
+    except yaml.YAMLError as e:
+        raise error(f"{what} {path} is not valid YAML: {e}") from e
+    if not isinstance(loaded, dict):
+        raise error(f"{what} {path} must be {expected}, got {type(loaded).__name__}")
+    return loaded

@@ -20,7 +20,7 @@ from typing import Literal
 import yaml
 from pydantic import Field, ValidationError, model_validator
 
-from storage.config_base import Section, format_validation_error
+from storage.config_base import Section, format_validation_error, read_yaml_mapping
 from storage.errors import SimulationError
 
 PRESET_DIR = Path(__file__).resolve().parents[2] / "configs" / "presets"
@@ -266,12 +266,7 @@ def load_preset(name: str, overrides: dict[str, object] | None = None) -> Simula
     path = PRESET_DIR / f"{name}.yaml"
     if not path.is_file():
         raise SimulationError(f"unknown simulator preset {name!r}; available: {', '.join(available_presets())}")
-    try:
-        tree = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise SimulationError(f"preset {path} is not valid YAML: {e}") from e
-    if not isinstance(tree, dict):
-        raise SimulationError(f"preset {path} must be a mapping, got {type(tree).__name__}")
+    tree = read_yaml_mapping(path, SimulationError, "preset")
     for key, value in (overrides or {}).items():
         _set_dotted(tree, key, value, SimulateConfig)
     try:
