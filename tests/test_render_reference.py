@@ -138,3 +138,19 @@ def test_se3_exp_is_a_rigid_transform_and_matches_first_order(phi_scale):
     if phi_scale > 0:
         ang = torch.arccos(((torch.trace(R) - 1) / 2).clamp(-1, 1))
         torch.testing.assert_close(ang, xi[3:].norm(), atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-6, 1e-2, 0.5, 2.0])
+def test_se3_exp_matches_the_closed_form_of_the_navigation_stages(scale):
+    """The renderer's matrix-exponential Exp equals stages.geometry's Rodrigues form
+    (itself checked against gtsam.Pose3.Expmap, GTSAM's order [phi, rho]), from tiny to
+    large rotations."""
+    import numpy as np
+
+    from stages.geometry import se3_exp as se3_exp_np
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        xi = rng.normal(size=6) * scale
+        got = se3_exp(torch.from_numpy(xi)).numpy()
+        np.testing.assert_allclose(got, se3_exp_np(np.r_[xi[3:], xi[:3]]), atol=1e-11, rtol=0)

@@ -129,6 +129,244 @@ AI vf vrcp(vf x) {
 AI vf vrcp(vf x) { return 1.f / x; }
 #endif
 
+// ---------------------------------------------------------------- projection -----------
+// EWA projection of 16 Gaussians per vector (model and citations: render_cpu.cpp
+// project_forward). Same expression order as reference.project_reference and no FMA
+// contraction, and IEEE division / sqrt are exactly rounded in every lane, so the result is
+// bit-identical to the scalar formulas (and to the reference on the same inputs).
+AI vf vsqrt(vf x) {
+#if REEF_ISA == 512
+  return (vf)_mm512_sqrt_ps((__m512)x);
+#elif REEF_ISA == 2
+  vf8 a = (vf8)_mm256_sqrt_ps((__m256)lo8(x)), b = (vf8)_mm256_sqrt_ps((__m256)hi8(x));
+  return __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+#else
+  vf r;
+  for (int l = 0; l < 16; ++l) r[l] = __builtin_sqrtf(x[l]);
+  return r;
+#endif
+}
+// clampf of render_cpu.cpp lane-wise: x < lo ? lo : (x > hi ? hi : x) (NaN stays NaN)
+AI vf vclamp(vf x, float lo, float hi) {
+  return x < lo ? vsplat(lo) : (x > hi ? vsplat(hi) : x);
+}
+// ffloor / fceil of render_cpu.cpp lane-wise (exact for |x| < 1e9)
+AI vf vfloor(vf x) {
+  x = vclamp(x, -1e9f, 1e9f);
+  vf f = __builtin_convertvector(__builtin_convertvector(x, vi), vf);
+  return x < f ? f - 1.f : f;
+}
+AI vf vceil(vf x) {
+  x = vclamp(x, -1e9f, 1e9f);
+  vf f = __builtin_convertvector(__builtin_convertvector(x, vi), vf);
+  return x > f ? f + 1.f : f;
+}
+
+struct ProjIn {  // the 16 Gaussians i0 .. i0 + n - 1 (lanes >= n repeat Gaussian i0)
+  vf mx, my, mz, sc;
+};
+AI void load_means(const float* m, const float* s2, long i0, int n, ProjIn& in) {
+  for (int l = 0; l < 16; ++l) {
+    long i = i0 + (l < n ? l : 0);
+    in.mx[l] = m[3 * i]; in.my[l] = m[3 * i + 1]; in.mz[l] = m[3 * i + 2];
+    in.sc[l] = s2[i];
+  }
+}
+
+void project_fwd(const float* m, const float* s2, const float* r, const float* tt,
+                 const ProjCam& k, long lo, long hi, float* o2, float* oc, float* od,
+                 int* orad) {
+  const float tiles_x = (float)((k.W + TILE - 1) / TILE);
+  const float tiles_y = (float)((k.H + TILE - 1) / TILE);
+  for (long i0 = lo; i0 < hi; i0 += 16) {
+    const int n = hi - i0 < 16 ? (int)(hi - i0) : 16;
+    ProjIn in;
+    load_means(m, s2, i0, n, in);
+    vf x = r[0] * in.mx + r[1] * in.my + r[2] * in.mz + tt[0];
+    vf y = r[3] * in.mx + r[4] * in.my + r[5] * in.mz + tt[1];
+    vf z = r[6] * in.mx + r[7] * in.my + r[8] * in.mz + tt[2];
+    vi ok = (z >= k.near_) & (z <= k.far_);
+    vf xz = x / z, yz = y / z;
+    vf a = vclamp(xz, -k.lxn, k.lxp), b = vclamp(yz, -k.lyn, k.lyp);
+    vf u = k.fx * xz + k.cx, v = k.fy * yz + k.cy;
+    vf kk = in.sc / (z * z);
+    vf sxx = kk * k.fx2 * (1.f + a * a) + 0.3f;
+    vf sxy = kk * k.fx * k.fy * a * b;
+    vf syy = kk * k.fy2 * (1.f + b * b) + 0.3f;
+    vf det = sxx * syy - sxy * sxy;
+    vf cA = syy / det, cB = -sxy / det, cC = sxx / det;
+    vf mid = 0.5f * (sxx + syy);
+    vf e = mid * mid - det;
+    vf lam = mid + vsqrt(e < 0.1f ? vsplat(0.1f) : e);  // std::max(e, 0.1f)
+    vf rad = vceil(3.f * vsqrt(lam));
+    vf x0 = vclamp(vfloor((u - rad) / TILE), 0.f, tiles_x);
+    vf x1 = vclamp(vceil((u + rad) / TILE), 0.f, tiles_x);
+    vf y0 = vclamp(vfloor((v - rad) / TILE), 0.f, tiles_y);
+    vf y1 = vclamp(vceil((v + rad) / TILE), 0.f, tiles_y);
+    vi on = (x1 > x0) & (y1 > y0);
+    vi radi = __builtin_convertvector(rad, vi);
+    for (int l = 0; l < n; ++l) {
+      long i = i0 + l;
+      bool in_range = ok[l] != 0;
+      o2[2 * i] = in_range ? u[l] : 0.f; o2[2 * i + 1] = in_range ? v[l] : 0.f;
+      oc[3 * i] = in_range ? cA[l] : 0.f; oc[3 * i + 1] = in_range ? cB[l] : 0.f;
+      oc[3 * i + 2] = in_range ? cC[l] : 0.f;
+      od[i] = in_range ? z[l] : 0.f;
+      orad[i] = (in_range && on[l]) ? radi[l] : 0;
+    }
+  }
+}
+
+// Chain rule of project_fwd for Gaussians [lo, hi); adds dL/dR (9, row-major) and dL/dt
+// (3) into acc (double, summed per 16-Gaussian chunk in float first).
+void project_bwd(const float* m, const float* s2, const float* r, const float* tt,
+                 const ProjCam& k, long lo, long hi, const float* g2, const float* gc,
+                 const float* gz, float* gm, float* gl, double* acc) {
+  const float fx2 = k.fx2, fy2 = k.fy2, fxy = k.fx * k.fy;
+  for (long i0 = lo; i0 < hi; i0 += 16) {
+    const int n = hi - i0 < 16 ? (int)(hi - i0) : 16;
+    ProjIn in;
+    load_means(m, s2, i0, n, in);
+    vf gA, gB, gC, gu, gv, gzz0;
+    vi lane_ok;
+    for (int l = 0; l < 16; ++l) {
+      long i = i0 + (l < n ? l : 0);
+      gA[l] = gc[3 * i]; gB[l] = gc[3 * i + 1]; gC[l] = gc[3 * i + 2];
+      gu[l] = g2[2 * i]; gv[l] = g2[2 * i + 1]; gzz0[l] = gz[i];
+      lane_ok[l] = l < n ? -1 : 0;
+    }
+    vf x = r[0] * in.mx + r[1] * in.my + r[2] * in.mz + tt[0];
+    vf y = r[3] * in.mx + r[4] * in.my + r[5] * in.mz + tt[1];
+    vf z = r[6] * in.mx + r[7] * in.my + r[8] * in.mz + tt[2];
+    vi nonzero = (gA != 0.f) | (gB != 0.f) | (gC != 0.f) | (gu != 0.f) | (gv != 0.f) |
+                 (gzz0 != 0.f);
+    vi ok = lane_ok & (z >= k.near_) & (z <= k.far_) & nonzero;
+    vf xz = x / z, yz = y / z;
+    vi ina = (xz >= -k.lxn) & (xz <= k.lxp), inb = (yz >= -k.lyn) & (yz <= k.lyp);
+    vf a = vclamp(xz, -k.lxn, k.lxp), b = vclamp(yz, -k.lyn, k.lyp);
+    vf kk = in.sc / (z * z);
+    vf sxx = kk * fx2 * (1.f + a * a) + 0.3f;
+    vf sxy = kk * k.fx * k.fy * a * b;
+    vf syy = kk * fy2 * (1.f + b * b) + 0.3f;
+    vf det = sxx * syy - sxy * sxy;
+    vf idet = 1.f / det;
+    // conic = (syy, -sxy, sxx) / det
+    vf gdet = -(gA * syy - gB * sxy + gC * sxx) * idet * idet;
+    vf gsxx = gC * idet + gdet * syy;
+    vf gsyy = gA * idet + gdet * sxx;
+    vf gsxy = -gB * idet - 2.f * gdet * sxy;
+    vf gk = gsxx * fx2 * (1.f + a * a) + gsxy * fxy * a * b + gsyy * fy2 * (1.f + b * b);
+    vf ga = gsxx * kk * fx2 * 2.f * a + gsxy * kk * fxy * b;
+    vf gb = gsyy * kk * fy2 * 2.f * b + gsxy * kk * fxy * a;
+    vf gls = gk / (z * z);                              // k = scale2 / z^2
+    vf gxz = k.fx * gu + (ina ? ga : vf{});             // u = fx x/z + cx; a = clamp(x/z)
+    vf gyz = k.fy * gv + (inb ? gb : vf{});
+    vf gzz = gzz0 - 2.f * kk / z * gk - (gxz * xz + gyz * yz) / z;
+    vf gx = gxz / z, gy = gyz / z;
+    gx = ok ? gx : vf{}; gy = ok ? gy : vf{}; gzz = ok ? gzz : vf{}; gls = ok ? gls : vf{};
+    vf gmx = r[0] * gx + r[3] * gy + r[6] * gzz;  // R^T g_p
+    vf gmy = r[1] * gx + r[4] * gy + r[7] * gzz;
+    vf gmz = r[2] * gx + r[5] * gy + r[8] * gzz;
+    for (int l = 0; l < n; ++l) {
+      long i = i0 + l;
+      gm[3 * i] = gmx[l]; gm[3 * i + 1] = gmy[l]; gm[3 * i + 2] = gmz[l]; gl[i] = gls[l];
+    }
+    // dL/dR = sum g_p m^T, dL/dt = sum g_p (lanes >= n and culled lanes carry g_p = 0)
+    const vf gp[3] = {gx, gy, gzz};
+    const vf mm[3] = {in.mx, in.my, in.mz};
+    for (int row = 0; row < 3; ++row) {
+      for (int col = 0; col < 3; ++col) acc[3 * row + col] += (double)hsum(gp[row] * mm[col]);
+      acc[9 + row] += (double)hsum(gp[row]);
+    }
+  }
+}
+
+// ---------------------------------------------------------------- culling ---------------
+// ln(x) for positive normal x: Cephes logf (x = m 2^e, m in [sqrt(1/2), sqrt(2)), degree-8
+// polynomial in m - 1), ~1 ulp. Only used for the conservative cull bound below.
+AI vf vlog(vf x) {
+  vi bits = (vi)x;
+  vi e = ((bits >> 23) & 0xff) - 126;
+  vf m = (vf)((bits & (int)0x807fffff) | 0x3f000000);  // [0.5, 1)
+  vi small = m < 0.707106781186547524f;
+  vf fe = __builtin_convertvector(e, vf);
+  fe = small ? fe - 1.f : fe;
+  m = small ? m + m - 1.f : m - 1.f;
+  vf z = m * m;
+  vf y = vsplat(7.0376836292E-2f);
+  y = y * m - 1.1514610310E-1f;
+  y = y * m + 1.1676998740E-1f;
+  y = y * m - 1.2420140846E-1f;
+  y = y * m + 1.4249322787E-1f;
+  y = y * m - 1.6668057665E-1f;
+  y = y * m + 2.0000714765E-1f;
+  y = y * m - 2.4999993993E-1f;
+  y = y * m + 3.3333331174E-1f;
+  y = y * m * z;
+  y = y - 2.12194440e-4f * fe;
+  y = y - 0.5f * z;
+  return m + y + 0.693359375f * fe;
+}
+
+// Step 1 of raster_forward for Gaussians [lo, hi), 16 per vector: which are kept, and
+// each kept one's packed record rec[i * PK] (layout PK in render_cpu.cpp; slots 14 / 15
+// hold the tile rectangle x0 | x1 << 16 and y0 | y1 << 16 as int bits).
+// Tile rectangle = the 3-sigma rect (reference.tile_rects) intersected with the box where
+// alpha >= 1/255 can hold: o exp(-q/2) >= 1/255 <=> q <= qmax = 2 ln(255 o), whose ellipse
+// has half-widths sqrt(qmax Sigma_xx), sqrt(qmax Sigma_yy); widened by 0.1 % + 0.01 px so
+// the cull stays conservative under the ~1 ulp error of vlog (exact cull otherwise).
+// Block cull data (build_block_lists): q(d) >= lmin |d|^2 with lmin the smallest eigenvalue
+// of the conic (shrunk by 1e-4 of its scale), against qcut = qmax + 1 % (+ 1e-3).
+void cull_pack(const float* m2, const float* cn, const float* op, const float* cl,
+               const float* dp, const int* rd, long lo, long hi, int tiles_x, int tiles_y,
+               float* rec, unsigned char* keep) {
+  const float tx = (float)tiles_x, ty = (float)tiles_y;
+  for (long i0 = lo; i0 < hi; i0 += 16) {
+    const int n = hi - i0 < 16 ? (int)(hi - i0) : 16;
+    vf u, v, A, B, C, o, r;
+    vi rdi;
+    for (int l = 0; l < 16; ++l) {
+      long i = i0 + (l < n ? l : 0);
+      u[l] = m2[2 * i]; v[l] = m2[2 * i + 1];
+      A[l] = cn[3 * i]; B[l] = cn[3 * i + 1]; C[l] = cn[3 * i + 2];
+      o[l] = op[i]; rdi[l] = rd[i];
+    }
+    r = __builtin_convertvector(rdi, vf);
+    vi ok = (rdi > 0) & (o >= ALPHA_MIN_F);
+    vf qmax = 2.f * vlog(ok ? 255.f * o : vsplat(1.f));
+    vf idet = 1.f / (A * C - B * B);
+    vf qx = qmax * C * idet, qy = qmax * A * idet;
+    vf e_x = vsqrt(qx > 0.f ? qx : vf{}) * 1.001f + 0.01f;  // std::max(0, q): NaN -> 0
+    vf e_y = vsqrt(qy > 0.f ? qy : vf{}) * 1.001f + 0.01f;
+    vf x0 = vclamp(vfloor((u - r) / TILE), 0.f, tx);
+    vf x1 = vclamp(vceil((u + r) / TILE), 0.f, tx);
+    vf y0 = vclamp(vfloor((v - r) / TILE), 0.f, ty);
+    vf y1 = vclamp(vceil((v + r) / TILE), 0.f, ty);
+    x0 = vmax(x0, vclamp(vfloor((u - e_x - 0.5f) / TILE), 0.f, tx));
+    x1 = vmin(x1, vclamp(vfloor((u + e_x - 0.5f) / TILE) + 1.f, 0.f, tx));
+    y0 = vmax(y0, vclamp(vfloor((v - e_y - 0.5f) / TILE), 0.f, ty));
+    y1 = vmin(y1, vclamp(vfloor((v + e_y - 0.5f) / TILE) + 1.f, 0.f, ty));
+    ok &= (x1 > x0) & (y1 > y0);
+    vf mid = 0.5f * (A + C), hd = 0.5f * (A - C);
+    vf lmin = mid - vsqrt(hd * hd + B * B) - 1e-4f * vmax(mid, -mid);
+    lmin = lmin > 0.f ? lmin : vf{};
+    vf qcut = qmax * 1.01f + 1e-3f;
+    vi rx = __builtin_convertvector(x0, vi) | (__builtin_convertvector(x1, vi) << 16);
+    vi ry = __builtin_convertvector(y0, vi) | (__builtin_convertvector(y1, vi) << 16);
+    vf rxf = (vf)rx, ryf = (vf)ry;
+    for (int l = 0; l < n; ++l) {
+      long i = i0 + l;
+      keep[i] = ok[l] ? 1 : 0;
+      if (!ok[l]) continue;
+      float* g = rec + i * PK;
+      g[0] = u[l]; g[1] = v[l]; g[2] = A[l]; g[3] = B[l]; g[4] = C[l]; g[5] = o[l];
+      g[6] = cl[3 * i]; g[7] = cl[3 * i + 1]; g[8] = cl[3 * i + 2]; g[9] = dp[i];
+      g[10] = e_x[l]; g[11] = e_y[l]; g[12] = qcut[l]; g[13] = lmin[l];
+      g[14] = rxf[l]; g[15] = ryf[l];
+    }
+  }
+}
+
 // Copies the tile's K packed Gaussians (scattered over the depth-sorted array) into the
 // contiguous scratch lpk, so the block loops below read them from L1/L2 by local index.
 static void gather_tile(const float* pk, const int* tl, int K, float* lpk) {

@@ -5,6 +5,7 @@
 #include <torch/extension.h>
 #include <omp.h>
 #include <immintrin.h>
+#include <malloc.h>
 
 #include <algorithm>
 #include <cmath>
@@ -21,13 +22,20 @@ typedef float vf __attribute__((vector_size(64)));  // 16 lanes = one 4x4 pixel 
 typedef int vi __attribute__((vector_size(64)));
 typedef float vfu __attribute__((vector_size(64), aligned(4)));  // unaligned access
 
-#define PK 16  // packed Gaussian: u v A B C opacity r g b z ex ey qcut lmin - - (64 B)
+#define PK 16  // packed Gaussian: u v A B C opacity r g b z ex ey qcut lmin rect rect (64 B)
 #define NG 16  // gradient slot: u v A B C opacity r g b z, padded to one vector
 #define ALPHA_MAX_F 0.99f
 #define ALPHA_MIN_F (1.0f / 255.0f)
 #define T_MIN_F 1e-4f
 #define TILE 16
 #define BLK_CAP 6  // block-list ints reserved per (Gaussian, tile) pair (16 = worst case)
+
+// Camera constants of the projection (plain struct: shared by every kernel variant).
+struct ProjCam {
+  float fx, fy, cx, cy, near_, far_, fx2, fy2;  // fx2 = fx^2 rounded once, as in Python
+  int W, H;
+  float lxp, lxn, lyp, lyn;  // FOV clamp limits of x/z, y/z (gsplat _persp_proj)
+};
 
 #if defined(__x86_64__) || defined(__i386__)
 #define REEF_X86 1
@@ -55,6 +63,13 @@ namespace {
 
 typedef void (*tile_fwd_t)(const float*, const int*, int, int, int, int, int, const float*,
                            float*, float*, float*, float*, int*, int*, int*, float*);
+typedef void (*proj_fwd_t)(const float*, const float*, const float*, const float*,
+                           const ProjCam&, long, long, float*, float*, float*, int*);
+typedef void (*proj_bwd_t)(const float*, const float*, const float*, const float*,
+                           const ProjCam&, long, long, const float*, const float*,
+                           const float*, float*, float*, double*);
+typedef void (*cull_t)(const float*, const float*, const float*, const float*, const float*,
+                       const int*, long, long, int, int, float*, unsigned char*);
 typedef void (*tile_bwd_t)(const float*, const int*, int, int, int, int, int, const float*,
                            const float*, const float*, const float*, const float*, const int*,
                            float*, const int*, const int*, float*);
@@ -62,6 +77,9 @@ typedef void (*tile_bwd_t)(const float*, const int*, int, int, int, int, int, co
 struct Kernels {
   tile_fwd_t fwd;
   tile_bwd_t bwd;
+  proj_fwd_t pfwd;
+  proj_bwd_t pbwd;
+  cull_t cull;
   std::string name;
 };
 
@@ -73,11 +91,14 @@ Kernels pick(const std::string& want) {
   bool has2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
               __builtin_cpu_supports("bmi2");
   if ((want == "auto" || want == "avx512") && has512)
-    return {k_avx512::tile_forward, k_avx512::tile_backward, "avx512"};
+    return {k_avx512::tile_forward, k_avx512::tile_backward, k_avx512::project_fwd,
+            k_avx512::project_bwd, k_avx512::cull_pack, "avx512"};
   if ((want == "auto" || want == "avx512" || want == "avx2") && has2)
-    return {k_avx2::tile_forward, k_avx2::tile_backward, "avx2"};
+    return {k_avx2::tile_forward, k_avx2::tile_backward, k_avx2::project_fwd,
+            k_avx2::project_bwd, k_avx2::cull_pack, "avx2"};
 #endif
-  return {k_generic::tile_forward, k_generic::tile_backward, "generic"};
+  return {k_generic::tile_forward, k_generic::tile_backward, k_generic::project_fwd,
+            k_generic::project_bwd, k_generic::cull_pack, "generic"};
 }
 
 Kernels g_kernels = pick("auto");
@@ -103,15 +124,9 @@ inline float fceil(float x) {
 
 inline float clampf(float x, float lo, float hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
-struct Cam {
-  float fx, fy, cx, cy, near_, far_, fx2, fy2;  // fx2 = fx^2 rounded once, as in Python
-  int W, H;
-  float lxp, lxn, lyp, lyn;  // FOV clamp limits of x/z, y/z (gsplat _persp_proj)
-};
-
-Cam make_cam(std::vector<double> c) {
+ProjCam make_cam(std::vector<double> c) {
   // c = fx fy cx cy width height near far
-  Cam k;
+  ProjCam k;
   k.fx = c[0]; k.fy = c[1]; k.cx = c[2]; k.cy = c[3];
   k.W = (int)c[4]; k.H = (int)c[5]; k.near_ = c[6]; k.far_ = c[7];
   k.fx2 = (float)(c[0] * c[0]); k.fy2 = (float)(c[1] * c[1]);
@@ -131,11 +146,32 @@ void check_f32(const torch::Tensor& t, const char* name) {
 
 }  // namespace
 
+// Contiguous static chunk [lo, hi) of n items for thread th of nt.
+static inline void chunk(int64_t n, int th, int nt, int64_t& lo, int64_t& hi) {
+  lo = n * th / nt;
+  hi = n * (th + 1) / nt;
+}
+
 std::string set_isa(const std::string& want) {
   g_kernels = pick(want);
   return g_kernels.name;
 }
 std::string get_isa() { return g_kernels.name; }
+
+// glibc malloc serves blocks >= M_MMAP_THRESHOLD (128 KiB until its dynamic adjustment
+// kicks in) with fresh mmap()s and returns freed heap tops above M_TRIM_THRESHOLD to the
+// kernel, so every render step page-faults its ~15 MB of buffers in anew (measured 790
+// minor faults, ~2.4 ms of a 12.5 ms step at 320x180 / 30k). Raising both keeps freed
+// blocks for reuse. Process-wide; returns false where mallopt refuses (or not glibc).
+bool tune_malloc(int64_t mmap_threshold, int64_t trim_threshold) {
+#ifdef __GLIBC__
+  return mallopt(M_MMAP_THRESHOLD, (int)mmap_threshold) == 1 &&
+         mallopt(M_TRIM_THRESHOLD, (int)trim_threshold) == 1;
+#else
+  (void)mmap_threshold; (void)trim_threshold;
+  return false;
+#endif
+}
 
 // ---------------------------------------------------------------- projection -----------
 // p = R m + t; u = fx x/z + cx; Sigma2D = s^2 J J^T + 0.3 I (EWA, Zwicker 2002 eq. 31;
@@ -148,7 +184,7 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor sc
                                            std::vector<double> cam, int64_t nthreads) {
   check_f32(means, "means"); check_f32(scale2, "scale2");
   check_f32(R, "R"); check_f32(t, "t");
-  const Cam k = make_cam(cam);
+  const ProjCam k = make_cam(cam);
   const int64_t N = means.size(0);
   auto opt = means.options();
   // empty, not zeros: torch's fill would be one more (intra-op) parallel region per call
@@ -164,38 +200,13 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor sc
   float* oc = conics.data_ptr<float>();
   float* od = depths.data_ptr<float>();
   int* orad = radii.data_ptr<int>();
-  const int tiles_x = (k.W + TILE - 1) / TILE, tiles_y = (k.H + TILE - 1) / TILE;
-#pragma omp parallel for num_threads(nthreads) schedule(static)
-  for (int64_t i = 0; i < N; ++i) {
-    const float* mi = m + 3 * i;
-    float x = r[0] * mi[0] + r[1] * mi[1] + r[2] * mi[2] + tt[0];
-    float y = r[3] * mi[0] + r[4] * mi[1] + r[5] * mi[2] + tt[1];
-    float z = r[6] * mi[0] + r[7] * mi[1] + r[8] * mi[2] + tt[2];
-    if (!(z >= k.near_ && z <= k.far_)) {
-      o2[2 * i] = 0.f; o2[2 * i + 1] = 0.f;
-      oc[3 * i] = 0.f; oc[3 * i + 1] = 0.f; oc[3 * i + 2] = 0.f;
-      od[i] = 0.f; orad[i] = 0;
-      continue;
-    }
-    float xz = x / z, yz = y / z;
-    float a = clampf(xz, -k.lxn, k.lxp), b = clampf(yz, -k.lyn, k.lyp);
-    float u = k.fx * xz + k.cx, v = k.fy * yz + k.cy;
-    float kk = s2[i] / (z * z);
-    float sxx = kk * k.fx2 * (1.f + a * a) + 0.3f;
-    float sxy = kk * k.fx * k.fy * a * b;
-    float syy = kk * k.fy2 * (1.f + b * b) + 0.3f;
-    float det = sxx * syy - sxy * sxy;
-    o2[2 * i] = u; o2[2 * i + 1] = v;
-    oc[3 * i] = syy / det; oc[3 * i + 1] = -sxy / det; oc[3 * i + 2] = sxx / det;
-    od[i] = z;
-    float mid = 0.5f * (sxx + syy);
-    float lam = mid + std::sqrt(std::max(mid * mid - det, 0.1f));
-    float rad = fceil(3.f * std::sqrt(lam));
-    float x0 = clampf(ffloor((u - rad) / TILE), 0, tiles_x);
-    float x1 = clampf(fceil((u + rad) / TILE), 0, tiles_x);
-    float y0 = clampf(ffloor((v - rad) / TILE), 0, tiles_y);
-    float y1 = clampf(fceil((v + rad) / TILE), 0, tiles_y);
-    orad[i] = (x1 > x0 && y1 > y0) ? (int)rad : 0;
+  const Kernels kern = g_kernels;
+  const int nt = (int)std::max<int64_t>(1, std::min<int64_t>(nthreads, (N + 4095) / 4096));
+#pragma omp parallel num_threads(nt)
+  {
+    int64_t lo, hi;
+    chunk(N, omp_get_thread_num(), nt, lo, hi);
+    kern.pfwd(m, s2, r, tt, k, lo, hi, o2, oc, od, orad);
   }
   return {means2d, conics, depths, radii};
 }
@@ -208,7 +219,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor s
                                             int64_t nthreads) {
   check_f32(g_means2d, "g_means2d"); check_f32(g_conics, "g_conics");
   check_f32(g_depths, "g_depths");
-  const Cam k = make_cam(cam);
+  const ProjCam k = make_cam(cam);
   const int64_t N = means.size(0);
   auto g_means = torch::empty({N, 3}, means.options());
   auto g_ls = torch::empty({N}, means.options());  // dL / d scale2
@@ -221,73 +232,39 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor s
   const float* gz = g_depths.data_ptr<float>();
   float* gm = g_means.data_ptr<float>();
   float* gl = g_ls.data_ptr<float>();
-  const int nt = (int)std::max<int64_t>(1, nthreads);
-  std::vector<double> acc(12 * nt, 0.0);  // per thread: dL/dR (9), dL/dt (3)
+  const Kernels kern = g_kernels;
+  const int nt = (int)std::max<int64_t>(1, std::min<int64_t>(nthreads, (N + 4095) / 4096));
+  std::vector<double> acc(16 * nt, 0.0);  // per thread: dL/dR (9), dL/dt (3); 128 B apart
 #pragma omp parallel num_threads(nt)
   {
-    double* A = acc.data() + 12 * omp_get_thread_num();
-#pragma omp for schedule(static)
-    for (int64_t i = 0; i < N; ++i) {
-      const float* mi = m + 3 * i;
-      float x = r[0] * mi[0] + r[1] * mi[1] + r[2] * mi[2] + tt[0];
-      float y = r[3] * mi[0] + r[4] * mi[1] + r[5] * mi[2] + tt[1];
-      float z = r[6] * mi[0] + r[7] * mi[1] + r[8] * mi[2] + tt[2];
-      float gA = gc[3 * i], gB = gc[3 * i + 1], gC = gc[3 * i + 2];
-      float gu = g2[2 * i], gv = g2[2 * i + 1];
-      if (!(z >= k.near_ && z <= k.far_) ||
-          (gA == 0.f && gB == 0.f && gC == 0.f && gu == 0.f && gv == 0.f && gz[i] == 0.f)) {
-        gm[3 * i] = 0.f; gm[3 * i + 1] = 0.f; gm[3 * i + 2] = 0.f; gl[i] = 0.f;
-        continue;
-      }
-      float xz = x / z, yz = y / z;
-      bool ina = xz >= -k.lxn && xz <= k.lxp, inb = yz >= -k.lyn && yz <= k.lyp;
-      float a = clampf(xz, -k.lxn, k.lxp), b = clampf(yz, -k.lyn, k.lyp);
-      float kk = s2[i] / (z * z);
-      const float fx2 = k.fx2, fy2 = k.fy2, fxy = k.fx * k.fy;
-      float sxx = kk * fx2 * (1.f + a * a) + 0.3f;
-      float sxy = kk * k.fx * k.fy * a * b;
-      float syy = kk * fy2 * (1.f + b * b) + 0.3f;
-      float det = sxx * syy - sxy * sxy;
-      float idet = 1.f / det;
-      // conic = (syy, -sxy, sxx) / det
-      float gdet = -(gA * syy - gB * sxy + gC * sxx) * idet * idet;
-      float gsxx = gC * idet + gdet * syy;
-      float gsyy = gA * idet + gdet * sxx;
-      float gsxy = -gB * idet - 2.f * gdet * sxy;
-      float gk = gsxx * fx2 * (1.f + a * a) + gsxy * fxy * a * b + gsyy * fy2 * (1.f + b * b);
-      float ga = gsxx * kk * fx2 * 2.f * a + gsxy * kk * fxy * b;
-      float gb = gsyy * kk * fy2 * 2.f * b + gsxy * kk * fxy * a;
-      gl[i] = gk / (z * z);                        // k = scale2 / z^2
-      float gxz = k.fx * gu + (ina ? ga : 0.f);    // u = fx x/z + cx; a = clamp(x/z)
-      float gyz = k.fy * gv + (inb ? gb : 0.f);
-      float gzz = gz[i] - 2.f * kk / z * gk - (gxz * xz + gyz * yz) / z;
-      float gx = gxz / z, gy = gyz / z;
-      gm[3 * i] = r[0] * gx + r[3] * gy + r[6] * gzz;  // R^T g_p
-      gm[3 * i + 1] = r[1] * gx + r[4] * gy + r[7] * gzz;
-      gm[3 * i + 2] = r[2] * gx + r[5] * gy + r[8] * gzz;
-      const float gp[3] = {gx, gy, gzz};
-      for (int row = 0; row < 3; ++row) {
-        for (int col = 0; col < 3; ++col) A[3 * row + col] += (double)gp[row] * mi[col];
-        A[9 + row] += gp[row];
-      }
-    }
+    const int th = omp_get_thread_num();
+    int64_t lo, hi;
+    chunk(N, th, nt, lo, hi);
+    double local[12] = {0};
+    kern.pbwd(m, s2, r, tt, k, lo, hi, g2, gc, gz, gm, gl, local);
+    for (int j = 0; j < 12; ++j) acc[16 * th + j] = local[j];
   }
   auto g_R = torch::zeros({3, 3}, means.options());
   auto g_t = torch::zeros({3}, means.options());
   float* gR = g_R.data_ptr<float>();
   float* gT = g_t.data_ptr<float>();
-  for (int th = 0; th < nt; ++th) {
-    for (int j = 0; j < 9; ++j) gR[j] += (float)acc[12 * th + j];
-    for (int j = 0; j < 3; ++j) gT[j] += (float)acc[12 * th + 9 + j];
+  for (int j = 0; j < 12; ++j) {
+    double sum = 0.0;
+    for (int th = 0; th < nt; ++th) sum += acc[16 * th + j];
+    (j < 9 ? gR[j] : gT[j - 9]) = (float)sum;
   }
   return {g_means, g_ls, g_R, g_t};
 }
 
 // ---------------------------------------------------------------- binning --------------
-// Contiguous static chunk [lo, hi) of n items for thread th of nt.
-static inline void chunk(int64_t n, int th, int nt, int64_t& lo, int64_t& hi) {
-  lo = n * th / nt;
-  hi = n * (th + 1) / nt;
+
+// Tile rectangle x0 x1 y0 y1 of a packed record (cull_pack: int bits in slots 14, 15).
+static inline void rect_of(const float* g, int* rc) {
+  uint32_t a, b;
+  std::memcpy(&a, g + 14, 4);
+  std::memcpy(&b, g + 15, 4);
+  rc[0] = (int)(a & 0xffffu); rc[1] = (int)(a >> 16);
+  rc[2] = (int)(b & 0xffffu); rc[3] = (int)(b >> 16);
 }
 
 // Stable LSD radix sort of (positive) float depth keys (bit patterns), 8-bit digits: for
@@ -332,47 +309,29 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   const int* rd = radii.data_ptr<int>();
   const int tiles_x = (int)((W + TILE - 1) / TILE), tiles_y = (int)((H + TILE - 1) / TILE);
   const int n_tiles = tiles_x * tiles_y;
+  TORCH_CHECK(tiles_x < 65536 && tiles_y < 65536, "image of ", W, "x", H,
+              " px has more than 65535 tiles along a side (tile rectangles are packed as "
+              "16-bit ints)");
   const int nt = (int)std::max<int64_t>(1, nthreads);
   const bool prof = std::getenv("REEFMAP_RENDER_PROFILE") != nullptr;
   const double w_start = omp_get_wtime();
-  // 1. visible Gaussians, tile rectangle = 3-sigma rect (reference.tile_rects) intersected
-  //    with the box where alpha >= 1/255 can hold: o exp(-q/2) >= 1/255 <=> q <= 2 ln(255 o),
-  //    whose ellipse has half-widths sqrt(q_max Sigma_xx), sqrt(q_max Sigma_yy) (exact cull).
-  std::unique_ptr<float[]> exy(new float[4 * N]);  // ex ey qcut lmin
-  std::unique_ptr<int[]> rect(new int[4 * N]);
-  std::unique_ptr<uint8_t[]> keep(new uint8_t[N]);
+  // 1. visible Gaussians, their tile rectangles and packed records, in index order
+  //    (raster_kernel cull_pack): the depth-sorted pass below then gathers one 64-byte
+  //    record per Gaussian instead of reading seven arrays at random.
+  std::unique_ptr<float[]> rec(new float[(size_t)std::max<int64_t>(N, 1) * PK]);
+  std::unique_ptr<uint8_t[]> keep(new uint8_t[std::max<int64_t>(N, 1)]);
   std::unique_ptr<uint32_t[]> keyA(new uint32_t[N]), keyB(new uint32_t[N]);
   std::unique_ptr<int[]> idsA(new int[N]), idsB(new int[N]);
   double w_a = 0, w_b = 0;
-#pragma omp parallel for num_threads(nt) schedule(static)
-  for (int64_t i = 0; i < N; ++i) {
-    keep[i] = 0;
-    if (rd[i] <= 0 || !(op[i] >= ALPHA_MIN_F)) continue;
-    float qmax = 2.f * std::log(255.f * op[i]);
-    float A = cn[3 * i], B = cn[3 * i + 1], C = cn[3 * i + 2];
-    float idet = 1.f / (A * C - B * B);
-    float e_x = std::sqrt(std::max(0.f, qmax * C * idet)) * 1.001f + 0.01f;
-    float e_y = std::sqrt(std::max(0.f, qmax * A * idet)) * 1.001f + 0.01f;
-    float u = m2[2 * i], v = m2[2 * i + 1], r = (float)rd[i];
-    int x0 = (int)clampf(ffloor((u - r) / TILE), 0, tiles_x);
-    int x1 = (int)clampf(fceil((u + r) / TILE), 0, tiles_x);
-    int y0 = (int)clampf(ffloor((v - r) / TILE), 0, tiles_y);
-    int y1 = (int)clampf(fceil((v + r) / TILE), 0, tiles_y);
-    x0 = std::max(x0, (int)clampf(ffloor((u - e_x - 0.5f) / TILE), 0, tiles_x));
-    x1 = std::min(x1, (int)clampf(ffloor((u + e_x - 0.5f) / TILE) + 1, 0, tiles_x));
-    y0 = std::max(y0, (int)clampf(ffloor((v - e_y - 0.5f) / TILE), 0, tiles_y));
-    y1 = std::min(y1, (int)clampf(ffloor((v + e_y - 0.5f) / TILE) + 1, 0, tiles_y));
-    if (x1 <= x0 || y1 <= y0) continue;
-    // Block cull (raster_kernel build_block_lists): q(d) >= lmin |d|^2, lmin = smallest
-    // eigenvalue of the conic (shrunk by 1e-4 of the scale), so a block whose nearest pixel
-    // centre has lmin |d|^2 > qcut (qmax + 1 %) has alpha < 1/255 at every pixel.
-    float mid = 0.5f * (A + C), hd = 0.5f * (A - C);
-    float lmin = mid - std::sqrt(hd * hd + B * B) - 1e-4f * std::fabs(mid);
-    exy[4 * i] = e_x; exy[4 * i + 1] = e_y;
-    exy[4 * i + 2] = qmax * 1.01f + 1e-3f;
-    exy[4 * i + 3] = lmin > 0.f ? lmin : 0.f;
-    rect[4 * i] = x0; rect[4 * i + 1] = x1; rect[4 * i + 2] = y0; rect[4 * i + 3] = y1;
-    keep[i] = 1;
+  const Kernels kern = g_kernels;
+  {
+    const int ntc = (int)std::max<int64_t>(1, std::min<int64_t>(nt, (N + 4095) / 4096));
+#pragma omp parallel num_threads(ntc)
+    {
+      int64_t lo, hi;
+      chunk(N, omp_get_thread_num(), ntc, lo, hi);
+      kern.cull(m2, cn, op, cl, dp, rd, lo, hi, tiles_x, tiles_y, rec.get(), keep.get());
+    }
   }
   w_a = omp_get_wtime();
   // 2. depth order (stable: ties keep index order, as torch.sort(stable=True)).
@@ -411,13 +370,9 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
     for (int64_t s = lo; s < hi; ++s) {
       int i = vis[s];
       sid[s] = i;
-      float* g = pk + s * PK;
-      g[0] = m2[2 * i]; g[1] = m2[2 * i + 1];
-      g[2] = cn[3 * i]; g[3] = cn[3 * i + 1]; g[4] = cn[3 * i + 2];
-      g[5] = op[i]; g[6] = cl[3 * i]; g[7] = cl[3 * i + 1]; g[8] = cl[3 * i + 2];
-      g[9] = dp[i]; g[10] = exy[4 * i]; g[11] = exy[4 * i + 1];
-      g[12] = exy[4 * i + 2]; g[13] = exy[4 * i + 3]; g[14] = 0.f; g[15] = 0.f;
-      const int* rc = &rect[4 * i];
+      std::memcpy(pk + s * PK, rec.get() + (size_t)i * PK, sizeof(float) * PK);
+      int rc[4];
+      rect_of(pk + s * PK, rc);
       int np = (rc[1] - rc[0]) * (rc[3] - rc[2]);
       npair[s] = np;
       pairs += np;
@@ -460,7 +415,8 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
     // 3. per-tile lists in depth order, and for each (Gaussian, tile) pair its position in
     //    the tile-major list (Gaussian-major index gmaj) for the gradient reduction.
     for (int64_t s = lo; s < hi; ++s) {
-      const int* rc = &rect[4 * vis[s]];
+      int rc[4];
+      rect_of(pk + s * PK, rc);
       int q = goff[s];
       for (int ty = rc[2]; ty < rc[3]; ++ty)
         for (int tx = rc[0]; tx < rc[1]; ++tx) {
@@ -493,7 +449,6 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   int* boff = boff_t.data_ptr<int>();
   int* blk = blk_t.data_ptr<int>();
   const float* bgp = bg.data_ptr<float>();
-  const Kernels kern = g_kernels;
   int64_t cursor = 0;
   std::vector<std::vector<int>> ovf(nt);        // per thread: spilled tiles' lists
   std::vector<std::pair<int, int64_t>> spill_at(n_tiles, {-1, 0});  // (thread, offset)
@@ -647,4 +602,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("raster_backward", &raster_backward);
   m.def("set_isa", &set_isa, "choose kernels: auto | avx512 | avx2 | generic; returns the pick");
   m.def("get_isa", &get_isa);
+  m.def("tune_malloc", &tune_malloc, "raise glibc's mmap / trim thresholds (bytes)");
 }
