@@ -35,8 +35,10 @@ SIZES = {
     "full": [(160, 90, 5_000), (320, 180, 30_000), (640, 360, 100_000)],
 }
 BACKENDS = ("reference", "cpu")
-# The reference (0.6 s fwd+bwd at 30k) would take minutes at 100k / 640x360.
-REFERENCE_MAX_GAUSSIANS = 50_000
+# The reference takes ~6 s per forward+backward at 100k / 640x360 (4.4 GB peak): above
+# this many Gaussians it is timed over at most REFERENCE_BIG_REPEATS repeats.
+REFERENCE_BIG_GAUSSIANS = 50_000
+REFERENCE_BIG_REPEATS = 3
 
 
 def make_scene(width: int, height: int, n: int, seed: int = 0):
@@ -135,24 +137,21 @@ def _case_in_subprocess(backend: str, width: int, height: int, n: int, repeats: 
 def run_benchmark(sizes="quick", backends=BACKENDS, repeats: int = 5, as_json: bool = False,
                   subprocess_per_case: bool = True) -> list[dict]:
     """Run every (size, backend) case. ``sizes``: 'quick' | 'full' | list of (W, H, N).
-    Returns one dict per case; the reference is skipped above REFERENCE_MAX_GAUSSIANS
-    (its row then says why) and speedup_vs_reference is computed within this run."""
+    Returns one dict per case; speedup_vs_reference is computed within this run (the
+    reference runs at most REFERENCE_BIG_REPEATS repeats above REFERENCE_BIG_GAUSSIANS)."""
     cases = SIZES[sizes] if isinstance(sizes, str) else list(sizes)
     rows = []
     for width, height, n in cases:
         by_backend = {}
         for backend in backends:
-            if backend == "reference" and n > REFERENCE_MAX_GAUSSIANS:
-                rows.append({"backend": backend, "width": width, "height": height,
-                             "gaussians": n, "forward_ms": None, "forward_backward_ms": None,
-                             "peak_mb": None, "speedup_vs_reference": None,
-                             "note": f"n/a (reference skipped above {REFERENCE_MAX_GAUSSIANS} "
-                                     "Gaussians: would take minutes)"})
-                continue
+            reps = repeats
+            if backend == "reference" and n > REFERENCE_BIG_GAUSSIANS:
+                reps = min(repeats, REFERENCE_BIG_REPEATS)
             if subprocess_per_case:
-                row = _case_in_subprocess(backend, width, height, n, repeats)
+                row = _case_in_subprocess(backend, width, height, n, reps)
             else:
-                row = time_case(backend, width, height, n, repeats)
+                row = time_case(backend, width, height, n, reps)
+            row["repeats"] = reps
             by_backend[backend] = row
             rows.append(row)
         ref = by_backend.get("reference")
@@ -162,13 +161,13 @@ def run_benchmark(sizes="quick", backends=BACKENDS, repeats: int = 5, as_json: b
                     ref["forward_backward_ms"] / row["forward_backward_ms"], 1)
             else:
                 row["speedup_vs_reference"] = None
-                row.setdefault("note", "n/a (no reference run at this size)")
+                row.setdefault("note", "speed-up n/a: the reference was not run at this size")
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
     head = ["backend", "width", "height", "gaussians", "forward_ms", "forward_backward_ms",
-            "speedup_vs_reference", "peak_mb"]
+            "speedup_vs_reference", "peak_mb", "repeats"]
     fmt = lambda v: "n/a" if v is None else str(v)  # noqa: E731
     lines = [" | ".join(head), " | ".join("---" for _ in head)]
     for r in rows:
