@@ -29,9 +29,11 @@ from storage.errors import RenderError
 
 from .reference import project_reference, rasterize_reference
 from .se3 import se3_exp
+from .density import GradStats
 from .types import Camera, Gaussians, Projected, Render
 
-__all__ = ["Camera", "Gaussians", "Projected", "Render", "render", "se3_exp", "BACKENDS"]
+__all__ = ["Camera", "Gaussians", "GradStats", "Projected", "Render", "render", "se3_exp",
+           "BACKENDS"]
 
 logger = logging.getLogger(__name__)
 

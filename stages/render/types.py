@@ -90,3 +90,13 @@ class Render(NamedTuple):
     def visible(self) -> torch.Tensor:
         """[N] bool: the Gaussian was projected onto at least one tile."""
         return self.radii > 0
+
+    def grad2d(self) -> torch.Tensor:
+        """[N, 2] dL/d means2d in px after ``backward()`` (every backend; gsplat keeps its
+        own [1, N, 2] graph node in ``means2d``). Raises RenderError before a backward."""
+        g = self.means2d.grad
+        if g is None:
+            raise RenderError("no view-space gradient yet: call loss.backward() on this "
+                              "render's outputs first (and render with parameters that "
+                              "require grad)")
+        return g.reshape(-1, 2)
