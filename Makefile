@@ -19,6 +19,8 @@ $(VENV)/.installed: pyproject.toml Makefile
 	$(BIN)/python -m pip install -q "$(TORCH_SPEC)"
 	$(BIN)/python -m pip install -q -e ".[$(EXTRAS)]"
 	@$(BIN)/python -c "import importlib.util as u, sys; sys.exit('torchvision got installed; it breaks beside torch 2.13: pip uninstall torchvision' if u.find_spec('torchvision') else 0)"
+	# compile the cpu render kernels now (~30 s, cached), not at the first render
+	$(BIN)/python -m stages.render.cpu
 	touch $@
 
 demo: setup

@@ -217,3 +217,23 @@ def rasterize_cpu(proj: Projected, opacities, colors, background, camera: Camera
         _f32(proj.means2d, "means2d"), _f32(proj.conics, "conics"),
         _f32(opacities, "opacities"), _f32(colors, "colors"), _f32(proj.depths, "depths"),
         proj.radii.contiguous(), _f32(background, "background"), camera)
+
+
+def main() -> int:
+    """``python -m stages.render.cpu``: build (or find) the extension now, as `make setup`
+    does, so the first render does not wait ~30 s for the compiler. Never fails the
+    set-up: without a compiler the reference backend is used, and this says so."""
+    import sys
+
+    try:
+        mod = load_extension()
+    except RenderError as exc:
+        print(f"WARNING: cpu render backend not built; renders will use the slow reference "
+              f"backend. {exc}", file=sys.stderr)
+        return 0
+    print(f"cpu render backend ready (kernels: {mod.get_isa()}; build cache {_build_dir()})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
