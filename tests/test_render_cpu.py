@@ -56,6 +56,9 @@ CASES = [  # (seed, n, width, height, kwargs)
     (1, 60, 40, 28, dict(behind=0.2, huge=0.05)),
     (2, 600, 96, 72, dict(log_scale=(-4.5, -2.0), behind=0.1, huge=0.02)),
     (3, 3000, 160, 90, dict(log_scale=(-5.0, -2.5), behind=0.05, huge=0.003)),
+    # > 4096 Gaussians: projection and culling split over threads (chunks not multiples
+    # of the 16-lane vectors)
+    (4, 5003, 72, 40, dict(log_scale=(-5.0, -3.0), behind=0.05, huge=0.002)),
 ]
 
 
