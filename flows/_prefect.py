@@ -22,6 +22,15 @@ _QUIET = {
     "PREFECT_UI_ENABLED": "false",
     "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "90",
     "PREFECT_RESULTS_PERSIST_BY_DEFAULT": "false",
+    # The temporary server's background writers (task-run recorder, event persister)
+    # store every task state event in its SQLite file. Their write transactions collide
+    # with the next flow run's creation, which gets SQLITE_BUSY_SNAPSHOT -> HTTP 503 and
+    # retries after 2, 4, 8 s: measured 14.6 s lost before a flow run that followed 200
+    # mapped tasks (39.9 -> 8.5 ms per cached mapped task with these off). Nothing here
+    # reads Prefect's task-run records: the run journal is the record (flows/runs.py).
+    # A user's persistent server (PREFECT_API_URL) keeps its own settings.
+    "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_ENABLED": "false",
+    "PREFECT_SERVER_SERVICES_EVENT_PERSISTER_ENABLED": "false",
 }
 
 
