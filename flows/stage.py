@@ -16,6 +16,13 @@ bytes (a folder: of its tree), and plain values their canonical JSON. Prefect's 
 cache is off for these tasks (``NO_CACHE``): the store is the single source of truth,
 because only it can tell that a cached artifact's files are still intact. Prefect
 still orchestrates: the DAG, mapping over frames, task runners, retries, states, logs.
+
+A stage that reads only part of its config section names those fields,
+``@stage("monodepth.pseudo_gt", config_fields=(...), config_unkeyed=("torch_threads",))``:
+only ``config_fields`` enter the key (a training knob then no longer recomputes the
+pseudo ground truth), ``config_unkeyed`` are performance knobs it may read without keying
+on them, and the function gets a view of the section that raises StageError on any other
+field, so a field read but not keyed cannot go unnoticed.
 """
 from __future__ import annotations
 
@@ -26,6 +33,7 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable
 
+from storage.errors import StageError
 from storage.hashing import canonical_json, code_fingerprint, digest_path, sha256_bytes
 from storage.store import ArtifactStore, Manifest
 
@@ -72,15 +80,45 @@ def cache_key(name: str, version: str, code: str, cfg: Any, inputs: dict[str, An
     return sha256_bytes(body.encode())[:24], digests
 
 
+class SectionView:
+    """Read-only view of a config section that allows only the named fields."""
+
+    __slots__ = ("_cfg", "_allowed", "_stage")
+
+    def __init__(self, cfg: Any, allowed: frozenset[str], stage: str):
+        object.__setattr__(self, "_cfg", cfg)
+        object.__setattr__(self, "_allowed", allowed)
+        object.__setattr__(self, "_stage", stage)
+
+    def __getattr__(self, name: str) -> Any:
+        if name in self._allowed:
+            return getattr(self._cfg, name)
+        if name.startswith("__"):
+            raise AttributeError(name)
+        raise StageError(
+            f"stage {self._stage} read config field {name!r}, which is not among its "
+            f"config_fields: add it to @stage(..., config_fields=...) so that it keys the "
+            f"cache (or to config_unkeyed if it cannot change the result)")
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise StageError(f"stage {self._stage}: the config section is read-only")
+
+    def __repr__(self) -> str:
+        return f"SectionView({sorted(self._allowed)})"
+
+
 class StageSpec:
     """A stage function plus its name and version; call ``.task`` from flows."""
 
     def __init__(self, fn: Callable[..., dict], name: str, version: str, extra_roots: tuple[str, ...],
-                 retries: int):
+                 retries: int, config_fields: tuple[str, ...] | None = None,
+                 config_unkeyed: tuple[str, ...] = ()):
         self.fn = fn
         self.name = name
         self.version = version
         self.extra_roots = extra_roots
+        self.config_fields = tuple(config_fields) if config_fields is not None else None
+        self.config_unkeyed = tuple(config_unkeyed)
         functools.update_wrapper(self, fn)
         spec = self
 
@@ -97,13 +135,31 @@ class StageSpec:
     def code_version(self) -> str:
         return f"{self.version}+{code_fingerprint(self.fn, self.extra_roots)}"
 
+    def keyed_config(self, cfg: Any) -> Any:
+        """The part of ``cfg`` that keys this stage (all of it without config_fields)."""
+        payload = config_payload(cfg)
+        if self.config_fields is None or cfg is None:
+            return payload
+        missing = [f for f in (*self.config_fields, *self.config_unkeyed) if f not in payload]
+        if missing:
+            raise StageError(f"stage {self.name}: config_fields {missing} are not fields of "
+                             f"its config section {type(cfg).__name__}")
+        return {f: payload[f] for f in self.config_fields}
+
+    def _view(self, cfg: Any) -> Any:
+        if self.config_fields is None or cfg is None:
+            return cfg
+        return SectionView(cfg, frozenset((*self.config_fields, *self.config_unkeyed)), self.name)
+
     def key(self, cfg: Any, inputs: dict[str, Any]) -> str:
-        return cache_key(self.name, self.version, self.code_version, cfg, inputs)[0]
+        return cache_key(self.name, self.version, self.code_version, self.keyed_config(cfg),
+                         inputs)[0]
 
     def run(self, ctx: RunContext, cfg: Any = None, item: str | None = None, **inputs: Any) -> Manifest:
         """Look up the artifact; compute and publish it on a miss. Usable without Prefect."""
         store = ArtifactStore(ctx.workdir)
-        key, digests = cache_key(self.name, self.version, self.code_version, cfg, inputs)
+        keyed = self.keyed_config(cfg)
+        key, digests = cache_key(self.name, self.version, self.code_version, keyed, inputs)
         label = f"{self.name}[{item}]" if item is not None else self.name
         hit = store.lookup(self.name, key, verify=ctx.verify_artifacts)
         if hit is not None:
@@ -116,10 +172,10 @@ class StageSpec:
         t0 = time.perf_counter()
         try:
             with store.staging(self.name, key) as tmp:
-                figures = self.fn(tmp, cfg, **inputs) or {}
+                figures = self.fn(tmp, self._view(cfg), **inputs) or {}
                 wall = time.perf_counter() - t0
                 m = store.publish(tmp, stage=self.name, key=key, inputs=digests,
-                                  config=config_payload(cfg), code_version=self.code_version,
+                                  config=keyed, code_version=self.code_version,
                                   figures=figures, wall_s=wall, item=item)
         except BaseException as e:
             wall = time.perf_counter() - t0
@@ -144,10 +200,14 @@ def _run_name(name: str) -> str:
     return f"{name}[{item}]" if item is not None else name
 
 
-def stage(name: str, *, version: str = "1", extra_roots: tuple[str, ...] = (), retries: int = 0):
-    """Decorator: ``@stage("develop", version="2")`` over ``fn(out, cfg, **inputs) -> figures``."""
+def stage(name: str, *, version: str = "1", extra_roots: tuple[str, ...] = (), retries: int = 0,
+          config_fields: tuple[str, ...] | None = None, config_unkeyed: tuple[str, ...] = ()):
+    """Decorator: ``@stage("develop", version="2")`` over ``fn(out, cfg, **inputs) -> figures``.
+
+    ``config_fields``: the only fields of the section that key the cache (default: all);
+    ``config_unkeyed``: fields it may also read that cannot change its result."""
 
     def deco(fn: Callable[..., dict]) -> StageSpec:
-        return StageSpec(fn, name, version, extra_roots, retries)
+        return StageSpec(fn, name, version, extra_roots, retries, config_fields, config_unkeyed)
 
     return deco

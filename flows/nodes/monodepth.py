@@ -101,7 +101,16 @@ def _truth_depth(survey: dict, name: str, K_crop: np.ndarray, w: int, h: int) ->
 
 
 # -- stage 1: pseudo ground truth ------------------------------------------------------
-@stage("monodepth.pseudo_gt", version="1")
+# Keyed on the fields it reads only: a fine-tuning or inference knob must not recompute
+# the pseudo ground truth (the whole monodepth section keyed it before).
+PSEUDO_GT_FIELDS = ("pseudo_gt", "relative_weights", "min_altitude_m", "min_depth_m",
+                    "max_depth_m", "input_width", "min_sparse_points", "outlier_rel",
+                    "interp_max_gap_frac", "align_inlier_rel", "align_ransac_iters",
+                    "align_huber_k", "seed")
+
+
+@stage("monodepth.pseudo_gt", version="1", config_fields=PSEUDO_GT_FIELDS,
+       config_unkeyed=("torch_threads",))
 def monodepth_pseudo_gt(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify: Manifest,
                         reference: Path | None = None, relative_dir: Path | None = None) -> dict:
     """``reference`` / ``relative_dir`` are passed only so their bytes key the cache."""
