@@ -16,7 +16,9 @@ first, rotation second, both in the camera frame) is applied on the left:
 ``T_cam_world_used = Exp(pose_delta) @ T_cam_world`` (see :mod:`stages.render.se3`).
 Opacity = sigmoid(opacity_logits); colours are used without activation. Depth is the
 expected depth sum_i w_i z_i (not divided by alpha); alpha = sum_i w_i = 1 - T_final.
-Pixel (i, j) has its centre at (i + 0.5, j + 0.5).
+Pixel (i, j) has its centre at (i + 0.5, j + 0.5). At the alpha clamp
+alpha = min(0.99, o G) the gradient is zero where o G > 0.99 (autograd's convention, kept
+by the cpu kernels; 3DGS's CUDA code passes it through): see :mod:`.reference`.
 """
 from __future__ import annotations
 
