@@ -118,7 +118,7 @@ monodepth:                     # metric depth: reference cloud -> pseudo-GT -> f
   align_huber_k:          1.345     # Huber threshold in robust sigmas (1.345: 95 % efficiency)
   interp_max_gap_frac:    0.08      # interpolate: valid within this × crop width [px] of a sparse point
   outlier_rel:            0.08      # sparse point rejected when its depth differs from its neighbours' median by > this fraction
-  train_budget_s:         300.0     # [s] wall-clock budget of fine-tuning (checked every step; the best epoch is kept)
+  train_budget_s:         300.0     # [s] wall-clock limit of fine-tuning, a hard stop (checked every step; the best epoch is kept; the lr schedule follows iterations only)
   max_epochs:             100       # epochs at most
   patience_epochs:        15        # early stopping: epochs without a better validation SiLog
   batch_size:             4         # frames per step

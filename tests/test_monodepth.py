@@ -451,3 +451,33 @@ def test_finetuned_model_beats_the_dvl_plane_on_held_out_frames(tmp_path):
     print(json.dumps(f, indent=1))
     assert f["absrel_gain_vs_plane"] >= 0.20, f
     assert f["point_error_median_m"] < 0.05, f
+
+
+def test_finetuning_does_not_depend_on_the_clock(monkeypatch):
+    """Same data + seed -> the same training, however fast the machine runs: the learning
+    rate follows iterations, not wall time (only the hard budget stop reads the clock)."""
+    import itertools
+
+    import stages.monodepth.train as train_mod
+    from stages.monodepth import model as mdl
+
+    rng = np.random.default_rng(0)
+    n, h, w = 8, 28, 42
+    X = rng.normal(size=(n, 3, h, w)).astype(np.float32)
+    D = (1.5 + 0.3 * rng.random((n, h, w))).astype(np.float32)
+    M = rng.random((n, h, w)) > 0.3
+    val = np.zeros(n, bool)
+    val[:2] = True
+
+    def run():
+        m = mdl.build_random(24, 4, 1, 10, 0)
+        r = train_mod.finetune(m, X, D, M, val, pretrained=False, budget_s=1e4, max_epochs=3,
+                               patience=10, batch_size=2, lr_encoder=5e-6, lr_head_factor=10,
+                               lr_random_init=1e-3, weight_decay=0.01, silog_lambda=0.5,
+                               flip=True, seed=0)
+        return [(e["train_silog"], e["val_silog"], e["lr"]) for e in r.history]
+
+    normal = run()
+    slow = itertools.count(0.0, 700.0)  # a clock where every step takes 700 s of the 1e4 s budget
+    monkeypatch.setattr(train_mod.time, "perf_counter", lambda: next(slow))
+    assert run()[:1] == normal[:1]  # the budget (hit in epoch 2 on this clock) stops it later

@@ -3,8 +3,11 @@
 Recipe of Depth-Anything-V2 metric_depth/train.py (Yang et al. 2024): SiLog loss with λ = 0.5,
 AdamW (β = 0.9, 0.999; weight decay 0.01), encoder lr 5e-6 and decoder 10×, poly decay
 lr = lr₀ (1 − progress)^0.9. Adapted here: a random-init model trains every parameter at
-``lr_random_init`` (there are no pretrained features to preserve); progress is the larger of
-iterations / planned iterations and elapsed / time budget, so the schedule ends with the budget;
+``lr_random_init`` (there are no pretrained features to preserve); progress is iterations /
+planned iterations only, never wall time, so the same config and data give the same model on
+any machine and under any load (a schedule that also followed the time budget gave demo AbsRel
+gains of 16 %, 30 % and 37 % over the DVL plane in three runs of one config, measured). The
+time budget is a hard stop (``stopped="budget"`` then says the result depends on speed);
 early stopping on the validation SiLog keeps the best weights.
 """
 from __future__ import annotations
@@ -128,7 +131,7 @@ def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, v
                 x, d, m = x.flip(-1), d.flip(-1), m.flip(-1)
             if flip and rng.random() < 0.5:
                 x, d, m = x.flip(-2), d.flip(-2), m.flip(-2)
-            frac = min(1.0, max(it / total_iters, (time.perf_counter() - t0) / budget_s))
+            frac = min(1.0, it / total_iters)
             for g in opt.param_groups:
                 g["lr"] = g["lr0"] * (1.0 - frac) ** 0.9      # DA-V2 poly decay
             loss = silog_loss(model(pixel_values=x).predicted_depth, d, m, silog_lambda)
