@@ -198,3 +198,34 @@ def test_means2d_grad_is_exposed_for_density_control(ext):
     assert out.means2d.grad is not None and out.means2d.grad.shape == (50, 2)
     assert (out.means2d.grad[~out.visible] == 0).all()
     assert math.isfinite(float(out.means2d.grad.norm()))
+
+
+def test_malloc_tuning_respects_the_opt_out_and_the_users_own_settings(monkeypatch):
+    calls = []
+
+    class FakeExt:
+        def tune_malloc(self, mmap_threshold, trim_threshold):
+            calls.append((mmap_threshold, trim_threshold))
+            return True
+
+    for var in ("REEFMAP_MALLOC_TUNE", "GLIBC_TUNABLES", "MALLOC_ARENA_MAX_"):
+        monkeypatch.delenv(var, raising=False)
+    assert cpu_mod._tune_malloc(FakeExt()) is True
+    assert calls == [(cpu_mod.MALLOC_MMAP_THRESHOLD, cpu_mod.MALLOC_TRIM_THRESHOLD)]
+    monkeypatch.setenv("REEFMAP_MALLOC_TUNE", "0")
+    assert cpu_mod._tune_malloc(FakeExt()) is False
+    monkeypatch.delenv("REEFMAP_MALLOC_TUNE")
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.trim_threshold=1")
+    assert cpu_mod._tune_malloc(FakeExt()) is False
+    monkeypatch.delenv("GLIBC_TUNABLES")
+    monkeypatch.setenv("MALLOC_ARENA_MAX_", "2")
+    assert cpu_mod._tune_malloc(FakeExt()) is False
+    assert len(calls) == 1
+
+
+def test_real_malloc_tuning_call_succeeds_on_glibc(ext):
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("mallopt thresholds are a glibc feature")
+    assert ext.tune_malloc(cpu_mod.MALLOC_MMAP_THRESHOLD, cpu_mod.MALLOC_TRIM_THRESHOLD) is True
