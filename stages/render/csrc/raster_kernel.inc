@@ -13,8 +13,6 @@
 
 AI vf vsplat(float x) { return vf{} + x; }
 AI vi isplat(int x) { return vi{} + x; }
-AI vf vmin(vf a, vf b) { return a < b ? a : b; }
-AI vf vmax(vf a, vf b) { return a > b ? a : b; }
 typedef float vf8 __attribute__((vector_size(32)));
 typedef int vi8 __attribute__((vector_size(32)));
 typedef float vf4 __attribute__((vector_size(16)));
@@ -27,6 +25,56 @@ AI vf4 lo4(vf8 x) { return __builtin_shufflevector(x, x, 0, 1, 2, 3); }
 AI vf4 hi4(vf8 x) { return __builtin_shufflevector(x, x, 4, 5, 6, 7); }
 AI vi4 lo4(vi8 x) { return __builtin_shufflevector(x, x, 0, 1, 2, 3); }
 AI vi4 hi4(vi8 x) { return __builtin_shufflevector(x, x, 4, 5, 6, 7); }
+
+// Lane-wise compares (-1 / 0 per lane) and selects. With AVX-512, GCC lowers 16-lane
+// compares and `m ? a : b` to mask registers. Below AVX-512 it scalarises both, lane by
+// lane (measured: AVX2 kernels 13x slower than AVX-512 at 320x180 / 30k, slower even than
+// baseline SSE2), so there the compares run on native-width pieces (8 lanes AVX2, 4 SSE2)
+// and the selects are bitwise.
+#if REEF_ISA == 512
+#define REEF_CMP(a, op, b) ((vi)((a) op (b)))
+AI vf vsel(vi m, vf a, vf b) { return m ? a : b; }
+AI vi vseli(vi m, vi a, vi b) { return m ? a : b; }
+#else
+// Concatenation through memcpy: GCC keeps these as register halves, while a two-input
+// __builtin_shufflevector into an unsupported 512-bit mode went through general registers.
+AI vi cat8(vi8 a, vi8 b) {
+  vi r;
+  __builtin_memcpy(&r, &a, 32);
+  __builtin_memcpy((char*)&r + 32, &b, 32);
+  return r;
+}
+AI vi8 cat4(vi4 a, vi4 b) {
+  vi8 r;
+  __builtin_memcpy(&r, &a, 16);
+  __builtin_memcpy((char*)&r + 16, &b, 16);
+  return r;
+}
+#if REEF_ISA == 2
+#define REEF_CMP(a, op, b) cat8((vi8)(lo8(a) op lo8(b)), (vi8)(hi8(a) op hi8(b)))
+#else
+#define REEF_CMP(a, op, b)                                                        \
+  cat8(cat4((vi4)(lo4(lo8(a)) op lo4(lo8(b))), (vi4)(hi4(lo8(a)) op hi4(lo8(b)))), \
+       cat4((vi4)(lo4(hi8(a)) op lo4(hi8(b))), (vi4)(hi4(hi8(a)) op hi4(hi8(b)))))
+#endif
+AI vf vsel(vi m, vf a, vf b) { return (vf)((m & (vi)a) | (~m & (vi)b)); }
+AI vi vseli(vi m, vi a, vi b) { return (m & a) | (~m & b); }
+#endif
+AI vi vlt(vf a, vf b) { return REEF_CMP(a, <, b); }
+AI vi vle(vf a, vf b) { return REEF_CMP(a, <=, b); }
+AI vi vgt(vf a, vf b) { return REEF_CMP(a, >, b); }
+AI vi vge(vf a, vf b) { return REEF_CMP(a, >=, b); }
+AI vi vne(vf a, vf b) { return REEF_CMP(a, !=, b); }
+AI vi ile(vi a, vi b) { return REEF_CMP(a, <=, b); }
+AI vi igt(vi a, vi b) { return REEF_CMP(a, >, b); }
+#undef REEF_CMP
+AI vi vlt(vf a, float b) { return vlt(a, vsplat(b)); }
+AI vi vle(vf a, float b) { return vle(a, vsplat(b)); }
+AI vi vgt(vf a, float b) { return vgt(a, vsplat(b)); }
+AI vi vge(vf a, float b) { return vge(a, vsplat(b)); }
+AI vi vne(vf a, float b) { return vne(a, vsplat(b)); }
+AI vf vmin(vf a, vf b) { return vsel(vlt(a, b), a, b); }
+AI vf vmax(vf a, vf b) { return vsel(vgt(a, b), a, b); }
 #if REEF_ISA == 512
 AI unsigned lane_bits(vi m) { return _mm512_test_epi32_mask((__m512i)m, (__m512i)m); }
 #elif REEF_ISA == 2
@@ -148,18 +196,18 @@ AI vf vsqrt(vf x) {
 }
 // clampf of render_cpu.cpp lane-wise: x < lo ? lo : (x > hi ? hi : x) (NaN stays NaN)
 AI vf vclamp(vf x, float lo, float hi) {
-  return x < lo ? vsplat(lo) : (x > hi ? vsplat(hi) : x);
+  return vsel(vlt(x, lo), vsplat(lo), vsel(vgt(x, hi), vsplat(hi), x));
 }
 // ffloor / fceil of render_cpu.cpp lane-wise (exact for |x| < 1e9)
 AI vf vfloor(vf x) {
   x = vclamp(x, -1e9f, 1e9f);
   vf f = __builtin_convertvector(__builtin_convertvector(x, vi), vf);
-  return x < f ? f - 1.f : f;
+  return vsel(vlt(x, f), f - 1.f, f);
 }
 AI vf vceil(vf x) {
   x = vclamp(x, -1e9f, 1e9f);
   vf f = __builtin_convertvector(__builtin_convertvector(x, vi), vf);
-  return x > f ? f + 1.f : f;
+  return vsel(vgt(x, f), f + 1.f, f);
 }
 
 struct ProjIn {  // the 16 Gaussians i0 .. i0 + n - 1 (lanes >= n repeat Gaussian i0)
@@ -185,7 +233,7 @@ void project_fwd(const float* m, const float* s2, const float* r, const float* t
     vf x = r[0] * in.mx + r[1] * in.my + r[2] * in.mz + tt[0];
     vf y = r[3] * in.mx + r[4] * in.my + r[5] * in.mz + tt[1];
     vf z = r[6] * in.mx + r[7] * in.my + r[8] * in.mz + tt[2];
-    vi ok = (z >= k.near_) & (z <= k.far_);
+    vi ok = vge(z, k.near_) & vle(z, k.far_);
     vf xz = x / z, yz = y / z;
     vf a = vclamp(xz, -k.lxn, k.lxp), b = vclamp(yz, -k.lyn, k.lyp);
     vf u = k.fx * xz + k.cx, v = k.fy * yz + k.cy;
@@ -197,13 +245,13 @@ void project_fwd(const float* m, const float* s2, const float* r, const float* t
     vf cA = syy / det, cB = -sxy / det, cC = sxx / det;
     vf mid = 0.5f * (sxx + syy);
     vf e = mid * mid - det;
-    vf lam = mid + vsqrt(e < 0.1f ? vsplat(0.1f) : e);  // std::max(e, 0.1f)
+    vf lam = mid + vsqrt(vsel(vlt(e, 0.1f), vsplat(0.1f), e));  // std::max(e, 0.1f)
     vf rad = vceil(3.f * vsqrt(lam));
     vf x0 = vclamp(vfloor((u - rad) / TILE), 0.f, tiles_x);
     vf x1 = vclamp(vceil((u + rad) / TILE), 0.f, tiles_x);
     vf y0 = vclamp(vfloor((v - rad) / TILE), 0.f, tiles_y);
     vf y1 = vclamp(vceil((v + rad) / TILE), 0.f, tiles_y);
-    vi on = (x1 > x0) & (y1 > y0);
+    vi on = vgt(x1, x0) & vgt(y1, y0);
     vi radi = __builtin_convertvector(rad, vi);
     for (int l = 0; l < n; ++l) {
       long i = i0 + l;
@@ -238,11 +286,11 @@ void project_bwd(const float* m, const float* s2, const float* r, const float* t
     vf x = r[0] * in.mx + r[1] * in.my + r[2] * in.mz + tt[0];
     vf y = r[3] * in.mx + r[4] * in.my + r[5] * in.mz + tt[1];
     vf z = r[6] * in.mx + r[7] * in.my + r[8] * in.mz + tt[2];
-    vi nonzero = (gA != 0.f) | (gB != 0.f) | (gC != 0.f) | (gu != 0.f) | (gv != 0.f) |
-                 (gzz0 != 0.f);
-    vi ok = lane_ok & (z >= k.near_) & (z <= k.far_) & nonzero;
+    vi nonzero = vne(gA, 0.f) | vne(gB, 0.f) | vne(gC, 0.f) | vne(gu, 0.f) | vne(gv, 0.f) |
+                 vne(gzz0, 0.f);
+    vi ok = lane_ok & vge(z, k.near_) & vle(z, k.far_) & nonzero;
     vf xz = x / z, yz = y / z;
-    vi ina = (xz >= -k.lxn) & (xz <= k.lxp), inb = (yz >= -k.lyn) & (yz <= k.lyp);
+    vi ina = vge(xz, -k.lxn) & vle(xz, k.lxp), inb = vge(yz, -k.lyn) & vle(yz, k.lyp);
     vf a = vclamp(xz, -k.lxn, k.lxp), b = vclamp(yz, -k.lyn, k.lyp);
     vf kk = in.sc / (z * z);
     vf sxx = kk * fx2 * (1.f + a * a) + 0.3f;
@@ -259,11 +307,12 @@ void project_bwd(const float* m, const float* s2, const float* r, const float* t
     vf ga = gsxx * kk * fx2 * 2.f * a + gsxy * kk * fxy * b;
     vf gb = gsyy * kk * fy2 * 2.f * b + gsxy * kk * fxy * a;
     vf gls = gk / (z * z);                              // k = scale2 / z^2
-    vf gxz = k.fx * gu + (ina ? ga : vf{});             // u = fx x/z + cx; a = clamp(x/z)
-    vf gyz = k.fy * gv + (inb ? gb : vf{});
+    vf gxz = k.fx * gu + vsel(ina, ga, vf{});             // u = fx x/z + cx; a = clamp(x/z)
+    vf gyz = k.fy * gv + vsel(inb, gb, vf{});
     vf gzz = gzz0 - 2.f * kk / z * gk - (gxz * xz + gyz * yz) / z;
     vf gx = gxz / z, gy = gyz / z;
-    gx = ok ? gx : vf{}; gy = ok ? gy : vf{}; gzz = ok ? gzz : vf{}; gls = ok ? gls : vf{};
+    gx = vsel(ok, gx, vf{}); gy = vsel(ok, gy, vf{});
+    gzz = vsel(ok, gzz, vf{}); gls = vsel(ok, gls, vf{});
     vf gmx = r[0] * gx + r[3] * gy + r[6] * gzz;  // R^T g_p
     vf gmy = r[1] * gx + r[4] * gy + r[7] * gzz;
     vf gmz = r[2] * gx + r[5] * gy + r[8] * gzz;
@@ -288,10 +337,10 @@ AI vf vlog(vf x) {
   vi bits = (vi)x;
   vi e = ((bits >> 23) & 0xff) - 126;
   vf m = (vf)((bits & (int)0x807fffff) | 0x3f000000);  // [0.5, 1)
-  vi small = m < 0.707106781186547524f;
+  vi small = vlt(m, 0.707106781186547524f);
   vf fe = __builtin_convertvector(e, vf);
-  fe = small ? fe - 1.f : fe;
-  m = small ? m + m - 1.f : m - 1.f;
+  fe = vsel(small, fe - 1.f, fe);
+  m = vsel(small, m + m - 1.f, m - 1.f);
   vf z = m * m;
   vf y = vsplat(7.0376836292E-2f);
   y = y * m - 1.1514610310E-1f;
@@ -332,12 +381,12 @@ void cull_pack(const float* m2, const float* cn, const float* op, const float* c
       o[l] = op[i]; rdi[l] = rd[i];
     }
     r = __builtin_convertvector(rdi, vf);
-    vi ok = (rdi > 0) & (o >= ALPHA_MIN_F);
-    vf qmax = 2.f * vlog(ok ? 255.f * o : vsplat(1.f));
+    vi ok = igt(rdi, isplat(0)) & vge(o, ALPHA_MIN_F);
+    vf qmax = 2.f * vlog(vsel(ok, 255.f * o, vsplat(1.f)));
     vf idet = 1.f / (A * C - B * B);
     vf qx = qmax * C * idet, qy = qmax * A * idet;
-    vf e_x = vsqrt(qx > 0.f ? qx : vf{}) * 1.001f + 0.01f;  // std::max(0, q): NaN -> 0
-    vf e_y = vsqrt(qy > 0.f ? qy : vf{}) * 1.001f + 0.01f;
+    vf e_x = vsqrt(vsel(vgt(qx, 0.f), qx, vf{})) * 1.001f + 0.01f;  // std::max(0, q): NaN -> 0
+    vf e_y = vsqrt(vsel(vgt(qy, 0.f), qy, vf{})) * 1.001f + 0.01f;
     vf x0 = vclamp(vfloor((u - r) / TILE), 0.f, tx);
     vf x1 = vclamp(vceil((u + r) / TILE), 0.f, tx);
     vf y0 = vclamp(vfloor((v - r) / TILE), 0.f, ty);
@@ -346,10 +395,10 @@ void cull_pack(const float* m2, const float* cn, const float* op, const float* c
     x1 = vmin(x1, vclamp(vfloor((u + e_x - 0.5f) / TILE) + 1.f, 0.f, tx));
     y0 = vmax(y0, vclamp(vfloor((v - e_y - 0.5f) / TILE), 0.f, ty));
     y1 = vmin(y1, vclamp(vfloor((v + e_y - 0.5f) / TILE) + 1.f, 0.f, ty));
-    ok &= (x1 > x0) & (y1 > y0);
+    ok &= vgt(x1, x0) & vgt(y1, y0);
     vf mid = 0.5f * (A + C), hd = 0.5f * (A - C);
     vf lmin = mid - vsqrt(hd * hd + B * B) - 1e-4f * vmax(mid, -mid);
-    lmin = lmin > 0.f ? lmin : vf{};
+    lmin = vsel(vgt(lmin, 0.f), lmin, vf{});
     vf qcut = qmax * 1.01f + 1e-3f;
     vi rx = __builtin_convertvector(x0, vi) | (__builtin_convertvector(x1, vi) << 16);
     vi ry = __builtin_convertvector(y0, vi) | (__builtin_convertvector(y1, vi) << 16);
@@ -408,7 +457,7 @@ static void build_block_lists(const float* lpk, int K, float tile_x, float tile_
     // drop the blocks whose nearest pixel centre is outside the ellipse (see qcut, lmin)
     vf ddx = vmax(vmax(bx0 - g[0], g[0] - bx1), vf{});
     vf ddy = vmax(vmax(by0 - g[1], g[1] - by1), vf{});
-    vi far = g[13] * (ddx * ddx + ddy * ddy) > g[12];
+    vi far = vgt(g[13] * (ddx * ddx + ddy * ddy), g[12]);
     mask[k] = box & ~lane_bits(far);
   }
   for (int k = K; k < K + 16; ++k) mask[k] = 0;
@@ -480,30 +529,36 @@ void tile_forward(const float* pk, const int* tl, int K, int tile_px, int tile_p
       vf dx = bp.px - g[0], dy = bp.py - g[1];
       vf q = g[2] * dx * dx + 2.f * g[3] * dx * dy + g[4] * dy * dy;
       vf al = vmin(vsplat(ALPHA_MAX_F), g[5] * vexp(-0.5f * q));
-      vi ok = (al >= ALPHA_MIN_F) & (q >= 0.f) & ~done;
+      vi ok = vge(al, ALPHA_MIN_F) & vge(q, 0.f) & ~done;
       if (!any_lane(ok)) continue;
       vf tn = T * (1.f - al);
-      vi stop = ok & (tn < T_MIN_F);
+      vi stop = ok & vlt(tn, T_MIN_F);
       done |= stop;
       ok &= ~stop;
-      vf w = ok ? al * T : vf{};
+      vf w = vsel(ok, al * T, vf{});
       c0 += w * g[6]; c1 += w * g[7]; c2 += w * g[8];
       d += w * g[9];
       a += w;
-      T = ok ? tn : T;
-      lastv = ok ? isplat(m) : lastv;
+      T = vsel(ok, tn, T);
+      lastv = vseli(ok, isplat(m), lastv);
       if (!any_lane(~done)) break;
     }
+    // Lanes leave through whole-vector stores: indexing a vector's lanes (c0[l]) makes
+    // GCC keep it in memory inside the loop above when the vector is wider than the ISA's.
+    alignas(64) float oc0[16], oc1[16], oc2[16], od[16], oa[16], oT[16];
+    alignas(64) int ol[16];
+    *(vf*)oc0 = c0 + T * bg[0]; *(vf*)oc1 = c1 + T * bg[1]; *(vf*)oc2 = c2 + T * bg[2];
+    *(vf*)od = d; *(vf*)oa = a; *(vf*)oT = T; *(vi*)ol = lastv;
     for (int l = 0; l < 16; ++l) {
       if (!bp.inside[l]) continue;
       int p = bp.idx[l];
-      color[3 * p + 0] = c0[l] + T[l] * bg[0];
-      color[3 * p + 1] = c1[l] + T[l] * bg[1];
-      color[3 * p + 2] = c2[l] + T[l] * bg[2];
-      depth[p] = d[l];
-      alpha[p] = a[l];
-      t_final[p] = T[l];
-      last[p] = lastv[l];
+      color[3 * p + 0] = oc0[l];
+      color[3 * p + 1] = oc1[l];
+      color[3 * p + 2] = oc2[l];
+      depth[p] = od[l];
+      alpha[p] = oa[l];
+      t_final[p] = oT[l];
+      last[p] = ol[l];
     }
   }
 }
@@ -547,19 +602,19 @@ void tile_backward(const float* pk, const int* tl, int K, int tile_px, int tile_
       vf G = vexp(-0.5f * q);
       vf raw = g[5] * G;
       vf al = vmin(vsplat(ALPHA_MAX_F), raw);
-      vi ok = (al >= ALPHA_MIN_F) & (q >= 0.f) & (isplat(m) <= lastv);
+      vi ok = vge(al, ALPHA_MIN_F) & vge(q, 0.f) & ile(isplat(m), lastv);
       if (!any_lane(ok)) continue;
       vf one_m = 1.f - al;
       vf inv = vrcp(one_m);
-      T = ok ? T * inv : T;  // T_k, before Gaussian k
-      vf w = ok ? al * T : vf{};
+      T = vsel(ok, T * inv, T);  // T_k, before Gaussian k
+      vf w = vsel(ok, al * T, vf{});
       vf gal = T * ((g[6] - s0) * gc0 + (g[7] - s1) * gc1 + (g[8] - s2) * gc2 +
                     (g[9] - sz) * gd) + gtn * inv;
-      s0 = ok ? al * g[6] + one_m * s0 : s0;
-      s1 = ok ? al * g[7] + one_m * s1 : s1;
-      s2 = ok ? al * g[8] + one_m * s2 : s2;
-      sz = ok ? al * g[9] + one_m * sz : sz;
-      gal = (ok & (raw <= ALPHA_MAX_F)) ? gal : vf{};  // clamp: zero gradient (autograd)
+      s0 = vsel(ok, al * g[6] + one_m * s0, s0);
+      s1 = vsel(ok, al * g[7] + one_m * s1, s1);
+      s2 = vsel(ok, al * g[8] + one_m * s2, s2);
+      sz = vsel(ok, al * g[9] + one_m * sz, sz);
+      gal = vsel(ok & vle(raw, ALPHA_MAX_F), gal, vf{});  // clamp: zero gradient (autograd)
       // dL/dq = -0.5 gqa, q = d^T conic d. The power-of-two factors of the conic gradients
       // (-0.5, -1, -0.5) are applied after the reduction (raster_backward): scaling by a
       // power of two is exact, so the sums are bit-for-bit those of the scaled terms.
