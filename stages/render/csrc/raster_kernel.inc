@@ -11,109 +11,81 @@
 
 #define AI static inline __attribute__((always_inline))
 
+// Native vector width of each variant: 16 float lanes (AVX-512), 8 (AVX2), 4 (SSE2). A 4x4
+// pixel block is processed as 16 / LANES sub-blocks of LANES pixels. (One 16-lane type for
+// every ISA was tried first: below AVX-512 GCC keeps vectors wider than the hardware's in
+// memory and scalarises their compares; the AVX2 kernels then ran 6-23x slower than the
+// AVX-512 ones, slower even than SSE2.)
+#if REEF_ISA == 512
+#define LANES 16
+#elif REEF_ISA == 2
+#define LANES 8
+#else
+#define LANES 4
+#endif
+#define SUBS (16 / LANES)  // sub-blocks per 4x4 block
+typedef float vf __attribute__((vector_size(4 * LANES)));
+typedef int vi __attribute__((vector_size(4 * LANES)));
+typedef float vfu __attribute__((vector_size(4 * LANES), aligned(4)));  // unaligned access
+
 AI vf vsplat(float x) { return vf{} + x; }
 AI vi isplat(int x) { return vi{} + x; }
-typedef float vf8 __attribute__((vector_size(32)));
-typedef int vi8 __attribute__((vector_size(32)));
-typedef float vf4 __attribute__((vector_size(16)));
-typedef int vi4 __attribute__((vector_size(16)));
-AI vf8 lo8(vf x) { return __builtin_shufflevector(x, x, 0, 1, 2, 3, 4, 5, 6, 7); }
-AI vf8 hi8(vf x) { return __builtin_shufflevector(x, x, 8, 9, 10, 11, 12, 13, 14, 15); }
-AI vi8 lo8(vi x) { return __builtin_shufflevector(x, x, 0, 1, 2, 3, 4, 5, 6, 7); }
-AI vi8 hi8(vi x) { return __builtin_shufflevector(x, x, 8, 9, 10, 11, 12, 13, 14, 15); }
-AI vf4 lo4(vf8 x) { return __builtin_shufflevector(x, x, 0, 1, 2, 3); }
-AI vf4 hi4(vf8 x) { return __builtin_shufflevector(x, x, 4, 5, 6, 7); }
-AI vi4 lo4(vi8 x) { return __builtin_shufflevector(x, x, 0, 1, 2, 3); }
-AI vi4 hi4(vi8 x) { return __builtin_shufflevector(x, x, 4, 5, 6, 7); }
+AI vf vload(const float* p) { return *(const vfu*)p; }
+AI void vstore(float* p, vf x) { *(vfu*)p = x; }
 
-// Lane-wise compares (-1 / 0 per lane) and selects. With AVX-512, GCC lowers 16-lane
-// compares and `m ? a : b` to mask registers. Below AVX-512 it scalarises both, lane by
-// lane (measured: AVX2 kernels 13x slower than AVX-512 at 320x180 / 30k, slower even than
-// baseline SSE2), so there the compares run on native-width pieces (8 lanes AVX2, 4 SSE2)
-// and the selects are bitwise.
-#if REEF_ISA == 512
-#define REEF_CMP(a, op, b) ((vi)((a) op (b)))
-AI vf vsel(vi m, vf a, vf b) { return m ? a : b; }
-AI vi vseli(vi m, vi a, vi b) { return m ? a : b; }
-#else
-// Concatenation through memcpy: GCC keeps these as register halves, while a two-input
-// __builtin_shufflevector into an unsupported 512-bit mode went through general registers.
-AI vi cat8(vi8 a, vi8 b) {
-  vi r;
-  __builtin_memcpy(&r, &a, 32);
-  __builtin_memcpy((char*)&r + 32, &b, 32);
-  return r;
-}
-AI vi8 cat4(vi4 a, vi4 b) {
-  vi8 r;
-  __builtin_memcpy(&r, &a, 16);
-  __builtin_memcpy((char*)&r + 16, &b, 16);
-  return r;
-}
-#if REEF_ISA == 2
-#define REEF_CMP(a, op, b) cat8((vi8)(lo8(a) op lo8(b)), (vi8)(hi8(a) op hi8(b)))
-#else
-#define REEF_CMP(a, op, b)                                                        \
-  cat8(cat4((vi4)(lo4(lo8(a)) op lo4(lo8(b))), (vi4)(hi4(lo8(a)) op hi4(lo8(b)))), \
-       cat4((vi4)(lo4(hi8(a)) op lo4(hi8(b))), (vi4)(hi4(hi8(a)) op hi4(hi8(b)))))
-#endif
-AI vf vsel(vi m, vf a, vf b) { return (vf)((m & (vi)a) | (~m & (vi)b)); }
-AI vi vseli(vi m, vi a, vi b) { return (m & a) | (~m & b); }
-#endif
-AI vi vlt(vf a, vf b) { return REEF_CMP(a, <, b); }
-AI vi vle(vf a, vf b) { return REEF_CMP(a, <=, b); }
-AI vi vgt(vf a, vf b) { return REEF_CMP(a, >, b); }
-AI vi vge(vf a, vf b) { return REEF_CMP(a, >=, b); }
-AI vi vne(vf a, vf b) { return REEF_CMP(a, !=, b); }
-AI vi ile(vi a, vi b) { return REEF_CMP(a, <=, b); }
-AI vi igt(vi a, vi b) { return REEF_CMP(a, >, b); }
-#undef REEF_CMP
+// Lane-wise compares (-1 / 0 per lane) and selects.
+AI vi vlt(vf a, vf b) { return a < b; }
+AI vi vle(vf a, vf b) { return a <= b; }
+AI vi vgt(vf a, vf b) { return a > b; }
+AI vi vge(vf a, vf b) { return a >= b; }
+AI vi vne(vf a, vf b) { return a != b; }
+AI vi ile(vi a, vi b) { return a <= b; }
+AI vi igt(vi a, vi b) { return a > b; }
 AI vi vlt(vf a, float b) { return vlt(a, vsplat(b)); }
 AI vi vle(vf a, float b) { return vle(a, vsplat(b)); }
 AI vi vgt(vf a, float b) { return vgt(a, vsplat(b)); }
 AI vi vge(vf a, float b) { return vge(a, vsplat(b)); }
 AI vi vne(vf a, float b) { return vne(a, vsplat(b)); }
+AI vf vsel(vi m, vf a, vf b) { return m ? a : b; }
+AI vi vseli(vi m, vi a, vi b) { return m ? a : b; }
 AI vf vmin(vf a, vf b) { return vsel(vlt(a, b), a, b); }
 AI vf vmax(vf a, vf b) { return vsel(vgt(a, b), a, b); }
+
 #if REEF_ISA == 512
 AI unsigned lane_bits(vi m) { return _mm512_test_epi32_mask((__m512i)m, (__m512i)m); }
-#elif REEF_ISA == 2
-AI unsigned lane_bits(vi m) {
-  return (unsigned)_mm256_movemask_ps((__m256)lo8(m)) |
-         ((unsigned)_mm256_movemask_ps((__m256)hi8(m)) << 8);
-}
-#else
-AI unsigned lane_bits(vi m) {
-  unsigned r = 0;
-  for (int l = 0; l < 16; ++l) r |= (m[l] != 0 ? 1u : 0u) << l;
-  return r;
-}
-#endif
-#if REEF_ISA == 512
-AI bool any_lane(vi m) { return _mm512_test_epi32_mask((__m512i)m, (__m512i)m) != 0; }
 AI float hsum(vf x) { return _mm512_reduce_add_ps((__m512)x); }
 AI int hmax(vi x) { return _mm512_reduce_max_epi32((__m512i)x); }
-#else
-AI bool any_lane(vi m) {
-  vi8 o8 = lo8(m) | hi8(m);
-  vi4 o4 = lo4(o8) | hi4(o8);
-  return _mm_movemask_ps((__m128)o4) != 0;
-}
+AI vf vsqrt(vf x) { return (vf)_mm512_sqrt_ps((__m512)x); }
+#elif REEF_ISA == 2
+AI unsigned lane_bits(vi m) { return (unsigned)_mm256_movemask_ps((__m256)m); }
 AI float hsum(vf x) {
-  vf8 s8 = lo8(x) + hi8(x);
-  vf4 s4 = lo4(s8) + hi4(s8);
-  vf4 s2 = s4 + __builtin_shufflevector(s4, s4, 2, 3, 0, 1);
-  return s2[0] + s2[1];
+  __m128 s = _mm_add_ps(_mm256_castps256_ps128((__m256)x), _mm256_extractf128_ps((__m256)x, 1));
+  s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+  return _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps(s, s, 1)));
 }
+AI vf vsqrt(vf x) { return (vf)_mm256_sqrt_ps((__m256)x); }
+#else
+AI unsigned lane_bits(vi m) { return (unsigned)_mm_movemask_ps((__m128)m); }
+AI float hsum(vf x) {
+  __m128 s = (__m128)x;
+  s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+  return _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps(s, s, 1)));
+}
+AI vf vsqrt(vf x) { return (vf)_mm_sqrt_ps((__m128)x); }
+#endif
+#if REEF_ISA != 512
 AI int hmax(vi x) {
   int s = x[0];
-  for (int l = 1; l < 16; ++l) s = x[l] > s ? x[l] : s;
+  for (int l = 1; l < LANES; ++l) s = x[l] > s ? x[l] : s;
   return s;
 }
 #endif
+AI bool any_lane(vi m) { return lane_bits(m) != 0; }
 
-// Lane sums of up to 16 vectors: result lane j = sum of vector j. Four levels of
-// "add the two halves, pack two vectors' halves into one" (a transpose-reduce).
+// Adds the lane sums of 10 vectors w0..w9 to slot[0..9] (a 16-float gradient slot, 10..15
+// padding): a transpose-reduce ("add two vectors' halves, packing both into one", log2
+// LANES levels) whose output lanes are the 10 sums in order.
+#if REEF_ISA == 512
 AI vf pack_add(vf a, vf b, int lvl) {
   // lvl 0: 8+8, 1: 4+4 per 8, 2: 2+2 per 4, 3: 1+1 per 2
   if (lvl == 0)
@@ -129,20 +101,55 @@ AI vf pack_add(vf a, vf b, int lvl) {
          __builtin_shufflevector(a, b, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
 }
 // After level 0 a vector holds [a(8) b(8)]; level 1 of (ab, cd) -> [a(4) b(4) c(4) d(4)]...
-// Final lane order after 4 levels of inputs v0..v15 paired (v0,v1), (v2,v3)...: the lane
-// for v_j comes out at position j when pairs are formed in this nested order.
-AI vf reduce10(vf v0, vf v1, vf v2, vf v3, vf v4, vf v5, vf v6, vf v7, vf v8, vf v9) {
+// the lane for v_j comes out at position j when pairs are formed in this nested order.
+AI void add_lane_sums10(float* slot, vf v0, vf v1, vf v2, vf v3, vf v4, vf v5, vf v6, vf v7,
+                        vf v8, vf v9) {
   const vf z = {};
-  // level 0: pairs -> each holds 2 vectors x 8 partial sums
   vf a01 = pack_add(v0, v1, 0), a23 = pack_add(v2, v3, 0), a45 = pack_add(v4, v5, 0),
      a67 = pack_add(v6, v7, 0), a89 = pack_add(v8, v9, 0);
-  // level 1: 4 vectors x 4 partials
   vf b0 = pack_add(a01, a23, 1), b1 = pack_add(a45, a67, 1), b2 = pack_add(a89, z, 1);
-  // level 2: 8 vectors x 2 partials
   vf c0 = pack_add(b0, b1, 2), c1 = pack_add(b2, z, 2);
-  // level 3: 16 vectors x 1
-  return pack_add(c0, c1, 3);
+  vstore(slot, vload(slot) + pack_add(c0, c1, 3));
 }
+#elif REEF_ISA == 2
+// 8 lanes: pa -> lane i = a_i + a_{i+4} (i < 4), then b's; pb -> two partials per input;
+// pc -> totals in the order [v0 v2 v4 v6 v1 v3 v5 v7], so inputs go in as
+// (w0 w4 w1 w5 w2 w6 w3 w7) and come out as w0..w7. w8, w9: hsum.
+AI vf pa8(vf a, vf b) {
+  return __builtin_shufflevector(a, b, 0, 1, 2, 3, 8, 9, 10, 11) +
+         __builtin_shufflevector(a, b, 4, 5, 6, 7, 12, 13, 14, 15);
+}
+AI vf pb8(vf x, vf y) {
+  return __builtin_shufflevector(x, y, 0, 1, 8, 9, 4, 5, 12, 13) +
+         __builtin_shufflevector(x, y, 2, 3, 10, 11, 6, 7, 14, 15);
+}
+AI vf pc8(vf x, vf y) {
+  return __builtin_shufflevector(x, y, 0, 2, 8, 10, 4, 6, 12, 14) +
+         __builtin_shufflevector(x, y, 1, 3, 9, 11, 5, 7, 13, 15);
+}
+AI void add_lane_sums10(float* slot, vf w0, vf w1, vf w2, vf w3, vf w4, vf w5, vf w6, vf w7,
+                        vf w8, vf w9) {
+  vf r = pc8(pb8(pa8(w0, w4), pa8(w1, w5)), pb8(pa8(w2, w6), pa8(w3, w7)));
+  vstore(slot, vload(slot) + r);
+  slot[8] += hsum(w8);
+  slot[9] += hsum(w9);
+}
+#else
+// 4 lanes: pa -> [a0+a2, a1+a3, b0+b2, b1+b3]; pb -> [a, b, c, d] totals.
+AI vf pa4(vf a, vf b) {
+  return __builtin_shufflevector(a, b, 0, 1, 4, 5) + __builtin_shufflevector(a, b, 2, 3, 6, 7);
+}
+AI vf pb4(vf x, vf y) {
+  return __builtin_shufflevector(x, y, 0, 2, 4, 6) + __builtin_shufflevector(x, y, 1, 3, 5, 7);
+}
+AI void add_lane_sums10(float* slot, vf w0, vf w1, vf w2, vf w3, vf w4, vf w5, vf w6, vf w7,
+                        vf w8, vf w9) {
+  const vf z = {};
+  vstore(slot, vload(slot) + pb4(pa4(w0, w1), pa4(w2, w3)));
+  vstore(slot + 4, vload(slot + 4) + pb4(pa4(w4, w5), pa4(w6, w7)));
+  vstore(slot + 8, vload(slot + 8) + pb4(pa4(w8, w9), z));
+}
+#endif
 
 // exp(x) for x <= 0: Cephes expf (range reduction x = n ln2 + r, degree-5 minimax
 // polynomial on |r| <= ln2/2), ~1 ulp. Round-to-nearest of x log2(e) via the 1.5 * 2^23
@@ -178,22 +185,10 @@ AI vf vrcp(vf x) { return 1.f / x; }
 #endif
 
 // ---------------------------------------------------------------- projection -----------
-// EWA projection of 16 Gaussians per vector (model and citations: render_cpu.cpp
+// EWA projection of LANES Gaussians per vector (model and citations: render_cpu.cpp
 // project_forward). Same expression order as reference.project_reference and no FMA
 // contraction, and IEEE division / sqrt are exactly rounded in every lane, so the result is
 // bit-identical to the scalar formulas (and to the reference on the same inputs).
-AI vf vsqrt(vf x) {
-#if REEF_ISA == 512
-  return (vf)_mm512_sqrt_ps((__m512)x);
-#elif REEF_ISA == 2
-  vf8 a = (vf8)_mm256_sqrt_ps((__m256)lo8(x)), b = (vf8)_mm256_sqrt_ps((__m256)hi8(x));
-  return __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-#else
-  vf r;
-  for (int l = 0; l < 16; ++l) r[l] = __builtin_sqrtf(x[l]);
-  return r;
-#endif
-}
 // clampf of render_cpu.cpp lane-wise: x < lo ? lo : (x > hi ? hi : x) (NaN stays NaN)
 AI vf vclamp(vf x, float lo, float hi) {
   return vsel(vlt(x, lo), vsplat(lo), vsel(vgt(x, hi), vsplat(hi), x));
@@ -210,11 +205,11 @@ AI vf vceil(vf x) {
   return vsel(vgt(x, f), f + 1.f, f);
 }
 
-struct ProjIn {  // the 16 Gaussians i0 .. i0 + n - 1 (lanes >= n repeat Gaussian i0)
+struct ProjIn {  // Gaussians i0 .. i0 + n - 1 (lanes >= n repeat Gaussian i0)
   vf mx, my, mz, sc;
 };
 AI void load_means(const float* m, const float* s2, long i0, int n, ProjIn& in) {
-  for (int l = 0; l < 16; ++l) {
+  for (int l = 0; l < LANES; ++l) {
     long i = i0 + (l < n ? l : 0);
     in.mx[l] = m[3 * i]; in.my[l] = m[3 * i + 1]; in.mz[l] = m[3 * i + 2];
     in.sc[l] = s2[i];
@@ -226,8 +221,8 @@ void project_fwd(const float* m, const float* s2, const float* r, const float* t
                  int* orad) {
   const float tiles_x = (float)((k.W + TILE - 1) / TILE);
   const float tiles_y = (float)((k.H + TILE - 1) / TILE);
-  for (long i0 = lo; i0 < hi; i0 += 16) {
-    const int n = hi - i0 < 16 ? (int)(hi - i0) : 16;
+  for (long i0 = lo; i0 < hi; i0 += LANES) {
+    const int n = hi - i0 < LANES ? (int)(hi - i0) : LANES;
     ProjIn in;
     load_means(m, s2, i0, n, in);
     vf x = r[0] * in.mx + r[1] * in.my + r[2] * in.mz + tt[0];
@@ -266,18 +261,18 @@ void project_fwd(const float* m, const float* s2, const float* r, const float* t
 }
 
 // Chain rule of project_fwd for Gaussians [lo, hi); adds dL/dR (9, row-major) and dL/dt
-// (3) into acc (double, summed per 16-Gaussian chunk in float first).
+// (3) into acc (double, summed per LANES-Gaussian chunk in float first).
 void project_bwd(const float* m, const float* s2, const float* r, const float* tt,
                  const ProjCam& k, long lo, long hi, const float* g2, const float* gc,
                  const float* gz, float* gm, float* gl, double* acc) {
   const float fx2 = k.fx2, fy2 = k.fy2, fxy = k.fx * k.fy;
-  for (long i0 = lo; i0 < hi; i0 += 16) {
-    const int n = hi - i0 < 16 ? (int)(hi - i0) : 16;
+  for (long i0 = lo; i0 < hi; i0 += LANES) {
+    const int n = hi - i0 < LANES ? (int)(hi - i0) : LANES;
     ProjIn in;
     load_means(m, s2, i0, n, in);
     vf gA, gB, gC, gu, gv, gzz0;
     vi lane_ok;
-    for (int l = 0; l < 16; ++l) {
+    for (int l = 0; l < LANES; ++l) {
       long i = i0 + (l < n ? l : 0);
       gA[l] = gc[3 * i]; gB[l] = gc[3 * i + 1]; gC[l] = gc[3 * i + 2];
       gu[l] = g2[2 * i]; gv[l] = g2[2 * i + 1]; gzz0[l] = gz[i];
@@ -357,7 +352,7 @@ AI vf vlog(vf x) {
   return m + y + 0.693359375f * fe;
 }
 
-// Step 1 of raster_forward for Gaussians [lo, hi), 16 per vector: which are kept, and
+// Step 1 of raster_forward for Gaussians [lo, hi), LANES per vector: which are kept, and
 // each kept one's packed record rec[i * PK] (layout PK in render_cpu.cpp; slots 14 / 15
 // hold the tile rectangle x0 | x1 << 16 and y0 | y1 << 16 as int bits).
 // Tile rectangle = the 3-sigma rect (reference.tile_rects) intersected with the box where
@@ -370,11 +365,11 @@ void cull_pack(const float* m2, const float* cn, const float* op, const float* c
                const float* dp, const int* rd, long lo, long hi, int tiles_x, int tiles_y,
                float* rec, unsigned char* keep) {
   const float tx = (float)tiles_x, ty = (float)tiles_y;
-  for (long i0 = lo; i0 < hi; i0 += 16) {
-    const int n = hi - i0 < 16 ? (int)(hi - i0) : 16;
+  for (long i0 = lo; i0 < hi; i0 += LANES) {
+    const int n = hi - i0 < LANES ? (int)(hi - i0) : LANES;
     vf u, v, A, B, C, o, r;
     vi rdi;
-    for (int l = 0; l < 16; ++l) {
+    for (int l = 0; l < LANES; ++l) {
       long i = i0 + (l < n ? l : 0);
       u[l] = m2[2 * i]; v[l] = m2[2 * i + 1];
       A[l] = cn[3 * i]; B[l] = cn[3 * i + 1]; C[l] = cn[3 * i + 2];
@@ -435,13 +430,17 @@ static void gather_tile(const float* pk, const int* tl, int K, float* lpk) {
 static void build_block_lists(const float* lpk, int K, float tile_x, float tile_y,
                               int* blist, int* bcount) {
   unsigned* mask = (unsigned*)(bcount + 16);
-  // lane b = block b: the rectangle of its pixel centres
-  vf bx0, by0;
-  for (int l = 0; l < 16; ++l) {
-    bx0[l] = tile_x + 4.f * (l & 3) + 0.5f;
-    by0[l] = tile_y + 4.f * (l >> 2) + 0.5f;
+  // lane l of chunk c = block c * LANES + l: the rectangle of its pixel centres
+  vf bx0[SUBS], by0[SUBS], bx1[SUBS], by1[SUBS];
+  for (int c = 0; c < SUBS; ++c) {
+    for (int l = 0; l < LANES; ++l) {
+      int blk = c * LANES + l;
+      bx0[c][l] = tile_x + 4.f * (blk & 3) + 0.5f;
+      by0[c][l] = tile_y + 4.f * (blk >> 2) + 0.5f;
+    }
+    bx1[c] = bx0[c] + 3.f;
+    by1[c] = by0[c] + 3.f;
   }
-  const vf bx1 = bx0 + 3.f, by1 = by0 + 3.f;
   for (int k = 0; k < K; ++k) {
     const float* g = lpk + (long)k * PK;
     // block j covers pixel centres tile + 4j + 0.5 ... tile + 4j + 3.5
@@ -455,10 +454,13 @@ static void build_block_lists(const float* lpk, int K, float tile_x, float tile_
     unsigned rows = jy1 >= jy0 ? ((1u << (4 * jy1 + 4)) - (1u << (4 * jy0))) & 0x1111u : 0u;
     unsigned box = cols * rows;  // = OR over rows jy of cols << 4 jy (no carries)
     // drop the blocks whose nearest pixel centre is outside the ellipse (see qcut, lmin)
-    vf ddx = vmax(vmax(bx0 - g[0], g[0] - bx1), vf{});
-    vf ddy = vmax(vmax(by0 - g[1], g[1] - by1), vf{});
-    vi far = vgt(g[13] * (ddx * ddx + ddy * ddy), g[12]);
-    mask[k] = box & ~lane_bits(far);
+    unsigned far_bits = 0;
+    for (int c = 0; c < SUBS; ++c) {
+      vf ddx = vmax(vmax(bx0[c] - g[0], g[0] - bx1[c]), vf{});
+      vf ddy = vmax(vmax(by0[c] - g[1], g[1] - by1[c]), vf{});
+      far_bits |= lane_bits(vgt(g[13] * (ddx * ddx + ddy * ddy), g[12])) << (c * LANES);
+    }
+    mask[k] = box & ~far_bits;
   }
   for (int k = K; k < K + 16; ++k) mask[k] = 0;
 #if REEF_ISA == 512
@@ -492,14 +494,16 @@ static void build_block_lists(const float* lpk, int K, float tile_x, float tile_
 }
 
 struct BlockPix {
-  vf px, py;   // pixel centres
-  vi inside;   // lane is inside the image
-  int idx[16]; // pixel index y * W + x (valid where inside)
+  vf px, py;       // pixel centres
+  vi inside;       // lane is inside the image
+  int idx[LANES];  // pixel index y * W + x (valid where inside)
 };
 
-AI void block_pixels(int x0, int y0, int W, int H, BlockPix& bp) {
-  for (int l = 0; l < 16; ++l) {
-    int x = x0 + (l & 3), y = y0 + (l >> 2);
+// Sub-block h of the 4x4 block at (x0, y0): its pixels h * LANES + l, row-major in the block.
+AI void block_pixels(int x0, int y0, int h, int W, int H, BlockPix& bp) {
+  for (int l = 0; l < LANES; ++l) {
+    int j = h * LANES + l;
+    int x = x0 + (j & 3), y = y0 + (j >> 2);
     bp.px[l] = (float)x + 0.5f;
     bp.py[l] = (float)y + 0.5f;
     bool in = x < W && y < H;
@@ -518,47 +522,45 @@ void tile_forward(const float* pk, const int* tl, int K, int tile_px, int tile_p
   for (int b = 0; b < 16; ++b) {
     int x0 = tile_px + 4 * (b & 3), y0 = tile_py + 4 * (b >> 2);
     if (x0 >= W || y0 >= H) continue;
-    BlockPix bp;
-    block_pixels(x0, y0, W, H, bp);
-    vf T = vsplat(1.f), c0 = {}, c1 = {}, c2 = {}, d = {}, a = {};
-    vi lastv = isplat(-1), done = ~bp.inside;
     const int* L = blist + b * K;
     const int M = bcount[b];
-    for (int m = 0; m < M; ++m) {
-      const float* g = lpk + (long)L[m] * PK;
-      vf dx = bp.px - g[0], dy = bp.py - g[1];
-      vf q = g[2] * dx * dx + 2.f * g[3] * dx * dy + g[4] * dy * dy;
-      vf al = vmin(vsplat(ALPHA_MAX_F), g[5] * vexp(-0.5f * q));
-      vi ok = vge(al, ALPHA_MIN_F) & vge(q, 0.f) & ~done;
-      if (!any_lane(ok)) continue;
-      vf tn = T * (1.f - al);
-      vi stop = ok & vlt(tn, T_MIN_F);
-      done |= stop;
-      ok &= ~stop;
-      vf w = vsel(ok, al * T, vf{});
-      c0 += w * g[6]; c1 += w * g[7]; c2 += w * g[8];
-      d += w * g[9];
-      a += w;
-      T = vsel(ok, tn, T);
-      lastv = vseli(ok, isplat(m), lastv);
-      if (!any_lane(~done)) break;
-    }
-    // Lanes leave through whole-vector stores: indexing a vector's lanes (c0[l]) makes
-    // GCC keep it in memory inside the loop above when the vector is wider than the ISA's.
-    alignas(64) float oc0[16], oc1[16], oc2[16], od[16], oa[16], oT[16];
-    alignas(64) int ol[16];
-    *(vf*)oc0 = c0 + T * bg[0]; *(vf*)oc1 = c1 + T * bg[1]; *(vf*)oc2 = c2 + T * bg[2];
-    *(vf*)od = d; *(vf*)oa = a; *(vf*)oT = T; *(vi*)ol = lastv;
-    for (int l = 0; l < 16; ++l) {
-      if (!bp.inside[l]) continue;
-      int p = bp.idx[l];
-      color[3 * p + 0] = oc0[l];
-      color[3 * p + 1] = oc1[l];
-      color[3 * p + 2] = oc2[l];
-      depth[p] = od[l];
-      alpha[p] = oa[l];
-      t_final[p] = oT[l];
-      last[p] = ol[l];
+    for (int h = 0; h < SUBS; ++h) {
+      BlockPix bp;
+      block_pixels(x0, y0, h, W, H, bp);
+      if (!any_lane(bp.inside)) continue;
+      vf T = vsplat(1.f), c0 = {}, c1 = {}, c2 = {}, d = {}, a = {};
+      vi lastv = isplat(-1), done = ~bp.inside;
+      for (int m = 0; m < M; ++m) {
+        const float* g = lpk + (long)L[m] * PK;
+        vf dx = bp.px - g[0], dy = bp.py - g[1];
+        vf q = g[2] * dx * dx + 2.f * g[3] * dx * dy + g[4] * dy * dy;
+        vf al = vmin(vsplat(ALPHA_MAX_F), g[5] * vexp(-0.5f * q));
+        vi ok = vge(al, ALPHA_MIN_F) & vge(q, 0.f) & ~done;
+        if (!any_lane(ok)) continue;
+        vf tn = T * (1.f - al);
+        vi stop = ok & vlt(tn, T_MIN_F);
+        done |= stop;
+        ok &= ~stop;
+        vf w = vsel(ok, al * T, vf{});
+        c0 += w * g[6]; c1 += w * g[7]; c2 += w * g[8];
+        d += w * g[9];
+        a += w;
+        T = vsel(ok, tn, T);
+        lastv = vseli(ok, isplat(m), lastv);
+        if (!any_lane(~done)) break;
+      }
+      const vf o0 = c0 + T * bg[0], o1 = c1 + T * bg[1], o2 = c2 + T * bg[2];
+      for (int l = 0; l < LANES; ++l) {
+        if (!bp.inside[l]) continue;
+        int p = bp.idx[l];
+        color[3 * p + 0] = o0[l];
+        color[3 * p + 1] = o1[l];
+        color[3 * p + 2] = o2[l];
+        depth[p] = d[l];
+        alpha[p] = a[l];
+        t_final[p] = T[l];
+        last[p] = lastv[l];
+      }
     }
   }
 }
@@ -572,65 +574,69 @@ void tile_backward(const float* pk, const int* tl, int K, int tile_px, int tile_
                    const float* g_alpha, const float* t_final, const int* last, float* grad,
                    const int* blk, const int* boff, float* lpk) {
   gather_tile(pk, tl, K, lpk);
-  for (long k = 0; k < (long)K * NG; k += 16) *(vfu*)(grad + k) = vf{};
+  for (long k = 0; k < (long)K * NG; k += LANES) vstore(grad + k, vf{});
   for (int b = 0; b < 16; ++b) {
     int x0 = tile_px + 4 * (b & 3), y0 = tile_py + 4 * (b >> 2);
     if (x0 >= W || y0 >= H) continue;
-    BlockPix bp;
-    block_pixels(x0, y0, W, H, bp);
-    vf gc0, gc1, gc2, gd, ga, T;
-    vi lastv;
-    for (int l = 0; l < 16; ++l) {
-      int p = bp.idx[l];
-      bool in = bp.inside[l] != 0;
-      gc0[l] = in ? g_color[3 * p] : 0.f;
-      gc1[l] = in ? g_color[3 * p + 1] : 0.f;
-      gc2[l] = in ? g_color[3 * p + 2] : 0.f;
-      gd[l] = (in && g_depth) ? g_depth[p] : 0.f;  // null: no gradient for that output
-      ga[l] = (in && g_alpha) ? g_alpha[p] : 0.f;
-      T[l] = in ? t_final[p] : 1.f;
-      lastv[l] = in ? last[p] : -1;
-    }
-    // dL/da_k from the background and alpha outputs: T_N / (1 - a_k) (g_alpha - bg . g_color)
-    const vf gtn = T * (ga - (bg[0] * gc0 + bg[1] * gc1 + bg[2] * gc2));
-    vf s0 = {}, s1 = {}, s2 = {}, sz = {};
     const int* L = blk + boff[b];
-    for (int m = hmax(lastv); m >= 0; --m) {
-      const float* g = lpk + (long)L[m] * PK;
-      vf dx = bp.px - g[0], dy = bp.py - g[1];
-      vf q = g[2] * dx * dx + 2.f * g[3] * dx * dy + g[4] * dy * dy;
-      vf G = vexp(-0.5f * q);
-      vf raw = g[5] * G;
-      vf al = vmin(vsplat(ALPHA_MAX_F), raw);
-      vi ok = vge(al, ALPHA_MIN_F) & vge(q, 0.f) & ile(isplat(m), lastv);
-      if (!any_lane(ok)) continue;
-      vf one_m = 1.f - al;
-      vf inv = vrcp(one_m);
-      T = vsel(ok, T * inv, T);  // T_k, before Gaussian k
-      vf w = vsel(ok, al * T, vf{});
-      vf gal = T * ((g[6] - s0) * gc0 + (g[7] - s1) * gc1 + (g[8] - s2) * gc2 +
-                    (g[9] - sz) * gd) + gtn * inv;
-      s0 = vsel(ok, al * g[6] + one_m * s0, s0);
-      s1 = vsel(ok, al * g[7] + one_m * s1, s1);
-      s2 = vsel(ok, al * g[8] + one_m * s2, s2);
-      sz = vsel(ok, al * g[9] + one_m * sz, sz);
-      gal = vsel(ok & vle(raw, ALPHA_MAX_F), gal, vf{});  // clamp: zero gradient (autograd)
-      // dL/dq = -0.5 gqa, q = d^T conic d. The power-of-two factors of the conic gradients
-      // (-0.5, -1, -0.5) are applied after the reduction (raster_backward): scaling by a
-      // power of two is exact, so the sums are bit-for-bit those of the scaled terms.
-      vf gqa = gal * al;
-      // Sum the 10 per-lane gradient vectors across lanes at once (transpose-reduce) and
-      // add them to the Gaussian's 16-float slot with one vector add.
-      vf r = reduce10(gqa * (g[2] * dx + g[3] * dy),  // dL/du = -2 dL/dq (A dx + B dy)
-                      gqa * (g[3] * dx + g[4] * dy),  // dL/dv
-                      gqa * dx * dx, gqa * dx * dy, gqa * dy * dy,  // x (-0.5, -1, -0.5): dA, dB, dC
-                      gal * G,                               // d alpha / d opacity
-                      w * gc0, w * gc1, w * gc2, w * gd);    // colours, depth
-      vfu* gr = (vfu*)(grad + (long)L[m] * NG);
-      *gr += r;
+    for (int h = 0; h < SUBS; ++h) {
+      BlockPix bp;
+      block_pixels(x0, y0, h, W, H, bp);
+      if (!any_lane(bp.inside)) continue;
+      vf gc0, gc1, gc2, gd, ga, T;
+      vi lastv;
+      for (int l = 0; l < LANES; ++l) {
+        int p = bp.idx[l];
+        bool in = bp.inside[l] != 0;
+        gc0[l] = in ? g_color[3 * p] : 0.f;
+        gc1[l] = in ? g_color[3 * p + 1] : 0.f;
+        gc2[l] = in ? g_color[3 * p + 2] : 0.f;
+        gd[l] = (in && g_depth) ? g_depth[p] : 0.f;  // null: no gradient for that output
+        ga[l] = (in && g_alpha) ? g_alpha[p] : 0.f;
+        T[l] = in ? t_final[p] : 1.f;
+        lastv[l] = in ? last[p] : -1;
+      }
+      // dL/da_k from the background and alpha outputs: T_N / (1 - a_k) (g_alpha - bg . g_color)
+      const vf gtn = T * (ga - (bg[0] * gc0 + bg[1] * gc1 + bg[2] * gc2));
+      vf s0 = {}, s1 = {}, s2 = {}, sz = {};
+      for (int m = hmax(lastv); m >= 0; --m) {
+        const float* g = lpk + (long)L[m] * PK;
+        vf dx = bp.px - g[0], dy = bp.py - g[1];
+        vf q = g[2] * dx * dx + 2.f * g[3] * dx * dy + g[4] * dy * dy;
+        vf G = vexp(-0.5f * q);
+        vf raw = g[5] * G;
+        vf al = vmin(vsplat(ALPHA_MAX_F), raw);
+        vi ok = vge(al, ALPHA_MIN_F) & vge(q, 0.f) & ile(isplat(m), lastv);
+        if (!any_lane(ok)) continue;
+        vf one_m = 1.f - al;
+        vf inv = vrcp(one_m);
+        T = vsel(ok, T * inv, T);  // T_k, before Gaussian k
+        vf w = vsel(ok, al * T, vf{});
+        vf gal = T * ((g[6] - s0) * gc0 + (g[7] - s1) * gc1 + (g[8] - s2) * gc2 +
+                      (g[9] - sz) * gd) + gtn * inv;
+        s0 = vsel(ok, al * g[6] + one_m * s0, s0);
+        s1 = vsel(ok, al * g[7] + one_m * s1, s1);
+        s2 = vsel(ok, al * g[8] + one_m * s2, s2);
+        sz = vsel(ok, al * g[9] + one_m * sz, sz);
+        gal = vsel(ok & vle(raw, ALPHA_MAX_F), gal, vf{});  // clamp: zero gradient (autograd)
+        // dL/dq = -0.5 gqa, q = d^T conic d. The power-of-two factors of the conic gradients
+        // (-0.5, -1, -0.5) are applied after the reduction (raster_backward): scaling by a
+        // power of two is exact, so the sums are bit-for-bit those of the scaled terms.
+        vf gqa = gal * al;
+        // Sum the 10 per-lane gradient vectors across lanes at once (transpose-reduce) into
+        // the Gaussian's 16-float slot.
+        add_lane_sums10(grad + (long)L[m] * NG,
+                        gqa * (g[2] * dx + g[3] * dy),  // dL/du = -2 dL/dq (A dx + B dy)
+                        gqa * (g[3] * dx + g[4] * dy),  // dL/dv
+                        gqa * dx * dx, gqa * dx * dy, gqa * dy * dy,  // x (-0.5, -1, -0.5): dA, dB, dC
+                        gal * G,                               // d alpha / d opacity
+                        w * gc0, w * gc1, w * gc2, w * gd);    // colours, depth
+      }
     }
   }
 }
 
 #undef AI
+#undef LANES
+#undef SUBS
 #undef REEF_ISA

@@ -18,9 +18,6 @@
 #include <string>
 #include <vector>
 
-typedef float vf __attribute__((vector_size(64)));  // 16 lanes = one 4x4 pixel block
-typedef int vi __attribute__((vector_size(64)));
-typedef float vfu __attribute__((vector_size(64), aligned(4)));  // unaligned access
 
 #define PK 16  // packed Gaussian: u v A B C opacity r g b z ex ey qcut lmin rect rect (64 B)
 #define NG 16  // gradient slot: u v A B C opacity r g b z, padded to one vector
