@@ -59,6 +59,8 @@ CASES = [  # (seed, n, width, height, kwargs)
     # > 4096 Gaussians: projection and culling split over threads (chunks not multiples
     # of the 16-lane vectors)
     (4, 5003, 72, 40, dict(log_scale=(-5.0, -3.0), behind=0.05, huge=0.002)),
+    # odd image size: partial 4x4 blocks and partial sub-blocks in x and y
+    (5, 300, 37, 23, dict(behind=0.1, huge=0.02)),
 ]
 
 
@@ -229,3 +231,14 @@ def test_real_malloc_tuning_call_succeeds_on_glibc(ext):
     if platform.libc_ver()[0] != "glibc":
         pytest.skip("mallopt thresholds are a glibc feature")
     assert ext.tune_malloc(cpu_mod.MALLOC_MMAP_THRESHOLD, cpu_mod.MALLOC_TRIM_THRESHOLD) is True
+
+
+def test_cpu_renders_an_empty_scene_as_background(ext):
+    cam = Camera(fx=30.0, fy=30.0, cx=18.0, cy=11.0, width=37, height=23)
+    gs = random_scene(10, cam, 0)
+    empty = Gaussians(*(t[:0].clone().requires_grad_(True) for t in gs))
+    bg = torch.tensor([0.1, 0.2, 0.3])
+    out = render(empty, cam, torch.eye(4), bg, backend="cpu")
+    assert torch.equal(out.color, bg.expand(23, 37, 3)) and out.alpha.abs().max() == 0
+    out.color.sum().backward()  # no Gaussians: gradients of shape [0, k], no crash
+    assert empty.means.grad.shape == (0, 3)
