@@ -9,6 +9,7 @@ run:                         # how the run executes; changes no result, keys no 
   progress: auto             # auto (bar on a terminal, log lines when piped) | bar | log | off
   log_level: INFO            # DEBUG | INFO | WARNING | ERROR
   verify_artifacts: true     # re-hash every file of a cached artifact before reusing it
+  until: null                # stop after: ingest | landmark (imaging) | evaluate_landmark | evaluate_trajectory (navigation) | monodepth; null: all
 
 ingest:                      # survey folder -> sensor tables on the common clock
   max_gap_warn_s: 1.0        # [s] warn about gaps longer than this in a sensor stream

@@ -27,6 +27,32 @@ from storage.errors import ConfigError
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
+# The stages of the reconstruction flow in order, and the groups it runs them in (a group's
+# stages are mapped over frames together). ``run.until`` names the last stage of a group.
+STAGE_GROUPS = (
+    ("ingest",),
+    ("develop", "rectify", "landmark"),
+    ("evaluate_landmark",),
+    ("attitude", "ekf", "graph", "evaluate_trajectory"),
+    ("monodepth.pseudo_gt", "monodepth.train", "monodepth"),
+)
+STAGES = tuple(s for g in STAGE_GROUPS for s in g)
+STOP_POINTS = tuple(g[-1] for g in STAGE_GROUPS)
+UNTIL = Literal["ingest", "landmark", "evaluate_landmark", "evaluate_trajectory", "monodepth"]
+assert UNTIL.__args__ == STOP_POINTS  # noqa: S101 - kept in step with STAGE_GROUPS
+
+
+def planned_stages(until: str | None) -> tuple[str, ...]:
+    """The stages a run with ``run.until = until`` executes, in order."""
+    if until is None:
+        return STAGES
+    out: list[str] = []
+    for group in STAGE_GROUPS:
+        out.extend(group)
+        if group[-1] == until:
+            break
+    return tuple(out)
+
 
 class RunSection(Section):
     """How the run is executed (does not change any result, so no stage keys on it)."""
@@ -37,6 +63,7 @@ class RunSection(Section):
     progress: Literal["auto", "bar", "log", "off"] = "auto"  # auto: bar on a terminal, log lines when piped
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     verify_artifacts: bool = True                         # re-hash artifact files on every cache hit
+    until: UNTIL | None = None                            # stop after this stage (see STOP_POINTS); null: every stage
 
 
 class IngestSection(Section):
@@ -68,7 +95,11 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
         if not path.is_file():
             raise ConfigError(f"config file {path} not found (see configs/default.yaml for every knob)")
         data = read_yaml_mapping(path, ConfigError, "config file", "a mapping of sections")
+    overrides = list(overrides)
     data = apply_overrides(data, overrides)
+    if overrides:
+        source = f"{source} + --set {' '.join(overrides)}" if path is not None else \
+            f"--set {' '.join(overrides)}"
     try:
         return ReefMapConfig.model_validate(data)
     except ValidationError as e:

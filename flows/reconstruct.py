@@ -17,7 +17,7 @@ _prefect.configure()
 from prefect import flow  # noqa: E402
 from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 
-from flows.config import ReefMapConfig, dump_config  # noqa: E402
+from flows.config import STAGES, ReefMapConfig, dump_config, planned_stages  # noqa: E402
 from flows.nodes.evaluate import evaluate_landmark  # noqa: E402
 from flows.nodes.imaging import imaging  # noqa: E402
 from flows.nodes.ingest import ingest  # noqa: E402
@@ -29,9 +29,9 @@ from storage.store import ArtifactStore, Manifest  # noqa: E402
 
 logger = logging.getLogger("reefmap.flow")
 
-# The stages this flow executes, in order (status lists them as pending until they run).
-PLAN = ("ingest", "develop", "rectify", "landmark", "evaluate_landmark", "attitude", "ekf", "graph", "evaluate_trajectory",
-        "monodepth.pseudo_gt", "monodepth.train", "monodepth")
+# The stages this flow executes, in order (status lists them as pending until they run);
+# run.until cuts the plan after a group (flows.config.STAGE_GROUPS).
+PLAN = STAGES
 
 
 def task_runner(cfg: ReefMapConfig):
@@ -49,13 +49,22 @@ def task_runner(cfg: ReefMapConfig):
 @flow(name="reconstruct", validate_parameters=False, log_prints=False)
 def reconstruct_flow(ctx: RunContext, cfg: ReefMapConfig, survey: str) -> dict[str, Manifest]:
     arts: dict[str, Manifest] = {}
+    until = cfg.run.until
     arts["ingest"] = ingest.task(ctx, cfg.ingest, survey=Path(survey))
+    if until == "ingest":
+        return arts
     arts.update(imaging(ctx, cfg.develop, cfg.rectify, cfg.landmark, arts["ingest"],
                         on_bad_frame=cfg.run.on_bad_frame))
+    if until == "landmark":
+        return arts
     arts["evaluate_landmark"] = evaluate_landmark.task(ctx, None, ingest=arts["ingest"], landmark=arts["landmark"],
                                                        rectify=arts["rectify"])
+    if until == "evaluate_landmark":
+        return arts
     arts.update(navigation(ctx, cfg.attitude, cfg.ekf, cfg.graph, cfg.evaluate_trajectory,
                            ingest=arts["ingest"], landmark=arts["landmark"]))
+    if until == "evaluate_trajectory":
+        return arts
     arts["monodepth"] = monodepth(ctx, cfg.monodepth, ingest=arts["ingest"], rectify=arts["rectify"])
     return arts
 
@@ -65,7 +74,8 @@ def run_reconstruction(survey: Path, workdir: Path, cfg: ReefMapConfig, command:
     workdir.mkdir(parents=True, exist_ok=True)
     _prefect.reap_orphaned_servers()
     ArtifactStore(workdir).clean_stale_tmp()
-    ctx = new_run(workdir, dump_config(cfg), PLAN, command, cfg.run.verify_artifacts)
+    ctx = new_run(workdir, dump_config(cfg), planned_stages(cfg.run.until), command,
+                  cfg.run.verify_artifacts)
     mark_pid(ctx)
     logger.info("run %s: survey %s, workdir %s", ctx.run_id, survey, workdir)
     t0 = time.perf_counter()

@@ -43,3 +43,26 @@ def test_run_status_and_summary(tmp_path):
     assert "Traceback" not in r.stderr + r2.stderr
     human = _cli("status", "--workdir", str(wd)).stdout
     assert "ingest" in human and "cached" in human
+
+
+def test_run_until_stops_after_a_stage_group_and_resumes_from_there(tmp_path):
+    survey = make_survey(tmp_path / "survey")
+    wd = tmp_path / "work"
+    bad = _cli("run", "--survey", str(survey), "--workdir", str(wd), "--set", "run.until=graph")
+    assert bad.returncode == 2 and "run.until" in bad.stderr and "evaluate_trajectory" in bad.stderr
+    assert not wd.exists()                                # refused before anything was written
+    r = _cli("run", "--survey", str(survey), "--workdir", str(wd), "--set", "run.until=landmark",
+             "--set", "graph.on_no_tag=odometry")
+    assert r.returncode == 0, r.stderr
+    st = json.loads(_cli("status", "--workdir", str(wd), "--json").stdout)
+    assert st["state"] == "done"
+    assert list(st["stages"]) == ["ingest", "develop", "rectify", "landmark"]
+    assert all(v["state"] == "done" for v in st["stages"].values())
+    assert not (wd / "artifacts" / "attitude").exists()
+    r2 = _cli("run", "--survey", str(survey), "--workdir", str(wd),
+              "--set", "run.until=evaluate_trajectory", "--set", "graph.on_no_tag=odometry")
+    assert r2.returncode == 0, r2.stderr
+    st2 = json.loads(_cli("status", "--workdir", str(wd), "--json").stdout)
+    states = {k: v["state"] for k, v in st2["stages"].items()}
+    assert [states[k] for k in ("ingest", "develop", "rectify", "landmark")] == ["cached"] * 4
+    assert states["graph"] == "done" and "monodepth" not in states
