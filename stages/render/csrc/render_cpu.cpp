@@ -143,6 +143,12 @@ void check_f32(const torch::Tensor& t, const char* name) {
 
 }  // namespace
 
+// Threads for a pass over n Gaussians: one per 4096 (a parallel region costs more than the
+// work below that), at most nthreads.
+static inline int threads_for(int64_t n, int64_t nthreads) {
+  return (int)std::max<int64_t>(1, std::min<int64_t>(nthreads, (n + 4095) / 4096));
+}
+
 // Contiguous static chunk [lo, hi) of n items for thread th of nt.
 static inline void chunk(int64_t n, int th, int nt, int64_t& lo, int64_t& hi) {
   lo = n * th / nt;
@@ -198,7 +204,7 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor sc
   float* od = depths.data_ptr<float>();
   int* orad = radii.data_ptr<int>();
   const Kernels kern = g_kernels;
-  const int nt = (int)std::max<int64_t>(1, std::min<int64_t>(nthreads, (N + 4095) / 4096));
+  const int nt = threads_for(N, nthreads);
 #pragma omp parallel num_threads(nt)
   {
     int64_t lo, hi;
@@ -230,7 +236,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor s
   float* gm = g_means.data_ptr<float>();
   float* gl = g_ls.data_ptr<float>();
   const Kernels kern = g_kernels;
-  const int nt = (int)std::max<int64_t>(1, std::min<int64_t>(nthreads, (N + 4095) / 4096));
+  const int nt = threads_for(N, nthreads);
   std::vector<double> acc(16 * nt, 0.0);  // per thread: dL/dR (9), dL/dt (3); 128 B apart
 #pragma omp parallel num_threads(nt)
   {
@@ -322,7 +328,7 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   double w_a = 0, w_b = 0;
   const Kernels kern = g_kernels;
   {
-    const int ntc = (int)std::max<int64_t>(1, std::min<int64_t>(nt, (N + 4095) / 4096));
+    const int ntc = threads_for(N, nt);
 #pragma omp parallel num_threads(ntc)
     {
       int64_t lo, hi;
