@@ -57,10 +57,14 @@ class Progress:
 
 
 def track(futures: list, desc: str, unit: str = "frames") -> list:
-    """Results of Prefect futures in submission order, with progress as they finish."""
-    from prefect.futures import as_completed
+    """Results in submission order, with progress as they finish. Entries may be Prefect
+    futures or results already at hand (StageSpec.map_cached's cache hits)."""
+    from prefect.futures import PrefectFuture, as_completed
 
+    pending = [f for f in futures if isinstance(f, PrefectFuture)]
     with Progress(len(futures), desc, unit) as p:
-        for _ in as_completed(futures):
+        if len(pending) < len(futures):
+            p.update(len(futures) - len(pending))
+        for _ in as_completed(pending):
             p.update(1)
-    return [f.result() for f in futures]
+    return [f.result() if isinstance(f, PrefectFuture) else f for f in futures]

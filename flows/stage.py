@@ -155,6 +155,57 @@ class StageSpec:
         return cache_key(self.name, self.version, self.code_version, self.keyed_config(cfg),
                          inputs)[0]
 
+    def lookup(self, ctx: RunContext, cfg: Any = None, item: str | None = None,
+               **inputs: Any) -> Manifest | None:
+        """The published artifact of these inputs (journalled as cached), or None."""
+        store = ArtifactStore(ctx.workdir)
+        key = cache_key(self.name, self.version, self.code_version, self.keyed_config(cfg),
+                        inputs)[0]
+        hit = store.lookup(self.name, key, verify=ctx.verify_artifacts)
+        return None if hit is None else self._journal_hit(ctx, item, key, hit)
+
+    def _journal_hit(self, ctx: RunContext, item: str | None, key: str, hit: Manifest) -> Manifest:
+        label = f"{self.name}[{item}]" if item is not None else self.name
+        logger.log(logging.DEBUG if item is not None else logging.INFO,
+                   "%s: cached (artifact %s)", label, key)
+        ctx.log_event(stage=self.name, item=item, event="cached", key=key, wall_s=0.0,
+                      figures=hit.figures if item is None else {})
+        return hit
+
+    def map_cached(self, ctx: RunContext, cfg: Any, items: list[str], mapped: dict[str, list],
+                   fixed: dict[str, Any] | None = None) -> list:
+        """Inside a flow: per item, its cached Manifest when the store already has it
+        (looked up here, with no Prefect task), else a future of ``.task`` mapped over the
+        misses only. An item whose mapped input is still a future counts as a miss.
+
+        A Prefect task costs ~9 ms even when the store has its artifact (measured on a
+        4,794-frame resume: 14,382 cached per-frame tasks took 134.9 s); a lookup here
+        costs a key and a manifest check."""
+        from prefect import unmapped
+        from prefect.futures import PrefectFuture
+
+        fixed = fixed or {}
+        results: list[Any] = [None] * len(items)
+        miss: list[int] = []
+        for i, item in enumerate(items):
+            ins = {k: v[i] for k, v in mapped.items()}
+            if any(isinstance(v, PrefectFuture) for v in ins.values()):
+                miss.append(i)
+                continue
+            hit = self.lookup(ctx, cfg, item=item, **ins, **fixed)
+            if hit is None:
+                miss.append(i)
+            else:
+                results[i] = hit
+        if miss:
+            futures = self.task.map(ctx=unmapped(ctx), cfg=unmapped(cfg),
+                                    item=[items[i] for i in miss],
+                                    **{k: [v[i] for i in miss] for k, v in mapped.items()},
+                                    **{k: unmapped(v) for k, v in fixed.items()})
+            for i, f in zip(miss, futures):
+                results[i] = f
+        return results
+
     def run(self, ctx: RunContext, cfg: Any = None, item: str | None = None, **inputs: Any) -> Manifest:
         """Look up the artifact; compute and publish it on a miss. Usable without Prefect."""
         store = ArtifactStore(ctx.workdir)
@@ -163,11 +214,7 @@ class StageSpec:
         label = f"{self.name}[{item}]" if item is not None else self.name
         hit = store.lookup(self.name, key, verify=ctx.verify_artifacts)
         if hit is not None:
-            logger.log(logging.DEBUG if item is not None else logging.INFO,
-                       "%s: cached (artifact %s)", label, key)
-            ctx.log_event(stage=self.name, item=item, event="cached", key=key, wall_s=0.0,
-                          figures=hit.figures if item is None else {})
-            return hit
+            return self._journal_hit(ctx, item, key, hit)
         ctx.log_event(stage=self.name, item=item, event="start", key=key)
         t0 = time.perf_counter()
         try:

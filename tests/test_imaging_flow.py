@@ -148,6 +148,56 @@ def test_prefect_wiring(survey, tmp_path):
     assert arts["landmark"].figures["detections"] == 3
 
 
+def test_prefect_resume_looks_cached_frames_up_without_tasks(survey, tmp_path, monkeypatch):
+    """A resumed run finds finished frames in the store without creating Prefect tasks
+    (~9 ms each); only a missing artifact, and what depends on it, becomes a task."""
+    import shutil
+
+    from prefect import flow
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    from flows.nodes.imaging import imaging, rectify_frame
+
+    root, _ = survey
+    work = tmp_path / "work"
+
+    def run_once():
+        ctx = new_run(work, "{}", ["ingest", "develop", "rectify", "landmark"], ["test"])
+
+        @flow(task_runner=ThreadPoolTaskRunner(max_workers=2))
+        def f():
+            ing = ingest.task(ctx, IngestSection(), survey=root)
+            return imaging(ctx, *CFGS, ingest=ing)
+
+        return ctx, f()
+
+    _, first = run_once()
+    mapped: list[tuple[str, int]] = []
+    task_cls = type(rectify_frame.task)
+    original = task_cls.map
+
+    def spy(self, *args, **kwargs):
+        mapped.append((self.name, len(kwargs["item"])))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(task_cls, "map", spy)
+    ctx2, second = run_once()
+    assert mapped == []  # every frame of every stage came from the store
+    for s in ("develop", "rectify", "landmark"):
+        assert _counts(ctx2, s) == {"done": 0, "cached": 3}, s
+        assert second[s].key == first[s].key
+    # one rectified frame lost: one rectify task, and the landmark of that frame follows it
+    rect_dirs = sorted(p for p in (work / "artifacts" / "rectify").iterdir()
+                       if (p / "manifest.json").is_file()
+                       and json.loads((p / "manifest.json").read_text()).get("item"))
+    shutil.rmtree(rect_dirs[0])
+    ctx3, third = run_once()
+    assert mapped == [("rectify", 1), ("landmark", 1)]
+    assert _counts(ctx3, "rectify") == {"done": 1, "cached": 2}
+    assert _counts(ctx3, "landmark") == {"done": 0, "cached": 3}  # same input bytes: same key
+    assert third["landmark"].key == first["landmark"].key
+
+
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
     sim = pytest.importorskip("stages.simulate", reason="stages/simulate is not built")

@@ -204,20 +204,19 @@ def imaging(ctx, cfg_develop: DevelopSection, cfg_rectify: RectifySection, cfg_l
 
     Returns {"develop", "rectify", "landmark"} aggregate manifests. ``on_bad_frame`` is
     cfg.run.on_bad_frame ("skip" | "fail")."""
-    from prefect import unmapped
-
     from flows.progress import track
 
     plan = frame_plan(ingest)
     logger.info("imaging: %d frames", len(plan.names))
-    dev_f = develop_frame.task.map(ctx=unmapped(ctx), cfg=unmapped(cfg_develop), item=plan.names,
-                                   frame=plan.paths, ext=plan.exts)
+    # map_cached: frames whose artifact exists are looked up here, without a Prefect task
+    dev_f = develop_frame.map_cached(ctx, cfg_develop, plan.names,
+                                     {"frame": plan.paths, "ext": plan.exts})
     dev = track(dev_f, "develop")
     out = {"develop": develop_aggregate.task(ctx, cfg_develop, ingest=ingest, frames=dev, on_bad_frame=on_bad_frame)}
-    rect_f = rectify_frame.task.map(ctx=unmapped(ctx), cfg=unmapped(cfg_rectify), item=plan.names,
-                                    developed=dev, camera=unmapped(plan.camera))
-    land_f = landmark_frame.task.map(ctx=unmapped(ctx), cfg=unmapped(cfg_landmark), item=plan.names,
-                                     rectified=rect_f, landmark=unmapped(plan.landmark))
+    rect_f = rectify_frame.map_cached(ctx, cfg_rectify, plan.names, {"developed": dev},
+                                      {"camera": plan.camera})
+    land_f = landmark_frame.map_cached(ctx, cfg_landmark, plan.names, {"rectified": rect_f},
+                                       {"landmark": plan.landmark})
     rect = track(rect_f, "rectify")
     out["rectify"] = rectify_aggregate.task(ctx, cfg_rectify, ingest=ingest, frames=rect)
     land = track(land_f, "landmark")
