@@ -1,4 +1,4 @@
-// Per-tile rasterisation kernels, 16 pixels (one 4x4 block) per vector.
+// Per-tile rasterisation kernels: LANES pixels per vector (a 4x4 block is 16 / LANES sub-blocks).
 // Included three times by render_cpu.cpp, each time inside its own namespace and under a
 // different `#pragma GCC target`, so the same source is compiled for AVX-512, AVX2+FMA and
 // baseline x86-64; render_cpu.cpp picks one at run time (__builtin_cpu_supports).
