@@ -192,7 +192,10 @@ class StageSpec:
             if any(isinstance(v, PrefectFuture) for v in ins.values()):
                 miss.append(i)
                 continue
-            hit = self.lookup(ctx, cfg, item=item, **ins, **fixed)
+            try:
+                hit = self.lookup(ctx, cfg, item=item, **ins, **fixed)
+            except Exception:  # e.g. an input file gone: the task raises it where it is handled
+                hit = None
             if hit is None:
                 miss.append(i)
             else:
