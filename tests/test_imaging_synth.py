@@ -146,12 +146,10 @@ def write_bayer_dng(path: Path, cam_rgb: np.ndarray, as_shot_neutral=(1.0, 1.0, 
     from pidng.defs import CalibrationIlluminant, CFAPattern, DNGVersion, Orientation, PhotometricInterpretation
 
     rng = np.random.default_rng(seed)
+    from stages.simulate.raw import mosaic as rggb_mosaic
+
     h, w, _ = cam_rgb.shape
-    mosaic = np.empty((h, w), np.float64)
-    mosaic[0::2, 0::2] = cam_rgb[0::2, 0::2, 0]
-    mosaic[0::2, 1::2] = cam_rgb[0::2, 1::2, 1]
-    mosaic[1::2, 0::2] = cam_rgb[1::2, 0::2, 1]
-    mosaic[1::2, 1::2] = cam_rgb[1::2, 1::2, 2]
+    mosaic = rggb_mosaic(np.asarray(cam_rgb, np.float64))
     mosaic = mosaic + rng.normal(0, noise, mosaic.shape)
     dn = np.clip(np.round(black + mosaic * (white - black)), 0, white).astype(np.uint16)
 
