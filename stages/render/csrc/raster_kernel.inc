@@ -189,11 +189,12 @@ AI vf vrcp(vf x) { return 1.f / x; }
 // project_forward). Same expression order as reference.project_reference and no FMA
 // contraction, and IEEE division / sqrt are exactly rounded in every lane, so the result is
 // bit-identical to the scalar formulas (and to the reference on the same inputs).
-// clampf of render_cpu.cpp lane-wise: x < lo ? lo : (x > hi ? hi : x) (NaN stays NaN)
+// Lane-wise clamp: x < lo ? lo : (x > hi ? hi : x) (NaN stays NaN, as in the reference)
 AI vf vclamp(vf x, float lo, float hi) {
   return vsel(vlt(x, lo), vsplat(lo), vsel(vgt(x, hi), vsplat(hi), x));
 }
-// ffloor / fceil of render_cpu.cpp lane-wise (exact for |x| < 1e9)
+// floor / ceil through an int conversion (no roundps before SSE4.1); exact for |x| < 1e9,
+// and callers clamp the result to [0, tiles] anyway
 AI vf vfloor(vf x) {
   x = vclamp(x, -1e9f, 1e9f);
   vf f = __builtin_convertvector(__builtin_convertvector(x, vi), vf);

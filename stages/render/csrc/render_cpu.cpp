@@ -8,11 +8,9 @@
 #include <malloc.h>
 
 #include <algorithm>
-#include <cmath>
 #include <cstdint>
 #include <cstdlib>
 #include <cstdio>
-#include <ctime>
 #include <cstring>
 #include <memory>
 #include <string>
@@ -99,27 +97,6 @@ Kernels pick(const std::string& want) {
 }
 
 Kernels g_kernels = pick("auto");
-
-double thread_cpu_s() {
-  timespec ts;
-  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
-  return ts.tv_sec + 1e-9 * ts.tv_nsec;
-}
-
-// floor / ceil without a libm call (baseline x86-64 has no roundss); exact for |x| < 1e9,
-// and callers clamp the result to [0, tiles] anyway.
-inline float ffloor(float x) {
-  x = x < -1e9f ? -1e9f : (x > 1e9f ? 1e9f : x);
-  int i = (int)x;
-  return (float)(i - (x < (float)i));
-}
-inline float fceil(float x) {
-  x = x < -1e9f ? -1e9f : (x > 1e9f ? 1e9f : x);
-  int i = (int)x;
-  return (float)(i + (x > (float)i));
-}
-
-inline float clampf(float x, float lo, float hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
 ProjCam make_cam(std::vector<double> c) {
   // c = fx fy cx cy width height near far
