@@ -31,7 +31,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from stages.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from stages.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, so3_exp
 from storage.config_base import Section
 from storage.errors import StageError
 
@@ -198,15 +198,8 @@ def _run_complementary(dt, w, acc, gap, cfg: AttitudeSection) -> tuple[np.ndarra
         if online:
             b = b - cfg.ki * e * dt[i]
         wc = w[i] - b + cfg.kp * e
-        R = R @ _so3_exp(wc * dt[i])
+        R = R @ so3_exp(wc * dt[i])
         Rs[i], bs[i] = R, b
     return matrix_to_quat_wxyz(Rs), bs
 
 
-def _so3_exp(phi: np.ndarray) -> np.ndarray:  # [3] -> [3, 3] Rodrigues, scalar fast path
-    th = np.sqrt(phi @ phi)
-    x, y, z = phi
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    if th < 1e-9:
-        return np.eye(3) + K
-    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * (K @ K)

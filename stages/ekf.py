@@ -33,7 +33,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from pydantic import Field
 
-from stages.geometry import make_T, matrix_to_quat_wxyz, quat_wxyz_to_matrix, relative_covariance, skew
+from stages.geometry import make_T, matrix_to_quat_wxyz, quat_wxyz_to_matrix, relative_covariance, skew, so3_exp
 from storage.config_base import Section
 from storage.errors import StageError
 
@@ -111,14 +111,6 @@ class _ErrorStateEKF(ExtendedKalmanFilter):
 
     def predict_x(self, u=0):
         pass
-
-
-def _exp(phi: np.ndarray) -> np.ndarray:  # Rodrigues, [3] -> [3, 3]
-    th = np.sqrt(phi @ phi)
-    K = skew(phi)
-    if th < 1e-9:
-        return np.eye(3) + K
-    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * (K @ K)
 
 
 def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = None) -> EkfResult:
@@ -199,7 +191,7 @@ def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = N
         if dt <= 0:
             return
         w = omega - b
-        R_new = R @ _exp(w * dt)
+        R_new = R @ so3_exp(w * dt)
         p = p + 0.5 * (R + R_new) @ v * dt
         R = R_new
         t_cur = t
@@ -224,7 +216,7 @@ def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = N
     def inject():
         nonlocal R, p, v, b
         dx = kf.x
-        R = _exp(dx[0:3]) @ R
+        R = so3_exp(dx[0:3]) @ R
         p = p + dx[3:6]
         v = v + dx[6:9]
         b = b + dx[9:12]

@@ -39,8 +39,31 @@ def skew(v: np.ndarray) -> np.ndarray:  # [3] -> [3, 3], skew(a) @ b = a × b
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
-def so3_exp(phi: np.ndarray) -> np.ndarray:  # [..., 3] rad -> [..., 3, 3] (Rodrigues)
-    return Rotation.from_rotvec(np.asarray(phi, np.float64)).as_matrix()
+def so3_exp(phi: np.ndarray) -> np.ndarray:  # [..., 3] rad -> [..., 3, 3]
+    """The SO(3) exponential, Rodrigues' formula R = I + (sin θ / θ) K + ((1 − cos θ) / θ²) K²,
+    K = phi^, θ = |phi| (Solà et al. 2018 eq. 77; Barfoot 2017 eq. 7.14). Below θ = 1e-4 both
+    coefficients are their Taylor series to θ² (error < θ⁴/120). A single [3] vector takes a
+    scalar path (no array broadcasting): the attitude filter and the EKF call it per IMU sample."""
+    phi = np.asarray(phi, np.float64)
+    if phi.shape == (3,):
+        x, y, z = phi
+        th2 = x * x + y * y + z * z
+        K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        if th2 < 1e-8:
+            a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+        else:
+            th = np.sqrt(th2)
+            a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th2
+        return np.eye(3) + a * K + b * (K @ K)
+    th2 = np.einsum("...i,...i->...", phi, phi)[..., None, None]
+    small = th2 < 1e-8
+    th = np.sqrt(np.where(small, 1.0, th2))
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    K = np.zeros(phi.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -phi[..., 2], phi[..., 1], -phi[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    return np.eye(3) + a * K + b * (K @ K)
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:  # [..., 3, 3] -> [..., 3] rad
@@ -137,6 +160,23 @@ def transform_covariance(T_b_a: np.ndarray, cov_a: np.ndarray) -> np.ndarray:
     A = adjoint(T_b_a)
     C = A @ cov_a @ A.T
     return 0.5 * (C + C.T)
+
+
+# -- time ----------------------------------------------------------------------
+def match_stamps(a_s: np.ndarray, b_s: np.ndarray, tol_s: float) -> np.ndarray:
+    """[A] stamps, [B] stamps (any order), s -> [A] index into ``b_s`` of the nearest stamp,
+    or -1 where the nearest is more than ``tol_s`` away (or ``b_s`` is empty). Ties go to the
+    earlier stamp. Both arrays must be on the same clock."""
+    a = np.asarray(a_s, np.float64)
+    b = np.asarray(b_s, np.float64)
+    if len(b) == 0:
+        return np.full(a.shape, -1, np.int64)
+    order = np.argsort(b, kind="stable")
+    bs = b[order]
+    hi = np.clip(np.searchsorted(bs, a), 0, len(bs) - 1)
+    lo = np.clip(hi - 1, 0, len(bs) - 1)
+    pick = np.where(np.abs(bs[lo] - a) <= np.abs(bs[hi] - a), lo, hi)
+    return np.where(np.abs(bs[pick] - a) <= tol_s, order[pick], -1).astype(np.int64)
 
 
 def nearest_psd(C: np.ndarray, floor: float = 1e-12) -> np.ndarray:

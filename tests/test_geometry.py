@@ -128,3 +128,42 @@ def test_attitude_factor_jacobian_numerical():
     f0 = gtsam.AttitudeFactorPose3(X(0), gtsam.Unit3(np.array([0, 0, 1.0])), gtsam.noiseModel.Unit.Create(2),
                                    gtsam.Unit3(g.invert_T(T)[:3, :3] @ np.array([0, 0, 1.0])))
     assert np.abs(f0.unwhitenedError(v)).max() < 1e-9
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-5, 1e-3, 1.0, 3.0])
+def test_so3_exp_matches_gtsam_scalar_and_batched(scale):
+    """One Rodrigues for the attitude filter, the EKF and the batch callers (it replaced three
+    copies): the scalar [3] path and the batched [..., 3] path agree with GTSAM's Rot3.Expmap."""
+    rng = np.random.default_rng(7)
+    phi = rng.normal(size=(4, 2, 3)) * scale
+    want = np.array([[gtsam.Rot3.Expmap(p).matrix() for p in row] for row in phi])
+    np.testing.assert_allclose(g.so3_exp(phi), want, atol=1e-14)
+    for p, w in zip(phi.reshape(-1, 3), want.reshape(-1, 3, 3)):
+        np.testing.assert_allclose(g.so3_exp(p), w, atol=1e-14)
+    assert g.so3_exp(np.zeros((0, 3))).shape == (0, 3, 3)
+    inside = phi.reshape(-1, 3)[np.linalg.norm(phi.reshape(-1, 3), axis=1) < 3.0]  # the log's principal branch
+    np.testing.assert_allclose(g.so3_log(g.so3_exp(inside)), inside, atol=1e-12)
+
+
+def test_quat_matrix_matches_hamilton_closed_form():
+    """quat_wxyz_to_matrix is the Hamilton w x y z rotation (Solà 2017 eq. 115), written out."""
+    rng = np.random.default_rng(8)
+    q = rng.normal(size=(10, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    for (w, x, y, z), R in zip(q, g.quat_wxyz_to_matrix(q)):
+        want = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        np.testing.assert_allclose(R, want, atol=1e-12)
+    # one rotation: [4] -> [3, 3], w >= 0 on the way back
+    R = g.so3_exp(np.array([0.0, 0.0, 0.5]))
+    np.testing.assert_allclose(g.matrix_to_quat_wxyz(R), [np.cos(0.25), 0, 0, np.sin(0.25)], atol=1e-12)
+    np.testing.assert_allclose(g.matrix_to_quat_wxyz(R.T), [np.cos(0.25), 0, 0, -np.sin(0.25)], atol=1e-12)
+
+
+def test_match_stamps():
+    b = np.array([0.0, 1.0, 2.0])
+    assert g.match_stamps(np.array([0.0004, 1.6, 2.0, 5.0]), b, 1e-3).tolist() == [0, -1, 2, -1]
+    # nearest either side, any order of b, ties to the earlier stamp, empty b
+    assert g.match_stamps(np.array([0.4, 0.6, 0.5, -3.0]), b[::-1], 0.6).tolist() == [2, 1, 2, -1]
+    assert g.match_stamps(np.array([1.0]), np.zeros(0), 1.0).tolist() == [-1]
