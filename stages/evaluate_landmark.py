@@ -45,9 +45,3 @@ def pose_errors(T_cam_tag_est: np.ndarray, T_cam_tag_true: np.ndarray) -> tuple[
     return dp, ang
 
 
-def match_stamps(a_s: np.ndarray, b_s: np.ndarray, tol_s: float) -> np.ndarray:
-    """For each stamp in ``a_s`` the index of the nearest in sorted ``b_s``, or -1 beyond ``tol_s``."""
-    j = np.clip(np.searchsorted(b_s, a_s), 1, max(len(b_s) - 1, 1))
-    jm = j - 1
-    pick = np.where(np.abs(b_s[jm] - a_s) <= np.abs(b_s[np.minimum(j, len(b_s) - 1)] - a_s), jm, np.minimum(j, len(b_s) - 1))
-    return np.where(np.abs(b_s[pick] - a_s) <= tol_s, pick, -1)

@@ -33,6 +33,36 @@ def read_table(path: str | os.PathLike):
         raise StoreError(f"cannot read Parquet table {path}: {e}") from e
 
 
+# -- trajectory CSV (reference/, truth/) ----------------------------------------
+TRAJECTORY_COLUMNS = ("stamp_s", "x", "y", "z", "qw", "qx", "qy", "qz")
+
+
+def read_trajectory_csv(path: str | os.PathLike):
+    """reference/trajectory.csv or truth/trajectory.csv (DESIGN.md "The survey folder") ->
+    DataFrame with float64 ``stamp_s, x, y, z, qw, qx, qy, qz`` (T_world_cam, quaternion
+    w x y z) and, when the file has one, a str ``image`` column (file name of the frame).
+    Header names may carry spaces (``stamp_s, x, …`` as Metashape writes them)."""
+    import pandas as pd
+
+    try:
+        df = pd.read_csv(path, skipinitialspace=True)
+    except (OSError, ValueError, pd.errors.ParserError) as e:
+        raise StoreError(f"cannot read trajectory {path}: {e}") from e
+    df.columns = [str(c).strip() for c in df.columns]
+    missing = [c for c in TRAJECTORY_COLUMNS if c not in df.columns]
+    if missing:
+        raise StoreError(f"trajectory {path}: missing column(s) {missing} (has {list(df.columns)}; "
+                         f"needs {list(TRAJECTORY_COLUMNS)}, optional 'image')")
+    out = pd.DataFrame({c: pd.to_numeric(df[c], errors="coerce").astype(np.float64) for c in TRAJECTORY_COLUMNS})
+    bad = np.flatnonzero(out.isna().any(axis=1).to_numpy())
+    if len(bad):
+        lines = ", ".join(str(i + 2) for i in bad[:5]) + (" …" if len(bad) > 5 else "")
+        raise StoreError(f"trajectory {path}: empty or non-numeric values at line(s) {lines}; fix or delete those rows")
+    if "image" in df.columns:
+        out["image"] = df["image"].fillna("").astype(str).str.strip()  # "" = match by stamp
+    return out
+
+
 # -- JSON ---------------------------------------------------------------------
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
     with open(path, "w") as f:

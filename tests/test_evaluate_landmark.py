@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.evaluate_landmark import match_stamps, pose_errors, tag_visibility
+from stages.evaluate_landmark import pose_errors, tag_visibility
 from stages.geometry import make_T, so3_exp
 
 CORNERS = np.array([[-0.15, 0.15, 0], [0.15, 0.15, 0], [0.15, -0.15, 0], [-0.15, -0.15, 0]])
@@ -29,8 +29,3 @@ def test_pose_errors_exact():
     T_est = make_T(so3_exp(np.array([0, 0, np.radians(2.0)])), np.array([0.1, 0.23, 2.04]))[None]
     dp, ang = pose_errors(T_est, T_true)
     assert np.isclose(dp[0], 0.05) and np.isclose(ang[0], 2.0)
-
-
-def test_match_stamps():
-    b = np.array([0.0, 1.0, 2.0])
-    assert match_stamps(np.array([0.0004, 1.6, 2.0, 5.0]), b, 1e-3).tolist() == [0, -1, 2, -1]

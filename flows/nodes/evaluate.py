@@ -10,7 +10,7 @@ import pandas as pd
 
 from flows.stage import stage
 from stages import evaluate_landmark as alg
-from stages.geometry import T_from_xyz_quat, invert_T
+from stages.geometry import T_from_xyz_quat, invert_T, match_stamps
 from storage import formats
 from storage.store import Manifest
 
@@ -27,7 +27,7 @@ def evaluate_landmark(out: Path, cfg, ingest: Manifest, landmark: Manifest, rect
         why = "n/a: the survey has no truth/ (only simulated surveys do)"
         logger.info("evaluate_landmark: %s", why)
         return {"recall": None, "why": why}
-    tt = pd.read_csv(truth / "trajectory.csv")
+    tt = formats.read_trajectory_csv(truth / "trajectory.csv")
     tag = json.loads((truth / "tag_pose.json").read_text())
     T_world_tag = np.asarray(tag["T_world_tag"], float)
     corners = np.asarray(tag["corners_world_m"], float)
@@ -36,7 +36,7 @@ def evaluate_landmark(out: Path, cfg, ingest: Manifest, landmark: Manifest, rect
     intr = formats.read_json(Path(ok["artifact"].iloc[0]) / "intrinsics.json")["full"]
     K, w, h = np.asarray(intr["K"], float), int(intr["width"]), int(intr["height"])
     t_true = tt["stamp_s"].to_numpy(float)
-    idx = alg.match_stamps(ok["stamp_s"].to_numpy(float), t_true, 1e-3)
+    idx = match_stamps(ok["stamp_s"].to_numpy(float), t_true, 1e-3)
     have = idx >= 0
     T_wc = T_from_xyz_quat(tt[["x", "y", "z"]].to_numpy(float), tt[["qw", "qx", "qy", "qz"]].to_numpy(float))[idx[have]]
     vis = alg.tag_visibility(T_wc, K, w, h, corners)
@@ -49,7 +49,7 @@ def evaluate_landmark(out: Path, cfg, ingest: Manifest, landmark: Manifest, rect
                "recall": round(float((detected & should).sum() / should.sum()), 4) if should.any() else None,
                "detections_not_fully_visible": int((detected & ~vis.fully_visible).sum())}
     if len(det):
-        j = alg.match_stamps(det["stamp_s"].to_numpy(float), t_true, 1e-3)
+        j = match_stamps(det["stamp_s"].to_numpy(float), t_true, 1e-3)
         m = j >= 0
         T_wc_d = T_from_xyz_quat(tt[["x", "y", "z"]].to_numpy(float), tt[["qw", "qx", "qy", "qz"]].to_numpy(float))[j[m]]
         T_ct_true = invert_T(T_wc_d) @ T_world_tag
