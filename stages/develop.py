@@ -12,9 +12,18 @@ Pipeline (the paper: "The RAW linear imagery is white-balanced and converted to 
 3. camera RGB -> linear sRGB with the file's colour matrix (XYZ -> camera, DNG ColorMatrix):
    rows of ``cam_xyz @ M_XYZ<-sRGB`` normalised to sum 1, so that a white-balanced camera
    neutral maps to the sRGB white (dcraw's ``cam_xyz_coeff``, D. Coffin; DNG spec 1.4 ch. 6);
-   its inverse maps camera RGB -> sRGB. Without a matrix: identity (logged).
+   its inverse maps camera RGB -> sRGB. The matrix, first found wins (``matrix`` figure):
+   ``rgb_xyz_matrix`` (LibRaw's cam_xyz: its table or the file), ``dng_color_matrix`` (the
+   DNG's ColorMatrix1/2 read with tifffile), ``libraw_rgb_cam`` (LibRaw's own
+   camera -> sRGB matrix, which it has for cameras with neither, e.g. the Kodak DC50; rawpy
+   does not expose ``rgb_cam``, so it is measured: see :func:`libraw_rgb_cam`), else
+   ``identity`` (logged).
 4. optional exposure normalisation (a luminance percentile to a target level).
 5. sRGB transfer function (IEC 61966-2-1, via ``colour.cctf_encoding``) -> 8-bit.
+
+Formats: whatever LibRaw opens is a RAW frame; otherwise OpenCV's readers (PNG, TIFF, JPEG,
+…) take it as an already-developed frame; what neither reads is a :class:`BadFrame` that
+says so. No extension list: the bytes decide.
 
 Pure: functions take bytes / arrays and return named results. ``import colour`` changes
 numpy's print options, so colour-science is imported lazily and the options restored.
@@ -32,7 +41,6 @@ from pydantic import Field
 
 from storage.config_base import Section
 from storage.errors import StageError
-from storage.survey import DEVELOPED_EXTENSIONS, RAW_EXTENSIONS
 
 logger = logging.getLogger(__name__)
 
@@ -59,7 +67,18 @@ class CameraRGB:
     rgb: np.ndarray                    # [H, W, 3] float32 linear camera RGB, 1.0 = white level
     cam_xyz: np.ndarray | None         # [3, 3] XYZ -> camera (file's colour matrix), None if absent
     as_shot_gains: np.ndarray | None   # [3] camera-RGB WB gains from the file (1 / AsShotNeutral), G = 1
-    matrix_source: str                 # where cam_xyz came from (for the log / figures)
+    matrix_source: str                 # MATRIX_SOURCES: which matrix develop uses (log / figures)
+    rgb_cam: np.ndarray | None = None  # [3, 3] white-balanced camera RGB -> linear sRGB, used when cam_xyz is None
+
+    def srgb_from_camera(self) -> np.ndarray:
+        """[3, 3] white-balanced camera RGB -> linear sRGB: cam_xyz's, else rgb_cam, else identity."""
+        if self.cam_xyz is not None:
+            return srgb_from_camera_matrix(self.cam_xyz)
+        return np.eye(3) if self.rgb_cam is None else np.asarray(self.rgb_cam, float)
+
+
+# the ``matrix`` figure of a developed RAW frame, in the order they are tried
+MATRIX_SOURCES = ("rgb_xyz_matrix", "dng_color_matrix", "libraw_rgb_cam", "identity")
 
 
 @dataclass(frozen=True)
@@ -196,7 +215,7 @@ def exposure_gain(linear: np.ndarray, cfg: DevelopSection) -> float:
 def develop_camera_rgb(cam: CameraRGB, cfg: DevelopSection) -> Developed:
     """White balance + colour matrix + exposure + sRGB encoding of a decoded RAW frame."""
     gains = white_balance_gains(cam, cfg)
-    m = srgb_from_camera_matrix(cam.cam_xyz) @ np.diag(gains)     # [3, 3] camera -> sRGB incl. WB
+    m = cam.srgb_from_camera() @ np.diag(gains)                  # [3, 3] camera -> sRGB incl. WB
     import cv2
 
     linear = cv2.transform(cam.rgb, m.astype(np.float32))   # per-pixel 3x3 (multi-threaded)
@@ -219,14 +238,18 @@ def pass_through(rgb: np.ndarray, cfg: DevelopSection) -> Developed:
 
 
 # -- decoding ----------------------------------------------------------------
-def frame_kind(name: str) -> Literal["raw", "developed"]:
-    """Which decoder a file name goes to; BadFrame for an unknown extension."""
-    ext = "." + name.rsplit(".", 1)[-1].lower() if "." in name else ""
-    if ext in RAW_EXTENSIONS:
-        return "raw"
-    if ext in DEVELOPED_EXTENSIONS:
-        return "developed"
-    raise BadFrame(name, f"unknown image format {ext!r} (expected one of {sorted(RAW_EXTENSIONS | DEVELOPED_EXTENSIONS)})")
+_LINEAR_RAW = dict(gamma=(1, 1), no_auto_bright=True, output_bps=16, adjust_maximum_thr=0.0,
+                   use_camera_wb=False, use_auto_wb=False, user_wb=[1.0, 1.0, 1.0, 1.0])
+
+
+def open_raw(data: bytes):
+    """LibRaw's open of ``data`` (identify: headers only, no unpack; ~0.4 ms for a 4 MB DNG).
+
+    Returns a ``rawpy.RawPy`` (a context manager); raises ``rawpy.LibRawError`` when LibRaw
+    does not recognise the bytes as a RAW it reads."""
+    import rawpy
+
+    return rawpy.imread(io.BytesIO(data))
 
 
 def decode_raw(data: bytes, name: str, demosaic: str = "AHD") -> CameraRGB:
@@ -236,31 +259,74 @@ def decode_raw(data: bytes, name: str, demosaic: str = "AHD") -> CameraRGB:
     if len(data) == 0:
         raise BadFrame(name, "empty file (0 bytes)")
     try:
-        with rawpy.imread(io.BytesIO(data)) as raw:
-            img = raw.postprocess(
-                demosaic_algorithm=getattr(rawpy.DemosaicAlgorithm, demosaic),
-                gamma=(1, 1), no_auto_bright=True, output_bps=16, adjust_maximum_thr=0.0,
-                use_camera_wb=False, use_auto_wb=False, user_wb=[1.0, 1.0, 1.0, 1.0],
-                output_color=rawpy.ColorSpace.raw,
-            )
-            cam_wb = np.asarray(raw.camera_whitebalance, float)[:3]
-            rgb_xyz = np.asarray(raw.rgb_xyz_matrix, float)[:3]
-            colors = raw.num_colors
+        raw = open_raw(data)
     except rawpy.LibRawError as e:
-        raise BadFrame(name, f"LibRaw cannot decode it ({type(e).__name__}: {_msg(e)}); truncated or not a RAW file") from None
+        raise BadFrame(name, f"LibRaw cannot decode it ({type(e).__name__}: {_msg(e)}); not a RAW file LibRaw reads") from None
+    with raw:
+        return _camera_rgb(raw, data, name, demosaic)
+
+
+def _camera_rgb(raw, data: bytes, name: str, demosaic: str) -> CameraRGB:
+    """An opened ``rawpy.RawPy`` -> :class:`CameraRGB` (unpack, demosaic, colour matrix)."""
+    import rawpy
+
+    try:
+        img = raw.postprocess(demosaic_algorithm=getattr(rawpy.DemosaicAlgorithm, demosaic),
+                              output_color=rawpy.ColorSpace.raw, **_LINEAR_RAW)
+        cam_wb = np.asarray(raw.camera_whitebalance, float)[:3]
+        rgb_xyz = np.asarray(raw.rgb_xyz_matrix, float)[:3]
+        colors = raw.num_colors
+    except rawpy.LibRawError as e:
+        raise BadFrame(name, f"LibRaw cannot decode it ({type(e).__name__}: {_msg(e)}); truncated or damaged RAW file") from None
     if img.ndim != 3 or img.shape[2] < 3 or colors < 3:
         raise BadFrame(name, f"not a 3-colour RAW (LibRaw gave {colors} colours, image shape {img.shape})")
     rgb = img[..., :3].astype(np.float32) * np.float32(1.0 / 65535.0)
-    cam_xyz, source = None, "none"
+    cam_xyz, rgb_cam = None, None
     if np.any(rgb_xyz) and abs(np.linalg.det(rgb_xyz)) > 1e-9:
-        cam_xyz, source = rgb_xyz, "libraw rgb_xyz_matrix"
+        cam_xyz, source = rgb_xyz, "rgb_xyz_matrix"
+    elif (cam_xyz := dng_color_matrix(data)) is not None:
+        source = "dng_color_matrix"
+    elif (rgb_cam := libraw_rgb_cam(raw)) is not None:
+        source = "libraw_rgb_cam"
     else:
-        cam_xyz = dng_color_matrix(data)
-        source = "DNG ColorMatrix" if cam_xyz is not None else "none (identity)"
-    if cam_xyz is None:
-        logger.info("%s: no colour matrix in the file; camera RGB is taken as sRGB", name)
+        source = "identity"
+        logger.warning("%s: no colour matrix (neither in the file nor in LibRaw); camera RGB is taken as sRGB", name)
     gains = cam_wb / cam_wb[1] if np.all(cam_wb > 0) else None
-    return CameraRGB(rgb, cam_xyz, gains, source)
+    return CameraRGB(rgb, cam_xyz, gains, source, rgb_cam)
+
+
+def libraw_rgb_cam(raw, min_pixels: int = 2000) -> np.ndarray | None:
+    """[3, 3] LibRaw's own white-balanced camera RGB -> linear sRGB matrix (its ``rgb_cam``).
+
+    LibRaw keeps a camera -> sRGB matrix for cameras without an XYZ matrix (``rgb_cam``, from
+    its camera tables or the maker notes), but rawpy exposes only ``rgb_xyz_matrix`` and
+    ``color_matrix`` (``cmatrix``), both zero for e.g. the Kodak DC50. LibRaw's
+    ``convert_to_rgb`` maps each pixel linearly, ``out = rgb_cam @ cam`` for sRGB output
+    (LibRaw src/postprocessing, dcraw ``convert_to_rgb``), so two linear half-size
+    postprocesses of the same frame, one in camera space and one in sRGB, give it by least
+    squares on pixels no channel of which is clipped in either (exact up to 16-bit rounding:
+    max residual ~1 level on the DC50). Rows are normalised to sum 1 (dcraw's rgb_cam
+    convention: a white-balanced neutral maps to white; the truncation to integers leaves
+    them 3e-5 short). None when the frame has too few unclipped, colour-spanning pixels.
+    ``color_matrix`` (cmatrix), when LibRaw has one, is what it uses for sRGB (rawpy's
+    default ``use_camera_matrix``), so the measurement covers it too."""
+    import rawpy
+
+    kw = dict(_LINEAR_RAW, half_size=True, demosaic_algorithm=rawpy.DemosaicAlgorithm.LINEAR)
+    try:
+        cam = raw.postprocess(output_color=rawpy.ColorSpace.raw, **kw)[..., :3].reshape(-1, 3).astype(np.float64)
+        srgb = raw.postprocess(output_color=rawpy.ColorSpace.sRGB, **kw).reshape(-1, 3).astype(np.float64)
+    except rawpy.LibRawError:
+        return None
+    lo, hi = 64.0, 65535.0 * 0.95   # away from 0 (negative sRGB clipped) and from the white clip
+    keep = (cam.min(1) >= lo) & (cam.max(1) <= hi) & (srgb.min(1) >= lo) & (srgb.max(1) <= hi)
+    a, b = cam[keep], srgb[keep]
+    if len(a) < min_pixels or np.linalg.cond(a.T @ a) > 1e8:   # too few, or no colour spread
+        return None
+    m = np.linalg.lstsq(a, b, rcond=None)[0].T                 # [3, 3] sRGB <- camera
+    if not np.all(np.isfinite(m)) or np.any(np.abs(m.sum(axis=1)) < 1e-6):
+        return None
+    return m / m.sum(axis=1, keepdims=True)
 
 
 _D65_ILLUMINANTS = (21, 23)   # EXIF LightSource: D65, (D50 = 23 as a near second)
@@ -300,14 +366,21 @@ def _msg(e: Exception) -> str:
 
 
 def decode_developed(data: bytes, name: str) -> np.ndarray:
-    """PNG / TIFF / JPEG bytes -> [H, W, 3] RGB in the file's bit depth (uint8 / uint16)."""
-    import cv2
-
+    """PNG / TIFF / JPEG (any OpenCV reader) bytes -> [H, W, 3] RGB in the file's bit depth (uint8 / uint16)."""
     if len(data) == 0:
         raise BadFrame(name, "empty file (0 bytes)")
-    a = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    a = _imdecode(data)
     if a is None:
         raise BadFrame(name, "OpenCV cannot decode it (truncated or not an image)")
+    return a
+
+
+def _imdecode(data: bytes) -> np.ndarray | None:
+    import cv2
+
+    a = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if a is None:
+        return None
     if a.dtype not in (np.uint8, np.uint16):
         a = np.clip(a.astype(np.float32), 0, 1)
         a = (a * 65535 + 0.5).astype(np.uint16)
@@ -317,7 +390,24 @@ def decode_developed(data: bytes, name: str) -> np.ndarray:
 
 
 def develop_bytes(data: bytes, name: str, cfg: DevelopSection) -> Developed:
-    """Any supported frame file's bytes -> :class:`Developed`; raises :class:`BadFrame`."""
-    if frame_kind(name) == "developed":
-        return pass_through(decode_developed(data, name), cfg)
-    return develop_camera_rgb(decode_raw(data, name, cfg.demosaic), cfg)
+    """Any frame file's bytes -> :class:`Developed`; raises :class:`BadFrame`.
+
+    LibRaw first (whatever it opens is a RAW frame: a TIFF-based RAW also opens in OpenCV,
+    as its thumbnail), then OpenCV's readers for an already-developed image. A RAW that
+    LibRaw opens but cannot unpack is a damaged RAW, not handed to OpenCV."""
+    import rawpy
+
+    if len(data) == 0:
+        raise BadFrame(name, "empty file (0 bytes)")
+    try:
+        raw = open_raw(data)
+    except rawpy.LibRawError as e:
+        a = _imdecode(data)
+        if a is None:
+            raise BadFrame(name, f"no reader can decode it: LibRaw cannot decode it ({type(e).__name__}: {_msg(e)}) "
+                                 "and OpenCV cannot decode it (not a PNG/TIFF/JPEG/… image, or truncated); "
+                                 "replace or remove the file") from None
+        return pass_through(a, cfg)
+    with raw:
+        cam = _camera_rgb(raw, data, name, cfg.demosaic)
+    return develop_camera_rgb(cam, cfg)

@@ -9,10 +9,12 @@ clock (``clock_offsets_s`` is added later, by the stages that fuse streams).
 from __future__ import annotations
 
 import logging
+import os
 import re
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import yaml
@@ -22,9 +24,9 @@ from storage.errors import SurveyError
 
 logger = logging.getLogger(__name__)
 
-RAW_EXTENSIONS = {".dng", ".nef", ".cr2", ".cr3", ".arw", ".orf", ".rw2", ".raf", ".pef", ".srw", ".raw", ".3fr", ".iiq", ".erf", ".mos"}
-DEVELOPED_EXTENSIONS = {".png", ".tif", ".tiff", ".jpg", ".jpeg"}
-IMAGE_EXTENSIONS = RAW_EXTENSIONS | DEVELOPED_EXTENSIONS
+# Examples of RAW extensions, for messages and tests only: no gate. Which files are frames is
+# decided by their bytes (probe_image): whatever LibRaw opens, or what an OpenCV reader takes.
+RAW_EXTENSIONS = {".dng", ".nef", ".cr2", ".cr3", ".arw", ".orf", ".rw2", ".raf", ".pef", ".srw", ".raw", ".3fr", ".iiq", ".erf", ".mos", ".kdc"}
 
 # stream -> (required columns, optional columns); units in DESIGN.md
 SENSOR_COLUMNS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
@@ -250,20 +252,23 @@ def _read_frames(root: Path, problems: list[str]) -> list[Frame]:
     if csv is not None:
         df = _read_csv_checked(csv, ("stamp_s", "file"), (), problems, numeric=("stamp_s",))
         if df is not None:
+            listed = []
             for i, row in enumerate(df.itertuples(index=False), start=2):
                 p = img_dir / str(row.file)
                 if not p.is_file():
                     problems.append(f"{csv}:{i}: file {row.file} not found in {img_dir}")
                 else:
-                    frames.append(Frame(float(row.stamp_s), p))
+                    listed.append((i, float(row.stamp_s), p))
+            for (i, stamp_s, p), probe in zip(listed, probe_images([p for _, _, p in listed])):
+                if probe.kind is None:
+                    problems.append(f"{csv}:{i}: {p}: {probe.reason}")
+                else:
+                    frames.append(Frame(stamp_s, p))
     else:
-        for p in sorted(img_dir.iterdir()):
-            if not p.is_file() or p.name.startswith("."):
-                continue
-            if p.suffix.lower() not in IMAGE_EXTENSIONS:
-                problems.append(
-                    f"{p}: unknown image format {p.suffix!r} (expected one of {sorted(IMAGE_EXTENSIONS)})"
-                )
+        files = [p for p in sorted(img_dir.iterdir()) if p.is_file() and not p.name.startswith(".")]
+        for p, probe in zip(files, probe_images(files)):
+            if probe.kind is None:
+                problems.append(f"{p}: {probe.reason}")
                 continue
             m = _STAMP_RE.match(p.stem)
             if not m:
@@ -279,6 +284,45 @@ def _read_frames(root: Path, problems: list[str]) -> list[Frame]:
         if a.stamp_s == b.stamp_s:
             problems.append(f"{img_dir}: frames {a.path.name} and {b.path.name} have the same stamp {a.stamp_s}")
     return frames
+
+
+class ImageProbe(NamedTuple):
+    kind: Literal["raw", "developed", "empty"] | None   # None: nothing reads it
+    reason: str                                          # why nothing reads it ("" otherwise)
+
+
+def probe_image(path: Path) -> ImageProbe:
+    """Which reader takes the file, from its headers only (no pixel is decoded).
+
+    LibRaw first: ``rawpy.imread`` runs LibRaw's open (identify: the format is recognised
+    from the headers, the raw data is unpacked lazily, later) — 0.4 ms for a 4 MB DNG,
+    0.05 ms to refuse a PNG. A TIFF-based RAW also passes OpenCV's signature check (as its
+    thumbnail), hence LibRaw first. Then ``cv2.haveImageReader`` (the file signature: PNG,
+    TIFF, JPEG, …). An empty file is a frame whose write failed: develop reports it."""
+    import cv2
+    import rawpy
+
+    try:
+        if path.stat().st_size == 0:
+            return ImageProbe("empty", "")
+        with rawpy.imread(str(path)):
+            return ImageProbe("raw", "")
+    except rawpy.LibRawError as e:
+        libraw = f"{type(e).__name__}: {e.args[0].decode(errors='replace') if e.args and isinstance(e.args[0], bytes) else e}"
+    except OSError as e:
+        return ImageProbe(None, f"cannot be read ({e.strerror or e})")
+    if cv2.haveImageReader(str(path)):
+        return ImageProbe("developed", "")
+    return ImageProbe(None, f"no reader can read it: LibRaw does not take it as a RAW ({libraw}) and no OpenCV "
+                            "reader takes it (not a PNG/TIFF/JPEG/… image); remove it from the folder or convert it")
+
+
+def probe_images(paths: list[Path]) -> list[ImageProbe]:
+    """:func:`probe_image` of each path, in order; threads (LibRaw's open releases the GIL)."""
+    if len(paths) < 32:
+        return [probe_image(p) for p in paths]
+    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as ex:
+        return list(ex.map(probe_image, paths))
 
 
 def _read_sensor(root: Path, stream: str, problems: list[str]):

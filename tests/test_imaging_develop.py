@@ -39,7 +39,7 @@ def test_decode_is_exact_on_a_flat_field(tmp_path):
     c = dev.decode_raw(p.read_bytes(), p.name)
     assert np.allclose(c.rgb[4:-4, 4:-4].reshape(-1, 3).mean(0), [0.2, 0.4, 0.3], atol=2e-4)
     assert np.allclose(c.as_shot_gains, [2.0, 1.0, 4 / 3], rtol=1e-3)
-    assert c.matrix_source == "DNG ColorMatrix"
+    assert c.matrix_source == "dng_color_matrix"
 
 
 @pytest.mark.parametrize("model", ["opencv", "fisheye"])
@@ -100,7 +100,7 @@ def test_developed_png_passes_through(tmp_path):
     (b"", "1.dng", "empty file"),
     (b"II*\x00" + bytes(100), "1.dng", "LibRaw cannot decode"),
     (b"\x89PNG\r\n", "1.png", "OpenCV cannot decode"),
-    (b"abc", "1.xyz", "unknown image format"),
+    (b"abc", "1.xyz", "no reader can decode it"),
 ])
 def test_bad_frames_raise_badframe_with_reason(data, name, reason):
     with pytest.raises(dev.BadFrame) as e:
