@@ -157,3 +157,26 @@ def test_survey_probe_kinds(tmp_path):
     (tmp_path / "4.png").write_bytes(b"garbage")
     assert [probe_image(tmp_path / n).kind for n in ("1.png", "2.jpeg", "3.dng", "4.png")] == \
         ["developed", "developed", "empty", None]
+
+
+@needs_kdc
+def test_kdc_survey_develops_through_the_nodes(tmp_path):
+    """A survey of KDC frames (a new user's camera) through ingest and the develop nodes: every
+    frame develops, and the aggregate's figures say which colour matrix was used."""
+    from flows.config import IngestSection
+    from flows.nodes.imaging import develop_aggregate, develop_frame, frame_plan
+    from flows.nodes.ingest import ingest
+    from flows.runs import new_run
+
+    root = make_survey(tmp_path / "s", frames=2)
+    for i in range(2):
+        shutil.copy(KDC, root / "images" / f"{3000000000 + i * 333333333}.KDC")
+    ctx = new_run(tmp_path / "work", "{}", ["ingest", "develop"], ["test"])
+    ing = ingest.run(ctx, IngestSection(), survey=root)
+    plan = frame_plan(ing)
+    cfg = dev.DevelopSection()
+    frames = [develop_frame.run(ctx, cfg, item=n, frame=p, ext=e) for n, p, e in zip(plan.names, plan.paths, plan.exts)]
+    agg = develop_aggregate.run(ctx, cfg, ingest=ing, frames=frames).figures
+    assert agg["frames_ok"] == 4 and agg["frames_failed"] == 0
+    assert agg["matrices"] == {"libraw_rgb_cam": 2}
+    assert sorted(m.figures["source"] for m in frames) == ["developed", "developed", "raw", "raw"]

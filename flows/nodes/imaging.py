@@ -130,7 +130,13 @@ def develop_aggregate(out: Path, cfg: DevelopSection, ingest: Manifest, frames: 
         raise StageError(f"{len(failed)} frame(s) cannot be developed ({lines}); remove or replace them, "
                          "or set run.on_bad_frame=skip to go on without them")
     formats.write_table(out / "frames.parquet", t)
-    return {"frames_ok": int(t["ok"].sum()), "frames_failed": len(failed), "failed": failed}
+    # which colour matrix the RAW frames were developed with (stages.develop.MATRIX_SOURCES)
+    matrices: dict[str, int] = {}
+    for m in frames:
+        if m.figures.get("ok") and m.figures.get("source") == "raw":
+            matrices[m.figures["matrix"]] = matrices.get(m.figures["matrix"], 0) + 1
+    return {"frames_ok": int(t["ok"].sum()), "frames_failed": len(failed), "failed": failed,
+            "matrices": dict(sorted(matrices.items()))}
 
 
 @stage("rectify", version="1")
