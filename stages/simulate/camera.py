@@ -52,6 +52,20 @@ def intrinsics_from_config(cfg: CameraConfig) -> Intrinsics:
     return Intrinsics(cfg.model, cfg.width, cfg.height, K, D)
 
 
+def perturbed_intrinsics(intr: Intrinsics, focal_error: float, principal_point_error_px) -> Intrinsics:
+    """The real camera's calibration: fx, fy scaled by (1 + focal_error), (cx, cy) shifted by
+    ``principal_point_error_px``; distortion unchanged. Returns ``intr`` itself when both are 0."""
+    du, dv = (float(v) for v in principal_point_error_px)
+    if focal_error == 0 and du == 0 and dv == 0:
+        return intr
+    K = intr.K.copy()
+    K[0, 0] *= 1 + focal_error
+    K[1, 1] *= 1 + focal_error
+    K[0, 2] += du
+    K[1, 2] += dv
+    return Intrinsics(intr.model, intr.width, intr.height, K, intr.D)
+
+
 def pixel_grid(width: int, height: int) -> np.ndarray:  # [H, W, 2] px (u, v), centres at integers
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
     return np.stack([u, v], axis=-1)
@@ -113,13 +127,17 @@ def pinhole_rays(intr: Intrinsics) -> np.ndarray:
     return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
 
 
-def undistort_maps(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """cv2.remap maps [H, W] float32: for each pixel of the undistorted pinhole view (same K),
-    where it lies in the distorted RAW frame (cv2.initUndistortRectifyMap)."""
+def undistort_maps(intr: Intrinsics, K_new: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.remap maps [H, W] float32: for each pixel of the undistorted pinhole view with
+    ``K_new`` (default: the same K), where it lies in the distorted RAW frame of ``intr``
+    (cv2.initUndistortRectifyMap's newCameraMatrix)."""
     size = (intr.width, intr.height)
+    K_new = intr.K if K_new is None else np.asarray(K_new, np.float64)
     if intr.model == "fisheye":
-        return cv2.fisheye.initUndistortRectifyMap(intr.K, intr.D, np.eye(3), intr.K, size, cv2.CV_32FC1)
+        return cv2.fisheye.initUndistortRectifyMap(intr.K, intr.D, np.eye(3), K_new, size, cv2.CV_32FC1)
     if intr.model == "pinhole":
-        u, v = np.meshgrid(np.arange(intr.width, dtype=np.float32), np.arange(intr.height, dtype=np.float32))
-        return u, v
-    return cv2.initUndistortRectifyMap(intr.K, intr.D, None, intr.K, size, cv2.CV_32FC1)
+        if np.array_equal(K_new, intr.K):
+            u, v = np.meshgrid(np.arange(intr.width, dtype=np.float32), np.arange(intr.height, dtype=np.float32))
+            return u, v
+        return cv2.initUndistortRectifyMap(intr.K, None, None, K_new, size, cv2.CV_32FC1)
+    return cv2.initUndistortRectifyMap(intr.K, intr.D, None, K_new, size, cv2.CV_32FC1)

@@ -103,8 +103,25 @@ class CameraConfig(Section):
     extrinsic: Extrinsic = Extrinsic(
         translation=(0.113, 0.060, -0.192), rotation_wxyz=(0.0, 0.70710678, -0.70710678, 0.0)
     )  # T_body_camera: camera x = -body y (right), y = -body x (image top = forward), z = down
-    clock_offset_s: float = 0.0  # [s] true time = file stamp + offset
+    clock_offset_s: float = 0.0  # [s] nominal offset written to survey.yaml: true time = file stamp + offset
     stamp_jitter_s: float = Field(0.0, ge=0)  # [s] std of the stamp error (not the exposure time)
+    # ---- calibration and sync errors: applied to the simulated camera only; survey.yaml keeps the
+    # nominal values above, as a real survey's does (a calibration is never exactly the truth).
+    # [s] true offset - nominal offset (residual sync error, NOT in survey.yaml). Software-stamped
+    # cameras (USB3 / GigE, stamped on arrival) lag the exposure by ~10-50 ms (transfer + driver
+    # latency; e.g. Furgale et al. 2013 "Unified temporal and spatial calibration", IROS: camera-IMU
+    # delays of several ms to tens of ms found by Kalibr).
+    clock_offset_error_s: float = 0.0
+    # [deg] roll, pitch, yaw (x, y, z of the CAMERA frame) of the real mount against survey.yaml's:
+    # R_body_cam_true = R_body_cam_nominal @ R_xyz(err). CAD / hand-measured mounts err by ~0.2-1 deg
+    # (Kalibr-class calibration: ~0.05-0.1 deg; Furgale et al. 2013).
+    extrinsic_error_rpy_deg: Vec3 = (0.0, 0.0, 0.0)
+    extrinsic_error_m: Vec3 = (0.0, 0.0, 0.0)  # [m] lever-arm error in body (FLU) axes: t_true = t_nominal + err (tape measure: ~1-2 cm)
+    # fx_true = fx (1 + focal_error), fy likewise. In-water calibrations of a dome-port camera drift by
+    # ~0.2-1 % with water temperature / salinity and dome position (Shortis 2015, "Calibration
+    # techniques for accurate measurements by underwater camera systems", Sensors 15).
+    focal_error: float = Field(0.0, gt=-0.1, lt=0.1)
+    principal_point_error_px: tuple[float, float] = (0.0, 0.0)  # [px of this frame] (cx, cy)_true - nominal (Shortis 2015: a few px)
 
     @model_validator(mode="after")
     def _check(self) -> "CameraConfig":
@@ -132,6 +149,17 @@ class ImuConfig(Section):
     extrinsic: Extrinsic = Extrinsic()  # T_body_imu
     clock_offset_s: float = -0.012  # [s] true time = file stamp + offset
     stamp_jitter_s: float = Field(0.0002, ge=0)  # [s] std of the stamp error
+    # ---- errors beyond white noise + bias random walk (all 0 = the ideal IMU above)
+    # gyro scale-factor error per IMU axis [fraction]: gyro = (1 + s) omega + bias + noise.
+    # TDK ICM-20602 datasheet: sensitivity scale factor tolerance +-1 % (25 C), +-2 % over temperature;
+    # a factory-calibrated AHRS (VectorNav VN-100, Xsens MTi-3) keeps it below ~0.5 %.
+    gyro_scale_error: Vec3 = (0.0, 0.0, 0.0)
+    # [rad/s] in-run bias instability, a first-order Gauss-Markov process per axis (std; Maybeck 1979
+    # ch. 4.9: b_k = b_{k-1} e^(-dt/tau) + std sqrt(1 - e^(-2 dt/tau)) w_k) on top of the random walk.
+    # MEMS of the class small AUVs carry: 5-10 deg/h (VectorNav VN-100 datasheet < 10 deg/h; ADIS16470
+    # 8 deg/h); 10 deg/h = 4.85e-5 rad/s.
+    gyro_bias_instability_radps: float = Field(0.0, ge=0)
+    gyro_bias_corr_s: float = Field(300.0, gt=0)  # [s] correlation time tau of that process
 
 
 class DvlConfig(Section):
@@ -148,6 +176,34 @@ class DvlConfig(Section):
     extrinsic: Extrinsic = Extrinsic(translation=(0.0, 0.0, 0.1))  # T_body_dvl
     clock_offset_s: float = 0.035  # [s] true time = file stamp + offset
     stamp_jitter_s: float = Field(0.001, ge=0)  # [s] std of the stamp error
+    # ---- systematic errors (all 0 / off = the ideal DVL above); survey.yaml keeps the nominal mount.
+    # [fraction] scale-factor error: vel = (1 + scale_error)(1 + sound_speed_error) v_true + noise.
+    # Teledyne RDI Pathfinder datasheet: long-term accuracy +-0.4 % +-0.2 cm/s (600 kHz);
+    # Nortek DVL1000: +-0.1 % +-0.1 cm/s.
+    scale_error: float = Field(0.0, gt=-0.1, lt=0.1)
+    # [fraction] (c_true - c_assumed) / c_assumed: a piston-transducer DVL's velocity scales with the
+    # sound speed it assumes. Medwin 1975 (c = 1449.2 + 4.6T - 0.055T^2 + 0.00029T^3 + (1.34 - 0.01T)(S - 35)
+    # + 0.016z): at 28 C, dc/dT = 2.2 m/s/K and dc/dS = 1.1 m/s/PSU, so a 2 K thermistor error or a
+    # 4 PSU salinity setting error gives 0.3 %; a fixed 1500 m/s in 28 C sea water (c = 1541) gives 2.7 %.
+    sound_speed_error: float = Field(0.0, gt=-0.1, lt=0.1)
+    # [deg] roll, pitch, yaw (x, y, z of the DVL frame) of the real mount against survey.yaml's:
+    # R_body_dvl_true = R_body_dvl_nominal @ R_xyz(err). Uncalibrated mounts are off by ~0.5-2 deg
+    # (Kinsey & Whitcomb 2007, "In situ alignment calibration of attitude and Doppler sensors for
+    # precision underwater vehicle navigation", IEEE J. Oceanic Eng. 32(2)).
+    misalignment_rpy_deg: Vec3 = (0.0, 0.0, 0.0)
+    # ---- bottom lock from the beam geometry (off = every ping in lock): a Janus 4-beam DVL needs 3
+    # beams with a bottom echo; a beam fails when its range is below min_range_m or it hits the
+    # seafloor at a grazing angle (coral-head flanks: the echo is spread and weak). After a loss the
+    # DVL needs reacquire_s of good pings to report again.
+    bottom_lock_model: bool = False
+    beam_angle_deg: float = Field(30.0, gt=5, lt=60)  # [deg] beam tilt from the DVL's -z axis (Pathfinder: 30; Nortek DVL1000: 25)
+    beam_min_range_m: float = Field(0.3, ge=0)  # [m] shortest slant range with a bottom echo (Pathfinder 600 kHz: ~0.3 m altitude)
+    beam_max_incidence_deg: float = Field(75.0, gt=10, le=90)  # [deg] beam vs seafloor-normal angle beyond which the echo is lost
+    reacquire_s: float = Field(1.0, ge=0)  # [s] lock needs this long of good beams after a loss
+    # [fraction] pings flagged valid but wrong (beam on a fish / moving seagrass / side-lobe), and the
+    # std [m/s] of their error per axis: the EKF's innovation gate must reject them.
+    outlier_fraction: float = Field(0.0, ge=0, lt=0.5)
+    outlier_std_mps: float = Field(0.2, ge=0)
 
 
 class PressureConfig(Section):

@@ -21,19 +21,22 @@ import yaml
 
 from storage.errors import SimulationError
 
-from .camera import Intrinsics, distorted_rays, intrinsics_from_config, project, undistort_maps
+from .camera import Intrinsics, distorted_rays, intrinsics_from_config, perturbed_intrinsics, project, undistort_maps
 from .config import SimulateConfig
 from .geometry import invert_T, make_T, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from .raw import DngWriter, colour_model, develop_linear, expose_raw, srgb_encode, white_level
 from .reference import SparseBuilder, noisy_poses
 from .render import Lighting, cast, motion_blur, shade, vignette
 from .scene import TAG_PX_PER_CELL, Scene, make_scene
-from .sensors import simulate_dvl, simulate_imu, simulate_pressure
+from .sensors import rpy_deg_matrix, simulate_dvl, simulate_imu, simulate_pressure
 from .trajectory import Trajectory
 
 logger = logging.getLogger(__name__)
 
-_STREAMS = ("scene", "trajectory", "imu", "dvl", "pressure", "camera", "reference", "frames")
+# one random stream per part; "errors" (appended last, so the others keep their draws) feeds the
+# systematic error sources, each from its own child so switching one off changes nothing else.
+_STREAMS = ("scene", "trajectory", "imu", "dvl", "pressure", "camera", "reference", "frames", "errors")
+_ERROR_STREAMS = ("imu", "dvl")
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,29 @@ def _frame_times(cfg: SimulateConfig, duration_s: float, rng: np.random.Generato
 
 def _extrinsic_T(ext) -> np.ndarray:
     return make_T(quat_wxyz_to_matrix(ext.rotation_wxyz), np.asarray(ext.translation, np.float64))
+
+
+def true_camera_extrinsic(cam) -> np.ndarray:
+    """[4, 4] the real T_body_cam: survey.yaml's rotated by ``extrinsic_error_rpy_deg`` (camera
+    axes) and shifted by ``extrinsic_error_m`` (body axes)."""
+    T = _extrinsic_T(cam.extrinsic)
+    T[:3, :3] = T[:3, :3] @ rpy_deg_matrix(cam.extrinsic_error_rpy_deg)
+    T[:3, 3] += np.asarray(cam.extrinsic_error_m, np.float64)
+    return T
+
+
+def camera_stamp_ns(frame_t: np.ndarray, epoch: float, cam, jitter: np.ndarray | float) -> np.ndarray:
+    """[F] int64 image stamps [ns, camera clock] of true times ``epoch + frame_t``: the camera clock
+    runs behind true time by the REAL offset (nominal clock_offset_s + clock_offset_error_s)."""
+    # integer ns (float64 cannot hold 1.7e18 ns exactly): epoch part + small part
+    epoch_ns = int(np.floor(epoch)) * 10**9 + int(round((epoch - np.floor(epoch)) * 1e9))
+    offset = cam.clock_offset_s + cam.clock_offset_error_s
+    return epoch_ns + np.rint((frame_t - offset + jitter) * 1e9).astype(np.int64)
+
+
+def _ns_to_s_text(stamp_ns: np.ndarray) -> np.ndarray:
+    """Exact decimal seconds of integer ns stamps (strings: float64 would round the last digits)."""
+    return np.array([f"{int(s) // 10**9}.{int(s) % 10**9:09d}" for s in stamp_ns], object)
 
 
 def _validate(cfg: SimulateConfig, intr: Intrinsics, rays_raw: np.ndarray) -> None:
@@ -169,9 +195,10 @@ def simulate(cfg: SimulateConfig, out_dir: Path, seed: int,
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise SimulationError(f"seed must be a non-negative integer, got {seed!r}")
     _check_out_dir(out_dir)
-    intr = intrinsics_from_config(cfg.camera)
-    rays_raw = distorted_rays(intr)  # [H, W, 3]
-    _validate(cfg, intr, rays_raw)
+    intr = intrinsics_from_config(cfg.camera)  # nominal: written to survey.yaml
+    intr_true = perturbed_intrinsics(intr, cfg.camera.focal_error, cfg.camera.principal_point_error_px)
+    rays_raw = distorted_rays(intr_true)  # [H, W, 3] of the real camera
+    _validate(cfg, intr_true, rays_raw)
     rngs = dict(zip(_STREAMS, (np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(len(_STREAMS)))))
 
     t = time.perf_counter()
@@ -185,8 +212,10 @@ def simulate(cfg: SimulateConfig, out_dir: Path, seed: int,
         raise SimulationError(f"the survey yields {len(frame_t)} frame(s) (duration {traj.duration_s:.1f} s at "
                               f"{cfg.camera.rate_hz} Hz, max_frames={cfg.max_frames}); need at least 2")
     epoch = cfg.trajectory.start_epoch_s
-    imu = simulate_imu(traj, cfg.imu, epoch, rngs["imu"])
-    dvl = simulate_dvl(traj, scene, cfg.dvl, epoch, rngs["dvl"])
+    erngs = dict(zip(_ERROR_STREAMS, (np.random.default_rng(s) for s in
+                                      np.random.SeedSequence(int(seed)).spawn(len(_STREAMS))[-1].spawn(len(_ERROR_STREAMS)))))
+    imu = simulate_imu(traj, cfg.imu, epoch, rngs["imu"], erngs["imu"])
+    dvl = simulate_dvl(traj, scene, cfg.dvl, epoch, rngs["dvl"], erngs["dvl"])
     prs = simulate_pressure(traj, cfg.pressure, cfg.scene.site_depth_m, epoch, rngs["pressure"])
     stage_s["trajectory_sensors"] = time.perf_counter() - t
 
@@ -194,7 +223,7 @@ def simulate(cfg: SimulateConfig, out_dir: Path, seed: int,
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        summary = _write_all(cfg, seed, tmp, intr, rays_raw, scene, traj, frame_t, n_dropped,
+        summary = _write_all(cfg, seed, tmp, intr, intr_true, rays_raw, scene, traj, frame_t, n_dropped,
                              imu, dvl, prs, rngs, progress, stage_s)
         if out_dir.exists():
             out_dir.rmdir()  # empty (checked above)
@@ -232,7 +261,7 @@ def _render_view(scene: Scene, cfg: SimulateConfig, intr: Intrinsics, rays: np.n
     return I, (rng_m * rays[..., 2]).astype(np.float32)
 
 
-def _write_all(cfg, seed, root: Path, intr, rays_raw, scene, traj, frame_t, n_dropped,
+def _write_all(cfg, seed, root: Path, intr, intr_true, rays_raw, scene, traj, frame_t, n_dropped,
                imu, dvl, prs, rngs, progress, stage_s) -> SimulationSummary:
     t = time.perf_counter()
     for sub in ("images", "sensors", "reference", "truth"):
@@ -256,7 +285,7 @@ def _write_all(cfg, seed, root: Path, intr, rays_raw, scene, traj, frame_t, n_dr
     stage_s["sensor_files"] = time.perf_counter() - t
 
     # ---- frames ----------------------------------------------------------------------
-    T_bc = _extrinsic_T(cfg.camera.extrinsic)
+    T_bc = true_camera_extrinsic(cfg.camera)  # the real mount (survey.yaml keeps the nominal one)
     col = colour_model(cfg.water)
     dng = DngWriter(cfg.camera, col, root / "images")
     e = cfg.camera.exposure_gain
@@ -267,9 +296,7 @@ def _write_all(cfg, seed, root: Path, intr, rays_raw, scene, traj, frame_t, n_dr
     st_all = traj.sample(frame_t)
     T_wc_all = make_T(st_all.R_wb, st_all.p) @ T_bc
     jitter = crng.normal(0, cfg.camera.stamp_jitter_s, n) if cfg.camera.stamp_jitter_s > 0 else 0.0
-    # integer ns (float64 cannot hold 1.7e18 ns exactly): epoch part + small part
-    epoch_ns = int(np.floor(epoch)) * 10**9 + int(round((epoch - np.floor(epoch)) * 1e9))
-    stamp_ns = epoch_ns + np.rint((frame_t - cfg.camera.clock_offset_s + jitter) * 1e9).astype(np.int64)
+    stamp_ns = camera_stamp_ns(frame_t, epoch, cfg.camera, jitter)
     if np.any(np.diff(stamp_ns) <= 0):
         raise SimulationError("camera stamps are not strictly increasing; lower camera.stamp_jitter_s")
     names = [f"{s}.dng" for s in stamp_ns]
@@ -278,7 +305,7 @@ def _write_all(cfg, seed, root: Path, intr, rays_raw, scene, traj, frame_t, n_dr
     tag_visible = np.zeros(n, bool)
     tag_range = np.full(n, np.nan)
     half_exp = cfg.camera.exposure_s / 2
-    undist_maps = undistort_maps(intr)
+    undist_maps = undistort_maps(intr_true, intr.K)  # real camera -> pinhole view with survey.yaml's K
     t_render = t_io = 0.0
     for k in range(n):
         t0 = time.perf_counter()
@@ -290,7 +317,7 @@ def _write_all(cfg, seed, root: Path, intr, rays_raw, scene, traj, frame_t, n_dr
             sb = traj.sample(np.array([frame_t[k] - half_exp, frame_t[k] + half_exp]))
             Tb = make_T(sb.R_wb, sb.p) @ T_bc
             blur = (Tb[0], Tb[1])
-        I_raw, depth_raw = _render_view(scene, cfg, intr, rays_raw, T_wc, light, blur)
+        I_raw, depth_raw = _render_view(scene, cfg, intr_true, rays_raw, T_wc, light, blur)
         if cfg.camera.psf_sigma_px > 0:  # optics (lens + dome port) before the sensor
             I_raw = cv2.GaussianBlur(I_raw, (0, 0), cfg.camera.psf_sigma_px)
         # the undistorted pinhole view (same K): resample the RAW view's rays, as rectify does
@@ -304,7 +331,7 @@ def _write_all(cfg, seed, root: Path, intr, rays_raw, scene, traj, frame_t, n_dr
         T_cw = invert_T(T_wc)
         pc = tag_c @ T_cw[:3, :3].T + T_cw[:3, 3]
         if np.all(pc[:, 2] > 0.1):
-            uv = project(intr, pc)
+            uv = project(intr_true, pc)
             ui, vi = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
             if np.all((ui >= 1) & (ui < intr.width - 1) & (vi >= 1) & (vi < intr.height - 1)):
                 d = depth_raw[vi, ui]
@@ -318,7 +345,7 @@ def _write_all(cfg, seed, root: Path, intr, rays_raw, scene, traj, frame_t, n_dr
             cv2.imwrite(str(root / "truth" / "clean" / f"{stem}.png"), clean8[..., ::-1])
         if cfg.truth.depth and k % cfg.truth.depth_every == 0:
             np.save(root / "truth" / "depth" / f"{stem}.npy", depth_cl)
-        sparse.observe(intr, T_wc, depth_raw, srgb_raw)
+        sparse.observe(intr_true, T_wc, depth_raw, srgb_raw)
         t2 = time.perf_counter()
         t_render += t1 - t0
         t_io += t2 - t1
@@ -333,7 +360,9 @@ def _write_all(cfg, seed, root: Path, intr, rays_raw, scene, traj, frame_t, n_dr
     T_ref = noisy_poses(T_wc_all, cfg.reference, rngs["reference"])
     pose_hdr = ["stamp_s", "x", "y", "z", "qw", "qx", "qy", "qz"]
     pose_fmt = [f9] + ["%.6f"] * 3 + ["%.9f"] * 4
-    _write_csv(root / "reference" / "trajectory.csv", pose_hdr, [true_stamp, *_pose_rows(T_ref)], pose_fmt)
+    # reference stamps are the images' own (camera clock; DESIGN.md "The survey folder"), truth's are true time
+    _write_csv(root / "reference" / "trajectory.csv", pose_hdr, [_ns_to_s_text(stamp_ns), *_pose_rows(T_ref)],
+               ["%s"] + pose_fmt[1:])
     n_pts, n_obs = sparse.write(root / "reference" / "sparse", intr, names, T_ref)
     tr = root / "truth"
     _write_csv(tr / "trajectory.csv", pose_hdr, [true_stamp, *_pose_rows(T_wc_all)], pose_fmt)
@@ -348,8 +377,9 @@ def _write_all(cfg, seed, root: Path, intr, rays_raw, scene, traj, frame_t, n_dr
                                 "bg_x", "bg_y", "bg_z", "ba_x", "ba_y", "ba_z"],
                [imu.stamp_s, epoch + imu.t_true, *imu.gyro_true.T, *imu.acc_true.T, *imu.gyro_bias.T, *imu.acc_bias.T],
                [f6, f6] + ["%.7e"] * 12)
-    _write_csv(tr / "dvl.csv", ["stamp_s", "stamp_true_s", "vel_x", "vel_y", "vel_z", "altitude_m"],
-               [dvl.stamp_s, epoch + dvl.t_true, *dvl.vel_true.T, dvl.altitude_true_m], [f6, f6] + ["%.6f"] * 4)
+    _write_csv(tr / "dvl.csv", ["stamp_s", "stamp_true_s", "vel_x", "vel_y", "vel_z", "altitude_m", "in_lock", "outlier"],
+               [dvl.stamp_s, epoch + dvl.t_true, *dvl.vel_true.T, dvl.altitude_true_m,
+                dvl.in_lock.astype(np.float64), dvl.outlier.astype(np.float64)], [f6, f6] + ["%.6f"] * 4 + ["%d", "%d"])
     _write_csv(tr / "pressure.csv", ["stamp_s", "stamp_true_s", "depth_m"],
                [prs.stamp_s, epoch + prs.t_true, prs.depth_true_m], [f6, f6, "%.6f"])
     (tr / "tag_pose.json").write_text(json.dumps({
@@ -376,6 +406,15 @@ def _write_all(cfg, seed, root: Path, intr, rays_raw, scene, traj, frame_t, n_dr
         "dvl": {**cfg.dvl.model_dump(mode="json"), "dropout_true_s": None if dvl.dropout_s is None else
                 [epoch + dvl.dropout_s[0], epoch + dvl.dropout_s[1]]},
         "pressure": cfg.pressure.model_dump(mode="json"),
+        "errors": {  # the real sensors against survey.yaml's nominal calibration (simulator only)
+            "T_body_cam_true": T_bc.tolist(), "K_true": intr_true.K.tolist(),
+            "camera_clock_offset_true_s": cfg.camera.clock_offset_s + cfg.camera.clock_offset_error_s,
+            "dvl_velocity_scale": (1 + cfg.dvl.scale_error) * (1 + cfg.dvl.sound_speed_error),
+            "R_body_dvl_true": (quat_wxyz_to_matrix(cfg.dvl.extrinsic.rotation_wxyz)
+                                @ rpy_deg_matrix(cfg.dvl.misalignment_rpy_deg)).tolist(),
+            "dvl_in_lock_fraction": float(dvl.in_lock.mean()), "dvl_outliers": int(dvl.outlier.sum()),
+            "gyro_scale": [1 + v for v in cfg.imu.gyro_scale_error],
+        },
         "camera": {"K": intr.K.tolist(), "distortion": intr.D.tolist(), "model": intr.model,
                    "black_level": cfg.camera.black_level_dn, "white_level": white_level(cfg.camera),
                    "cfa": "RGGB", "exposure_gain": e, "full_well_e": cfg.camera.full_well_e,
