@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import Field
 from scipy.stats import spearmanr
 
+from stages.geometry import match_stamps
 from storage.config_base import Section
 from storage.errors import StageError
 
@@ -26,7 +27,8 @@ logger = logging.getLogger(__name__)
 class EvaluateTrajectorySection(Section):
     """Trajectory metrics against reference/ and truth/ trajectories."""
 
-    max_time_diff_s: float = Field(0.02, gt=0)   # [s] stamps closer than this are associated
+    max_time_diff_s: float = Field(0.02, gt=0)   # [s] a reference row without a matching ``image`` is the frame
+    #                                              whose stamp is closer than this (one clock: see DESIGN.md)
     align_ekf: Literal["se3", "sim3"] = "se3"    # Umeyama alignment of the EKF dead reckoning (metric: se3)
     align_graph: Literal["se3", "sim3"] = "se3"  # Umeyama alignment of the graph trajectory (metric: se3)
     plot: bool = True                            # write the top-down plot (paper Fig. 4)
@@ -48,6 +50,51 @@ class AteResult:
     ref_xyz: np.ndarray       # [matched, 3]
     path_length_m: float      # of the (matched) estimate
     ref_path_length_m: float  # of the (matched) reference
+
+
+@dataclass(frozen=True)
+class Association:
+    """Which reference row belongs to which frame (DESIGN.md "The survey folder")."""
+    frame_index: np.ndarray   # [M] int, into the frames
+    ref_index: np.ndarray     # [M] int, into the reference rows
+    by_image: int             # pairs matched by the reference's ``image`` column
+    by_stamp: int             # pairs matched by stamp
+    unmatched: int            # reference rows that match no frame
+
+
+def associate_frames(frame_name: np.ndarray, frame_stamp_s: np.ndarray, ref_stamp_s: np.ndarray,
+                     ref_image: np.ndarray | None, max_diff_s: float) -> Association:
+    """Reference rows -> frames. A row whose ``image`` (file name) names a frame is that frame
+    (exact name, else the same stem: ``123.png`` ~ ``123.dng``); any other row is the frame with
+    the nearest stamp within ``max_diff_s``. ``frame_stamp_s`` [F] and ``ref_stamp_s`` [R] must be
+    on one clock. A frame gets at most one row: an image match wins, then the nearest stamp."""
+    names = [str(n) for n in frame_name]
+    if not names:
+        return Association(np.zeros(0, np.int64), np.zeros(0, np.int64), 0, 0, len(ref_stamp_s))
+    by_name = {n: i for i, n in enumerate(names)}
+    by_stem = {n.rsplit(".", 1)[0]: i for i, n in enumerate(names)}
+    R = len(ref_stamp_s)
+    fi = np.full(R, -1, np.int64)
+    img = np.zeros(R, bool)
+    if ref_image is not None:
+        for k, im in enumerate(ref_image):
+            im = str(im).strip()
+            if im:
+                j = by_name.get(im, by_stem.get(im.rsplit(".", 1)[0], -1))
+                fi[k], img[k] = j, j >= 0
+    rest = ~img
+    fi[rest] = match_stamps(np.asarray(ref_stamp_s, np.float64)[rest], np.asarray(frame_stamp_s, np.float64), max_diff_s)
+    dt = np.where(fi >= 0, np.abs(np.asarray(ref_stamp_s, np.float64) - np.asarray(frame_stamp_s, np.float64)[fi]), np.inf)
+    dt[img] = -1.0   # image matches first
+    keep = np.zeros(R, bool)
+    seen: set[int] = set()
+    for k in np.lexsort((np.arange(R), dt)):
+        if fi[k] >= 0 and int(fi[k]) not in seen:
+            seen.add(int(fi[k]))
+            keep[k] = True
+    ref_index = np.flatnonzero(keep)
+    return Association(fi[ref_index], ref_index, int((keep & img).sum()), int((keep & ~img).sum()),
+                       int(R - keep.sum()))
 
 
 def _evo(t: Traj):

@@ -21,6 +21,7 @@ import pandas as pd
 
 from flows.progress import Progress
 from flows.stage import stage
+from stages.geometry import T_from_xyz_quat
 from stages.monodepth import geometry as geo
 from stages.monodepth import model as mdl
 from stages.monodepth.config import MonodepthSection
@@ -52,7 +53,7 @@ def _crop(artifact: str) -> tuple[np.ndarray, np.ndarray, int, int]:
 
 def _extrinsic(survey: dict, sensor: str) -> np.ndarray:
     e = survey["extrinsics"].get(sensor) or {"translation": [0, 0, 0], "rotation_wxyz": [1, 0, 0, 0]}
-    return geo.make_T(geo.quat_wxyz_to_R(e["rotation_wxyz"]), np.asarray(e["translation"], np.float64))
+    return T_from_xyz_quat(np.asarray(e["translation"], np.float64), np.asarray(e["rotation_wxyz"], np.float64))
 
 
 def _dvl_altitude(ingest: Manifest, stamps_s: np.ndarray, min_alt: float) -> np.ndarray:
@@ -143,7 +144,7 @@ def monodepth_pseudo_gt(out: Path, cfg: MonodepthSection, ingest: Manifest, rect
             if ref is None:
                 rows.append({**row, "reason": "survey has no reference/sparse cloud"})
                 continue
-            T, src = pose_for_frame(ref, traj, fr.name, (fr.stamp_s, float(raw.get(fr.name, np.nan))), tol)
+            T, src = pose_for_frame(ref, traj, fr.name, float(raw.get(fr.name, np.nan)), tol)
             if T is None:
                 rows.append({**row, "reason": "no reference pose (not in the COLMAP model or trajectory)"})
                 continue

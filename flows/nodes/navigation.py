@@ -23,7 +23,7 @@ from stages import attitude as att_alg
 from stages import ekf as ekf_alg
 from stages import evaluate_trajectory as ev_alg
 from stages import graph as graph_alg
-from stages.geometry import T_from_xyz_quat, quat_wxyz_to_matrix
+from stages.geometry import T_from_xyz_quat, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from storage import formats
 from storage.errors import StageError
 from storage.store import Manifest
@@ -39,15 +39,6 @@ def _extrinsic(survey: dict, sensor: str) -> np.ndarray:
 
 def _poses(df: pd.DataFrame) -> np.ndarray:
     return T_from_xyz_quat(df[["x", "y", "z"]].to_numpy(float), df[["qw", "qx", "qy", "qz"]].to_numpy(float))
-
-
-def _traj(df: pd.DataFrame, T: np.ndarray | None = None) -> ev_alg.Traj:
-    from stages.geometry import matrix_to_quat_wxyz
-
-    if T is None:
-        return ev_alg.Traj(df["stamp_s"].to_numpy(float), df[["x", "y", "z"]].to_numpy(float),
-                           df[["qw", "qx", "qy", "qz"]].to_numpy(float))
-    return ev_alg.Traj(df["stamp_s"].to_numpy(float), T[:, :3, 3], matrix_to_quat_wxyz(T[:, :3, :3]))
 
 
 # -- attitude ----------------------------------------------------------------------
@@ -173,26 +164,65 @@ def graph(out: Path, cfg: graph_alg.GraphSection, ingest: Manifest, ekf: Manifes
 
 
 # -- evaluate_trajectory ------------------------------------------------------------------
-def _read_pose_csv(p: Path) -> pd.DataFrame:
-    df = pd.read_csv(p, skipinitialspace=True)
-    df.columns = [c.strip() for c in df.columns]
-    return df
+def _per_frame(df: pd.DataFrame, frames: pd.DataFrame, xyz: np.ndarray, q_wxyz: np.ndarray):
+    """Rows of an estimate ([E] by ``name``) as arrays over the frames ([F, 3], [F, 4]; NaN where missing)."""
+    row = pd.Series(np.arange(len(df)), index=df["name"].astype(str).to_numpy())
+    row = row[~row.index.duplicated()]
+    j = row.reindex(frames["name"].astype(str).to_numpy()).to_numpy(float)
+    ok = np.isfinite(j)
+    X, Q = np.full((len(frames), 3), np.nan), np.full((len(frames), 4), np.nan)
+    X[ok], Q[ok] = xyz[j[ok].astype(int)], q_wxyz[j[ok].astype(int)]
+    return X, Q
 
 
-@stage("evaluate_trajectory", version="1")
+def reference_trajectories(survey: dict) -> dict[str, tuple[Path, pd.DataFrame, float]]:
+    """against -> (file, table, offset [s] that puts its stamps on the common clock).
+
+    DESIGN.md "The survey folder": reference/trajectory.csv is on the camera clock (the image
+    names' stamps), so clock_offsets_s.camera applies to it as to the frames; truth/trajectory.csv
+    is on the common clock, and a survey may carry that file alone of truth/."""
+    out = {}
+    if survey.get("reference_trajectory"):
+        p = Path(survey["reference_trajectory"])
+        out["reference"] = (p, formats.read_trajectory_csv(p), float((survey.get("clock_offsets_s") or {}).get("camera", 0.0)))
+    truth_p = Path(survey.get("root") or "/nonexistent") / "truth" / "trajectory.csv"
+    if truth_p.is_file():
+        out["truth"] = (truth_p, formats.read_trajectory_csv(truth_p), 0.0)
+    return out
+
+
+def _associate(against: str, path: Path, ref_df: pd.DataFrame, offset_s: float, frames: pd.DataFrame,
+               max_diff_s: float) -> ev_alg.Association:
+    st = ref_df["stamp_s"].to_numpy(float) + offset_s
+    fst = frames["stamp_s"].to_numpy(float)
+    a = ev_alg.associate_frames(frames["name"].to_numpy(), fst, st,
+                                ref_df["image"].to_numpy() if "image" in ref_df.columns else None, max_diff_s)
+    clock = (f"camera clock + clock_offsets_s.camera = {offset_s:+g} s" if against == "reference"
+             else "common clock")
+    if len(a.frame_index) < 3:
+        raise StageError(
+            f"evaluate_trajectory: {path}: only {len(a.frame_index)} of {len(ref_df)} rows match a frame "
+            f"(by the image column, or by stamp within {max_diff_s} s on the {clock}); its stamps span "
+            f"{st.min() if len(st) else float('nan'):.3f}..{st.max() if len(st) else float('nan'):.3f} s, the "
+            f"frames' {fst.min():.3f}..{fst.max():.3f} s (common clock). Check survey.yaml clock_offsets_s.camera, "
+            "add an 'image' column (frame file names), or raise evaluate_trajectory.max_time_diff_s")
+    logger.info("evaluate_trajectory: %s: matched %d of %d rows to frames (%d by image, %d by stamp on the %s)",
+                against, len(a.frame_index), len(ref_df), a.by_image, a.by_stamp, clock)
+    return a
+
+
+@stage("evaluate_trajectory", version="2")
 def evaluate_trajectory(out: Path, cfg: ev_alg.EvaluateTrajectorySection, ingest: Manifest, ekf: Manifest,
                         graph: Manifest) -> dict:
     survey = formats.read_json(ingest.path("survey.json"))
+    frames = formats.read_table(ingest.path("frames.parquet"))
     odo = formats.read_table(ekf.path("odometry_T_odom_body.parquet"))
     traj = formats.read_table(graph.path("trajectory.parquet"))
     T_ekf_cam = _poses(odo) @ _extrinsic(survey, "camera")
-    est = {"ekf": (_traj(odo, T_ekf_cam), cfg.align_ekf), "graph": (_traj(traj), cfg.align_graph)}
-    refs = {}
-    if survey.get("reference_trajectory"):
-        refs["reference"] = _read_pose_csv(Path(survey["reference_trajectory"]))
-    truth_p = Path(survey.get("root") or "/nonexistent") / "truth" / "trajectory.csv"
-    if truth_p.is_file():
-        refs["truth"] = _read_pose_csv(truth_p)
+    est = {"ekf": (_per_frame(odo, frames, T_ekf_cam[:, :3, 3], matrix_to_quat_wxyz(T_ekf_cam[:, :3, :3])), cfg.align_ekf),
+           "graph": (_per_frame(traj, frames, traj[["x", "y", "z"]].to_numpy(float),
+                                traj[["qw", "qx", "qy", "qz"]].to_numpy(float)), cfg.align_graph)}
+    refs = reference_trajectories(survey)
     rows = []
     figures: dict = {"ekf.path_length_m": round(ev_alg.path_length_m(T_ekf_cam[:, :3, 3]), 3),
                      "graph.path_length_m": round(ev_alg.path_length_m(traj[["x", "y", "z"]].to_numpy()), 3),
@@ -200,12 +230,19 @@ def evaluate_trajectory(out: Path, cfg: ev_alg.EvaluateTrajectorySection, ingest
                      "graph.outliers_rejected": graph.figures.get("outliers_rejected"),
                      "graph.solve_s": graph.figures.get("solve_s")}
     aligned: dict = {}
-    for against, ref_df in refs.items():
-        ref = _traj(ref_df)
+    fst = frames["stamp_s"].to_numpy(float)
+    for against, (path, ref_df, offset_s) in refs.items():
+        a = _associate(against, path, ref_df, offset_s, frames, cfg.max_time_diff_s)
         suffix = "" if against == "reference" or "reference" not in refs else "_truth"
-        figures[f"{against}.path_length_m"] = round(ev_alg.path_length_m(ref.xyz), 3)
-        for method, (e, align) in est.items():
-            r = ev_alg.ate(e, ref, align, cfg.max_time_diff_s)
+        figures[f"{against}.path_length_m"] = round(ev_alg.path_length_m(ref_df[["x", "y", "z"]].to_numpy()), 3)
+        figures[f"{against}.matched"] = len(a.frame_index)
+        for method, ((X, Q), align) in est.items():
+            ok = np.isfinite(X[a.frame_index]).all(axis=1)
+            fi, ri = a.frame_index[ok], a.ref_index[ok]
+            ref = ev_alg.Traj(fst[fi], ref_df[["x", "y", "z"]].to_numpy(float)[ri],
+                              ref_df[["qw", "qx", "qy", "qz"]].to_numpy(float)[ri])
+            # one stamp per pair (the frame's): the association above is exact, evo only aligns
+            r = ev_alg.ate(ev_alg.Traj(fst[fi], X[fi], Q[fi]), ref, align, cfg.max_time_diff_s)
             rows.append({"method": method, "against": against, "align": align, "ate_m": r.ate_rmse_m,
                          "matched": r.matched, "path_length_m": r.path_length_m,
                          "ref_path_length_m": r.ref_path_length_m, "scale": r.scale})

@@ -10,6 +10,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from stages.geometry import make_T  # noqa: F401  (re-exported: the one SE(3) builder)
+
 
 class SparseDepth(NamedTuple):
     uv: np.ndarray      # [N, 2] px in the target image
@@ -85,23 +87,6 @@ def plane_depth(K: np.ndarray, width: int, height: int, T_body_cam: np.ndarray, 
     rays_b = pixel_rays(K, width, height) @ T_body_cam[:3, :3].T
     lam = (floor_z_body_m - T_body_cam[2, 3]) / np.where(np.abs(rays_b[..., 2]) > 1e-9, rays_b[..., 2], np.nan)
     return np.where(np.isfinite(lam) & (lam > 0), lam, 0.0).astype(np.float32)
-
-
-def quat_wxyz_to_R(q: np.ndarray) -> np.ndarray:
-    """[4] unit quaternion w x y z -> [3, 3] rotation (Hamilton)."""
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = t
-    return T
 
 
 def dvl_footprint(K: np.ndarray, width: int, height: int, T_body_cam: np.ndarray, T_body_dvl: np.ndarray,

@@ -12,8 +12,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from stages.geometry import T_from_xyz_quat, match_stamps
 from stages.monodepth.errors import DepthError
-from stages.monodepth.geometry import make_T, quat_wxyz_to_R
+from storage import formats
 
 logger = logging.getLogger(__name__)
 
@@ -65,26 +66,32 @@ def load_sparse(sparse_dir: str | Path) -> ReferenceModel:
     return ReferenceModel(pts, ids, images)
 
 
-def load_trajectory(csv: str | Path):
-    """reference/trajectory.csv -> (stamp_s [T], T_world_cam [T, 4, 4])."""
-    import pandas as pd
-
-    df = pd.read_csv(csv, skipinitialspace=True)
-    df.columns = [c.strip() for c in df.columns]
-    T = np.stack([make_T(quat_wxyz_to_R(r[["qw", "qx", "qy", "qz"]].to_numpy(float)), r[["x", "y", "z"]].to_numpy(float))
-                  for _, r in df.iterrows()]) if len(df) else np.zeros((0, 4, 4))
-    return df["stamp_s"].to_numpy(np.float64), T
+class ReferenceTrajectory(NamedTuple):
+    stamp_s: np.ndarray       # [T] s, camera clock (the image names' stamps; DESIGN.md "The survey folder")
+    T_world_cam: np.ndarray   # [T, 4, 4]
+    image: np.ndarray         # [T] str image file name, "" where the file has none
 
 
-def pose_for_frame(ref: ReferenceModel | None, traj, name: str, stamps_s: tuple[float, ...], tol_s: float):
-    """T_cam_world of a frame: the COLMAP image of the same stem, else the trajectory row nearest in
-    time (any of ``stamps_s``: common clock, file clock) within tol_s. Returns (T or None, source)."""
+def load_trajectory(csv: str | Path) -> ReferenceTrajectory:
+    """reference/trajectory.csv (storage.formats.read_trajectory_csv) as poses."""
+    df = formats.read_trajectory_csv(csv)
+    T = T_from_xyz_quat(df[["x", "y", "z"]].to_numpy(), df[["qw", "qx", "qy", "qz"]].to_numpy())
+    image = df["image"].to_numpy(str) if "image" in df.columns else np.full(len(df), "", dtype=object)
+    return ReferenceTrajectory(df["stamp_s"].to_numpy(np.float64), T.reshape(-1, 4, 4), image)
+
+
+def pose_for_frame(ref: ReferenceModel | None, traj: ReferenceTrajectory | None, name: str,
+                   stamp_camera_s: float, tol_s: float):
+    """T_cam_world of a frame: the COLMAP image of the same stem, else the trajectory row of the same
+    image name, else the row nearest to the frame's own stamp (camera clock, as the reference's)
+    within tol_s. Returns (T or None, source)."""
     if ref is not None and image_key(name) in ref.images:
         return ref.images[image_key(name)].T_cam_world, "colmap"
-    if traj is not None and len(traj[0]):
-        st, Tw = traj
-        for s in stamps_s:
-            i = int(np.argmin(np.abs(st - s)))
-            if abs(st[i] - s) <= tol_s:
-                return np.linalg.inv(Tw[i]), "trajectory"
+    if traj is not None and len(traj.stamp_s):
+        hit = np.flatnonzero(traj.image == name)
+        if len(hit) == 0:
+            hit = match_stamps(np.array([stamp_camera_s]), traj.stamp_s, tol_s)
+            hit = hit[hit >= 0]
+        if len(hit):
+            return np.linalg.inv(traj.T_world_cam[int(hit[0])]), "trajectory"
     return None, "none"
