@@ -85,15 +85,6 @@ def object_points(size_m: float) -> np.ndarray:
     return np.array([[-s, s, 0.0], [s, s, 0.0], [s, -s, 0.0], [-s, -s, 0.0]])
 
 
-def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
-    """[4] unit quaternion w x y z (w >= 0) of a rotation matrix."""
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    q = np.array([w, x, y, z])
-    return q if q[0] >= 0 else -q
-
-
 # -- detection ---------------------------------------------------------------
 def detect_corners(gray: np.ndarray, family: str, tag_id: int, refine: str = "edges",
                    edge_iterations: int = 2) -> np.ndarray | None:

@@ -79,15 +79,6 @@ class Extrinsic(_Strict):
             raise ValueError(f"quaternion must have unit norm, got norm {n:.4f}")
         return tuple(float(x) / n for x in q)
 
-    def matrix(self) -> np.ndarray:
-        from scipy.spatial.transform import Rotation
-
-        w, x, y, z = self.rotation_wxyz
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
-        T[:3, 3] = self.translation
-        return T
-
 
 class Extrinsics(_Strict):
     camera: Extrinsic

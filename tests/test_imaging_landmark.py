@@ -160,11 +160,3 @@ def test_no_tag_and_wrong_id():
     assert lm.detect_tag(img, K, "tag36h11", 5, 0.3, lm.LandmarkSection()).status == "not_found"
     blank = np.full((H, W), 128, np.uint8)
     assert lm.detect_tag(blank, K, "tag36h11", 0, 0.3, lm.LandmarkSection()).status == "not_found"
-
-
-def test_quaternion_is_wxyz():
-    from scipy.spatial.transform import Rotation
-
-    R = Rotation.from_rotvec([0.0, 0.0, 0.5]).as_matrix()
-    q = lm.quat_wxyz_from_matrix(R)
-    assert np.allclose(q, [np.cos(0.25), 0, 0, np.sin(0.25)])

@@ -30,6 +30,7 @@ from stages import develop as dev_alg
 from stages import landmark as lm_alg
 from stages import rectify as rect_alg
 from stages.develop import DevelopSection
+from stages.geometry import matrix_to_quat_wxyz
 from stages.landmark import LandmarkSection
 from stages.rectify import RectifySection
 from storage import formats
@@ -92,7 +93,7 @@ def landmark_frame(out: Path, cfg: LandmarkSection, rectified: Manifest, landmar
     rec: dict[str, Any] = {"status": det.status, "detail": det.detail}
     if det.pose is not None:
         p = det.pose
-        rec.update(t_cam_tag=p.t_cam_tag.tolist(), q_cam_tag_wxyz=lm_alg.quat_wxyz_from_matrix(p.R_cam_tag).tolist(),
+        rec.update(t_cam_tag=p.t_cam_tag.tolist(), q_cam_tag_wxyz=matrix_to_quat_wxyz(p.R_cam_tag).tolist(),
                    reproj_error_px=p.reproj_error_px, tag_size_px=p.tag_size_px,
                    range_m=float(np.linalg.norm(p.t_cam_tag)), cov_6x6=p.cov_6x6.ravel().tolist(),
                    corners_px=p.corners_px.tolist(), ambiguity_ratio=min(p.ambiguity_ratio, 1e6),

@@ -23,7 +23,7 @@ from stages import attitude as att_alg
 from stages import ekf as ekf_alg
 from stages import evaluate_trajectory as ev_alg
 from stages import graph as graph_alg
-from stages.geometry import T_from_xyz_quat, matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from stages.geometry import T_from_xyz_quat, match_stamps, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from storage import formats
 from storage.errors import StageError
 from storage.store import Manifest
@@ -102,15 +102,8 @@ def tag_detections(detections: pd.DataFrame, frames: pd.DataFrame, tol_s: float 
     if len(detections) == 0:
         return graph_alg.TagDetections(np.zeros(0, int), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)))
     by_name = {n: i for i, n in enumerate(frames["name"])}
-    st = frames["stamp_s"].to_numpy(float)
-    idx = []
-    for n, s in zip(detections["name"], detections["stamp_s"]):
-        if n in by_name:
-            idx.append(by_name[n])
-            continue
-        j = int(np.argmin(np.abs(st - s)))
-        idx.append(j if abs(st[j] - s) <= tol_s else -1)
-    idx = np.asarray(idx)
+    by_stamp = match_stamps(detections["stamp_s"].to_numpy(float), frames["stamp_s"].to_numpy(float), tol_s)
+    idx = np.array([by_name.get(n, int(j)) for n, j in zip(detections["name"], by_stamp)], np.int64)
     ok = idx >= 0
     if (~ok).any():
         logger.warning("graph: %d detection(s) match no frame and are ignored", (~ok).sum())
