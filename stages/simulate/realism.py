@@ -20,6 +20,8 @@ import pandas as pd
 import rawpy
 import yaml
 
+from storage import formats
+
 from .camera import intrinsics_from_config, project
 from .config import SimulateConfig
 from .geometry import invert_T, make_T, quat_wxyz_to_matrix
@@ -77,7 +79,7 @@ def measure_survey(root: Path, every: int = 1) -> RealismFigures:
     cfg = SimulateConfig.model_validate({k: v for k, v in yaml.safe_load((root / "truth" / "config.yaml").read_text()).items() if k != "seed"})
     col = colour_model(cfg.water)
     fr = pd.read_csv(root / "truth" / "frames.csv", dtype={"stamp_ns": np.int64})
-    tr = pd.read_csv(root / "truth" / "trajectory.csv")
+    tr = formats.read_trajectory_csv(root / "truth" / "trajectory.csv")
     s = meta["landmark"]["size_m"] / 2
     obj = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float32)
     if c["model"] == "fisheye":
