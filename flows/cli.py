@@ -119,17 +119,31 @@ def cmd_demo(args) -> int:
             return rc
     else:
         logging.getLogger("reefmap").info("demo survey already at %s (cached)", survey)
-    config = args.config or str(Path(__file__).resolve().parents[1] / "configs" / "demo.yaml")
+    from flows.config import CONFIG_DIR
+
+    config = args.config or str(CONFIG_DIR / "demo.yaml")
     ns = argparse.Namespace(survey=str(survey), workdir=str(workdir), config=config, set=args.set)
     return cmd_run(ns)
 
 
 def cmd_bench(args) -> int:
-    root = Path(__file__).resolve().parents[1] / "benchmarks"
-    sys.path.insert(0, str(root))
-    name = {"render": "bench_render", "pipeline": "bench_pipeline", "simulate": "bench_simulate"}[args.what]
-    mod = __import__(name)
-    return int(mod.main(args.rest) or 0)
+    """Run benchmarks/bench_<what>.py as ``python benchmarks/bench_<what>.py REST`` would
+    (sys.argv, its folder first on sys.path), from the checkout or the wheel's copy."""
+    import runpy
+
+    from storage.paths import data_dir
+
+    script = data_dir("benchmarks") / f"bench_{args.what}.py"
+    saved = sys.argv, list(sys.path)
+    sys.argv = [str(script), *(args.rest or [])]
+    sys.path.insert(0, str(script.parent))
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_FAILED)
+    finally:
+        sys.argv, sys.path[:] = saved[0], saved[1]
+    return EXIT_OK
 
 
 def print_summary(summary: dict, out) -> None:

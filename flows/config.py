@@ -24,8 +24,9 @@ from stages.evaluate_trajectory import EvaluateTrajectorySection
 from stages.graph import GraphSection
 from storage.config_base import Section, format_validation_error, read_yaml_mapping
 from storage.errors import ConfigError
+from storage.paths import data_dir
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+CONFIG_DIR = data_dir("configs")   # the checkout's configs/, or the wheel's copy (storage.paths)
 
 # The stages of the reconstruction flow in order, and the groups it runs them in (a group's
 # stages are mapped over frames together). ``run.until`` names the last stage of a group.

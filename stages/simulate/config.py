@@ -22,8 +22,9 @@ from pydantic import Field, ValidationError, model_validator
 
 from storage.config_base import Section, format_validation_error, read_yaml_mapping
 from storage.errors import SimulationError
+from storage.paths import data_dir
 
-PRESET_DIR = Path(__file__).resolve().parents[2] / "configs" / "presets"
+PRESET_DIR = data_dir("configs") / "presets"   # the checkout's configs/presets, or the wheel's copy
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
