@@ -8,7 +8,7 @@ run:                         # how the run executes; changes no result, keys no 
   on_bad_frame: skip         # skip: record an unreadable frame with its reason and go on | fail: stop the run
   progress: auto             # auto (bar on a terminal, log lines when piped) | bar | log | off
   log_level: INFO            # DEBUG | INFO | WARNING | ERROR
-  verify_artifacts: true     # re-hash every file of a cached artifact before reusing it
+  verify_artifacts: true     # check cached artifacts before reuse: full (re-hash every file) | fast (size + mtime_ns; re-hash only what changed) | off; true = fast, false = off
   until: null                # stop after: ingest | landmark (imaging) | evaluate_landmark | evaluate_trajectory (navigation) | monodepth; null: all
 
 ingest:                      # survey folder -> sensor tables on the common clock
@@ -119,7 +119,7 @@ monodepth:                     # metric depth: reference cloud -> pseudo-GT -> f
   align_huber_k:          1.345     # Huber threshold in robust sigmas (1.345: 95 % efficiency)
   interp_max_gap_frac:    0.08      # interpolate: valid within this × crop width [px] of a sparse point
   outlier_rel:            0.08      # sparse point rejected when its depth differs from its neighbours' median by > this fraction
-  train_budget_s:         300.0     # [s] wall-clock limit of fine-tuning, a hard stop (checked every step; the best epoch is kept; the lr schedule follows iterations only)
+  train_budget_s:         3600.0    # [s] wall-clock guard of fine-tuning: when training (max_epochs or early stop) has not finished by then, the stage fails naming the epochs done; it never changes the model, so it keys no cache
   max_epochs:             100       # epochs at most
   patience_epochs:        15        # early stopping: epochs without a better validation SiLog
   batch_size:             4         # frames per step

@@ -63,7 +63,7 @@ class RunSection(Section):
     on_bad_frame: Literal["skip", "fail"] = "skip"        # unreadable frame: record and go on, or stop
     progress: Literal["auto", "bar", "log", "off"] = "auto"  # auto: bar on a terminal, log lines when piped
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
-    verify_artifacts: bool = True                         # re-hash artifact files on every cache hit
+    verify_artifacts: Literal["full", "fast", "off"] | bool = True  # check of a cached artifact before reuse: full (re-hash every file) | fast (size + mtime, re-hash what changed) | off; true = fast, false = off
     until: UNTIL | None = None                            # stop after this stage (see STOP_POINTS); null: every stage
 
 

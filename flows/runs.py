@@ -37,7 +37,7 @@ class RunContext:
 
     workdir: str
     run_id: str
-    verify_artifacts: bool = True
+    verify_artifacts: bool | str = True   # run.verify_artifacts: full | fast | off (true = fast)
 
     @property
     def run_dir(self) -> Path:
@@ -56,7 +56,7 @@ class RunContext:
 
 
 def new_run(workdir: str | Path, config_yaml: str, plan: Iterable[str], command: list[str],
-            verify_artifacts: bool = True) -> RunContext:
+            verify_artifacts: bool | str = True) -> RunContext:
     workdir = Path(workdir).resolve()
     run_id = time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)
     ctx = RunContext(str(workdir), run_id, verify_artifacts)
@@ -90,7 +90,7 @@ def read_events(run_dir: Path) -> list[dict]:
 
 
 def run_status(workdir: str | Path, run_id: str | None = None) -> dict[str, Any]:
-    """{run_id, state, wall_s, stages: {name: {state, wall_s, figures, ...}}}.
+    """{run_id, state, wall_s, stages: {name: {state, wall_s, figures, timings, ...}}}.
 
     Stage state: done (computed in this run) / cached (every artifact reused) /
     failed (with the error) / interrupted (started, never finished: the process died) /
@@ -138,6 +138,7 @@ def run_status(workdir: str | Path, run_id: str | None = None) -> dict[str, Any]
     if finished is not None:
         state = finished.get("state", "done")
     elif alive:
+            s["timings"] = ev.get("timings", {})   # wall times, beside the figures (never keyed)
         state = "running"
     else:
         state = "interrupted"

@@ -3,6 +3,11 @@
 A *stage function* has the signature ``fn(out: Path, cfg, **inputs) -> dict`` : it
 writes its files into ``out`` (a fresh temporary folder) and returns its figures. It
 reads its inputs from the manifests / paths it is given and touches nothing else.
+Figures are deterministic results and enter the artifact's content digest (so they key
+the stages downstream); wall times the stage measured go under the key ``"timings"`` of
+the returned dict, ``{"poses": 10, "timings": {"solve_s": 0.4}}``, which is taken out into
+``Manifest.timings``: recorded and shown by ``status``, never part of any key. Files
+must be deterministic too (no wall times, dates or host names in them).
 
 ``@stage("name", version="1")`` wraps it into a Prefect task ``(ctx, cfg, **inputs)
 -> Manifest``. The cache key (DESIGN.md "Caching and resume") is
@@ -107,6 +112,22 @@ class SectionView:
         return f"SectionView({sorted(self._allowed)})"
 
 
+def split_timings(stage: str, result: dict | None) -> tuple[dict, dict]:
+    """(figures, timings) of what a stage function returned: ``result["timings"]`` (wall
+    times, never keyed) apart from the rest (figures, in the content digest)."""
+    if result is None:
+        return {}, {}
+    if not isinstance(result, dict):
+        raise StageError(f"stage {stage} returned a {type(result).__name__}; a stage function "
+                         f"returns its figures as a dict (wall times under the key 'timings')")
+    figures = dict(result)
+    timings = figures.pop("timings", None) or {}
+    if not isinstance(timings, dict):
+        raise StageError(f"stage {stage}: 'timings' must be a dict of wall times, e.g. "
+                         f"{{'solve_s': 0.4}}, got a {type(timings).__name__}")
+    return figures, timings
+
+
 class StageSpec:
     """A stage function plus its name and version; call ``.task`` from flows."""
 
@@ -169,7 +190,8 @@ class StageSpec:
         logger.log(logging.DEBUG if item is not None else logging.INFO,
                    "%s: cached (artifact %s)", label, key)
         ctx.log_event(stage=self.name, item=item, event="cached", key=key, wall_s=0.0,
-                      figures=hit.figures if item is None else {})
+                      figures=hit.figures if item is None else {},
+                      timings=hit.timings if item is None else {})
         return hit
 
     def map_cached(self, ctx: RunContext, cfg: Any, items: list[str], mapped: dict[str, list],
@@ -222,11 +244,11 @@ class StageSpec:
         t0 = time.perf_counter()
         try:
             with store.staging(self.name, key) as tmp:
-                figures = self.fn(tmp, self._view(cfg), **inputs) or {}
+                figures, timings = split_timings(self.name, self.fn(tmp, self._view(cfg), **inputs))
                 wall = time.perf_counter() - t0
                 m = store.publish(tmp, stage=self.name, key=key, inputs=digests,
                                   config=keyed, code_version=self.code_version,
-                                  figures=figures, wall_s=wall, item=item)
+                                  figures=figures, wall_s=wall, item=item, timings=timings)
         except BaseException as e:
             wall = time.perf_counter() - t0
             ctx.log_event(stage=self.name, item=item, event="failed", key=key, wall_s=wall,
@@ -236,7 +258,8 @@ class StageSpec:
         logger.log(logging.DEBUG if item is not None else logging.INFO,
                    "%s: computed in %.2f s", label, wall)
         ctx.log_event(stage=self.name, item=item, event="done", key=key, wall_s=wall,
-                      figures=m.figures if item is None else {})
+                      figures=m.figures if item is None else {},
+                      timings=m.timings if item is None else {})
         return m
 
     def __call__(self, *args, **kwargs):

@@ -6,13 +6,44 @@ Layout under the workdir::
     artifacts/.tmp/<stage>-<key>-<pid>-<n>/   work in progress; never read
 
 A stage writes into a fresh temporary folder; :meth:`ArtifactStore.publish` writes the
-manifest (files with size and sha256, figures) last and moves the folder into place
-with one rename. :meth:`ArtifactStore.lookup` returns a manifest only when every file
-it lists is present with the recorded size and digest; a damaged artifact is moved
-aside to ``artifacts/.damaged/`` and reported as a miss, so it is recomputed, never used.
+manifest (files with size, mtime_ns and sha256, figures, timings) last and moves the
+folder into place with one rename. :meth:`ArtifactStore.lookup` returns a manifest only
+when every file it lists is intact; a damaged artifact is moved aside to
+``artifacts/.damaged/`` and reported as a miss, so it is recomputed, never used.
+
+What "intact" means is the verification mode (``run.verify_artifacts``):
+
+- ``full``: every file is re-hashed (sha256) and compared with the manifest. Catches
+  everything, and reads every byte of every cached artifact on every resume.
+- ``fast`` (what ``true`` means): every file's size and mtime_ns are compared with the
+  manifest; a file whose size or mtime differs, or whose recorded mtime is not older than
+  the manifest itself (git's "racily clean" rule: a rewrite within the same timestamp tick
+  would keep the mtime), is re-hashed in full. Catches deletion, truncation and any later
+  rewrite; not a same-size rewrite that restores the mtime (``touch -r``, ``rsync -t``) nor
+  silent bit rot: use ``full`` for those. An old manifest without mtimes is checked in full.
+- ``off``: only the manifest must be there.
+
+The fully cached resume of a tektite-sized workdir (4,800 frames x 3 per-frame stages):
+see benchmarks/bench_resume.py for the measured figures of each mode.
+
+What survives a power loss (or a kernel panic; a kill -9 or an OOM keeps even more, since
+the page cache survives those):
+
+- A published artifact: publish fsyncs every file as it hashes it, then the manifest,
+  renames the folder into place and fsyncs the stage folder that holds the new name. Once
+  publish returns, the artifact is durable. A power loss before that leaves either no
+  artifact (recomputed) or a complete one, never one that lookup would accept half-written.
+- ``artifacts/.tmp/``: whatever was in progress; removed by the next run (clean_stale_tmp).
+- ``cache/file-digests.json`` (storage.hashing.FileDigestCache): saved atomically and
+  fsynced every few hundred files / seconds; a power loss loses at most the digests since
+  the last save (those files are re-hashed, results unchanged).
+- The run journal (``runs/<id>/events.jsonl``, summary, ``runs/latest``) is not fsynced:
+  its last lines can be lost, so ``status`` may show finished stages as interrupted. The
+  store, not the journal, decides what a resume recomputes.
 """
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
 import logging
@@ -22,10 +53,12 @@ import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Literal
 
 from storage.errors import StoreError
-from storage.hashing import sha256_bytes, sha256_file
+from storage.hashing import fsync_dir, sha256_bytes
+
+VerifyMode = Literal["full", "fast", "off"]
 
 logger = logging.getLogger(__name__)
 
@@ -38,6 +71,18 @@ class FileEntry:
     path: str          # relative to the artifact folder, POSIX separators
     size: int          # [bytes]
     sha256: str
+    mtime_ns: int | None = None   # [ns] st_mtime_ns at publish (for "fast" verification); None in old manifests
+
+
+def verify_mode(value: bool | str | None) -> VerifyMode:
+    """run.verify_artifacts as a mode: true -> "fast", false -> "off", or the mode itself."""
+    if value is True or value is None:
+        return "fast"
+    if value is False:
+        return "off"
+    if value in ("full", "fast", "off"):
+        return value
+    raise StoreError(f"verify_artifacts={value!r}: expected full, fast, off, true (= fast) or false (= off)")
 
 
 @dataclass(frozen=True)
@@ -51,11 +96,12 @@ class Manifest:
     config: dict[str, Any]             # the stage's config section
     code_version: str                  # stage version + code fingerprint
     files: tuple[FileEntry, ...]
-    figures: dict[str, Any]
+    figures: dict[str, Any]            # deterministic results: part of the digest
     created_s: float
     wall_s: float
     item: str | None = None            # per-frame stages: the frame this is for
-    digest: str = ""                   # content digest of the artifact (its files)
+    digest: str = ""                   # content digest of the artifact (its files + figures)
+    timings: dict[str, Any] = field(default_factory=dict)  # wall times the stage measured [s]: never in the digest
 
     def path(self, rel: str = "") -> Path:
         return Path(self.root) / rel if rel else Path(self.root)
@@ -69,10 +115,14 @@ class Manifest:
     def from_json(cls, d: dict[str, Any], root: Path) -> "Manifest":
         d = dict(d)
         d["files"] = tuple(FileEntry(**f) for f in d["files"])
+        d["timings"] = d.get("timings") or {}
         return cls(root=str(root), **d)
 
 
 def content_digest(files: tuple[FileEntry, ...], figures: dict[str, Any]) -> str:
+    """What keys the stages downstream: the files' bytes and the deterministic figures;
+    never timings, mtimes, creation times or wall times (a stage recomputed with identical
+    files leaves everything downstream cached)."""
     body = json.dumps(
         {"files": [[f.path, f.sha256] for f in files], "figures": figures},
         sort_keys=True, default=str,
@@ -92,34 +142,49 @@ class ArtifactStore:
         return self.root / stage / key
 
     # -- reading ----------------------------------------------------------------
-    def lookup(self, stage: str, key: str, verify: bool = True) -> Manifest | None:
-        """The manifest of an intact artifact, or None (missing or damaged)."""
+    def lookup(self, stage: str, key: str, verify: bool | str = True) -> Manifest | None:
+        """The manifest of an intact artifact, or None (missing or damaged).
+
+        ``verify``: "full" | "fast" | "off", or true (= "fast") / false (= "off"); see the
+        module docstring."""
+        mode = verify_mode(verify)
         d = self.artifact_dir(stage, key)
         mf = d / MANIFEST
-        if not mf.is_file():
-            return None
         try:
-            m = Manifest.from_json(json.loads(mf.read_text()), d)
-        except (OSError, ValueError, TypeError, KeyError) as e:
+            raw = mf.read_bytes()
+            mf_mtime_ns = os.stat(mf).st_mtime_ns
+        except FileNotFoundError:
+            return None
+        except OSError as e:
+            if not mf.is_file():
+                return None
             self._quarantine(d, f"unreadable manifest ({e})")
             return None
-        if verify:
-            problem = self._verify(m)
+        try:
+            m = Manifest.from_json(json.loads(raw), d)
+        except (ValueError, TypeError, KeyError) as e:
+            self._quarantine(d, f"unreadable manifest ({e})")
+            return None
+        if mode != "off":
+            problem = self._verify(m, mode, mf_mtime_ns)
             if problem:
                 self._quarantine(d, problem)
                 return None
         return m
 
-    def _verify(self, m: Manifest) -> str | None:
+    def _verify(self, m: Manifest, mode: VerifyMode = "full", manifest_mtime_ns: int | None = None) -> str | None:
         for f in m.files:
             p = m.path(f.path)
             try:
-                size = p.stat().st_size
+                st = p.stat()
             except OSError:
                 return f"file {f.path} is missing"
-            if size != f.size:
-                return f"file {f.path} has {size} bytes, manifest says {f.size}"
-            if sha256_file(p) != f.sha256:
+            if st.st_size != f.size:
+                return f"file {f.path} has {st.st_size} bytes, manifest says {f.size}"
+            if (mode == "fast" and f.mtime_ns is not None and st.st_mtime_ns == f.mtime_ns
+                    and manifest_mtime_ns is not None and f.mtime_ns < manifest_mtime_ns):
+                continue                 # unchanged since publish (and not racily clean)
+            if _sha256(p) != f.sha256:
                 return f"file {f.path} does not match its sha256"
         return None
 
@@ -157,33 +222,44 @@ class ArtifactStore:
         figures: dict[str, Any],
         wall_s: float,
         item: str | None = None,
+        timings: dict[str, Any] | None = None,
     ) -> Manifest:
-        """Write the manifest last, then move ``tmp_dir`` into place in one rename."""
+        """Write the manifest last, then move ``tmp_dir`` into place in one rename.
+
+        ``figures`` key the stages downstream (they enter the content digest); ``timings``
+        (wall times) are recorded beside them and never do."""
         if (tmp_dir / MANIFEST).exists():
             raise StoreError(f"stage {stage} wrote a file named {MANIFEST}; that name is the store's")
         entries = []
         for p in sorted(q for q in tmp_dir.rglob("*") if q.is_file()):
-            entries.append(FileEntry(p.relative_to(tmp_dir).as_posix(), p.stat().st_size, sha256_file(p)))
+            digest = _sha256(p, fsync=True)    # durable before the manifest that vouches for it
+            st = p.stat()
+            entries.append(FileEntry(p.relative_to(tmp_dir).as_posix(), st.st_size, digest, st.st_mtime_ns))
         files = tuple(entries)
         figures = json.loads(json.dumps(figures, default=_figure_default))
+        timings = json.loads(json.dumps(timings or {}, default=_figure_default))
         body = {
             "stage": stage, "key": key, "inputs": inputs, "config": config,
             "code_version": code_version, "files": [asdict(f) for f in files],
-            "figures": figures, "created_s": time.time(), "wall_s": wall_s, "item": item,
-            "digest": content_digest(files, figures),
+            "figures": figures, "timings": timings, "created_s": time.time(), "wall_s": wall_s,
+            "item": item, "digest": content_digest(files, figures),
         }
         with open(tmp_dir / MANIFEST, "w") as f:
             json.dump(body, f, indent=1, sort_keys=True)
             f.flush()
             os.fsync(f.fileno())
+        for q in sorted(q for q in tmp_dir.rglob("*") if q.is_dir()):
+            fsync_dir(q)                       # the entries of subfolders (depth/, mask/ ...)
+        fsync_dir(tmp_dir)
         dest = self.artifact_dir(stage, key)
         dest.parent.mkdir(parents=True, exist_ok=True)
         if dest.exists():
             # Another worker published the same key first, or a damaged copy is here.
-            if self.lookup(stage, key) is not None:
+            if self.lookup(stage, key, verify="full") is not None:
                 shutil.rmtree(tmp_dir, ignore_errors=True)
-                return self.lookup(stage, key, verify=False)
+                return self.lookup(stage, key, verify="off")
         os.replace(tmp_dir, dest)
+        fsync_dir(dest.parent)                 # the rename itself survives a power loss
         return Manifest.from_json(body, dest)
 
     def clean_stale_tmp(self) -> int:
@@ -214,6 +290,20 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def _sha256(path: Path, fsync: bool = False) -> str:
+    """sha256 of a file; with ``fsync`` the file is also flushed to disk (same open)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            chunk = f.read(1 << 20)
+            if not chunk:
+                break
+            h.update(chunk)
+        if fsync:
+            os.fsync(f.fileno())
+    return h.hexdigest()
 
 
 def _figure_default(o: Any):

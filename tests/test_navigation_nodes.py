@@ -19,7 +19,7 @@ from storage import formats
 from storage.store import ArtifactStore
 
 STATUS_FIGURES = ("ekf.ate_m", "ekf.path_length_m", "graph.ate_m", "graph.path_length_m", "graph.tag_factors",
-                  "graph.outliers_rejected", "graph.solve_s", "reference.path_length_m")
+                  "graph.outliers_rejected", "reference.path_length_m")  # graph.solve_s: a timing (Manifest.timings)
 
 
 def publish(workdir: Path, stage: str, files: dict[str, object]):

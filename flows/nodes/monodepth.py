@@ -225,7 +225,16 @@ def _train_arrays(pgt: Manifest, rectify: Manifest, rows: pd.DataFrame, cfg: Mon
     return np.stack(X), np.stack(D), np.stack(M)
 
 
-@stage("monodepth.train", version="1")
+# train_budget_s is a guard (training finishes identically or fails), so it keys nothing
+GUARD_FIELDS = ("train_budget_s",)
+KEYED_FIELDS = tuple(f for f in MonodepthSection.model_fields if f not in GUARD_FIELDS)
+# torch_threads (default: the machine's cores) is a performance knob: it keys neither
+# fine-tuning nor inference (tests/test_backbone_dag.py checks the model does not depend on it)
+MONODEPTH_UNKEYED = (*GUARD_FIELDS, "torch_threads")
+MONODEPTH_FIELDS = tuple(f for f in MonodepthSection.model_fields if f not in MONODEPTH_UNKEYED)
+
+
+@stage("monodepth.train", version="1", config_fields=MONODEPTH_FIELDS, config_unkeyed=MONODEPTH_UNKEYED)
 def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, rectify: Manifest,
                     weights_dir: Path | None = None, relative_dir: Path | None = None) -> dict:
     _set_threads(cfg)
@@ -266,10 +275,11 @@ def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, recti
                else {"all": cfg.lr_random_init}),
     })
     formats.write_table(out / "history.parquet", pd.DataFrame(res.history))
+        "timings": {"train_s": round(res.train_s, 2)},
     return {
         "trained": True, "model_source": source, "train_frames": int((~val_rows).sum()),
         "val_frames": int(val.sum()), "epochs": res.epochs, "steps": res.steps, "stopped": res.stopped,
-        "train_s": round(res.train_s, 2), "best_val_silog": round(res.best_val_silog, 5),
+        "best_val_silog": round(res.best_val_silog, 5),
         "best_epoch": res.best_epoch, "input_hw": [int(X.shape[2]), int(X.shape[3])],
         "lr_schedule": ("DA-V2: encoder %g, decoder %g, poly 0.9" % (cfg.lr_encoder, cfg.lr_encoder * cfg.lr_head_factor)
                         if pretrained else "random init: all %g, poly 0.9 (DA-V2's 5e-6 is for pretrained encoders)"

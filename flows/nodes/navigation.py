@@ -150,10 +150,11 @@ def graph(out: Path, cfg: graph_alg.GraphSection, ingest: Manifest, ekf: Manifes
         "stamp_s": odo["stamp_s"].to_numpy()[fi], "name": odo["name"].to_numpy()[fi],
         "mahalanobis2": sol.tag_mahalanobis2, "outlier": sol.outliers}))
     return {"poses": int(pg.N), "tag_factors": sol.tag_factors, "outliers_rejected": int(sol.outliers.sum()),
-            "solve_s": round(sol.solve_s, 3), "iterations": sol.iterations, "anchored": sol.anchored,
+            "iterations": sol.iterations, "anchored": sol.anchored,
             "error_initial": round(sol.error_initial, 3), "error_final": round(sol.error_final, 3),
             "kernel": cfg.robust_kernel, "yaw_drift_radps": round(sol.yaw_drift_radps, 6),
-            "mean_sigma_pos_m": round(float(np.nanmean(sol.sigma_pos_m)), 4)}
+            "mean_sigma_pos_m": round(float(np.nanmean(sol.sigma_pos_m)), 4),
+            "timings": {"solve_s": round(sol.solve_s, 3)}}
 
 
 # -- evaluate_trajectory ------------------------------------------------------------------
@@ -220,8 +221,7 @@ def evaluate_trajectory(out: Path, cfg: ev_alg.EvaluateTrajectorySection, ingest
     figures: dict = {"ekf.path_length_m": round(ev_alg.path_length_m(T_ekf_cam[:, :3, 3]), 3),
                      "graph.path_length_m": round(ev_alg.path_length_m(traj[["x", "y", "z"]].to_numpy()), 3),
                      "graph.tag_factors": graph.figures.get("tag_factors"),
-                     "graph.outliers_rejected": graph.figures.get("outliers_rejected"),
-                     "graph.solve_s": graph.figures.get("solve_s")}
+                     "graph.outliers_rejected": graph.figures.get("outliers_rejected")}
     aligned: dict = {}
     fst = frames["stamp_s"].to_numpy(float)
     for against, (path, ref_df, offset_s) in refs.items():
@@ -253,7 +253,7 @@ def evaluate_trajectory(out: Path, cfg: ev_alg.EvaluateTrajectorySection, ingest
     if cfg.plot and aligned:
         against = "reference" if "reference" in aligned else "truth"
         plot_topdown(out / "topdown.png", aligned[against], against, survey.get("name", ""))
-    return figures
+    return {**figures, "timings": {"graph.solve_s": graph.timings.get("solve_s")}}  # wall time: never keyed
 
 
 def plot_topdown(path: Path, xyz: dict[str, np.ndarray], against: str, title: str) -> None:

@@ -32,7 +32,7 @@ class MonodepthSection(Section):
     outlier_rel: float = Field(0.08, gt=0)  # sparse point rejected when its depth differs from its neighbours' median by > this fraction
 
     # -- fine-tuning (Depth-Anything-V2 metric_depth/train.py recipe; adapted for random init)
-    train_budget_s: float = Field(300.0, gt=0)  # [s] wall-clock limit of fine-tuning, a hard stop (checked every step; the best epoch is kept; the lr schedule follows iterations only)
+    train_budget_s: float = Field(3600.0, gt=0)  # [s] wall-clock guard of fine-tuning: when training (max_epochs or early stop) has not finished by then, the stage fails naming the epochs done; it never changes the model, so it keys no cache
     max_epochs: int = Field(100, ge=1)  # epochs at most
     patience_epochs: int = Field(15, ge=1)  # early stopping: epochs without a better validation SiLog
     batch_size: int = Field(4, ge=1)  # frames per step

@@ -6,9 +6,16 @@ lr = lr₀ (1 − progress)^0.9. Adapted here: a random-init model trains every 
 ``lr_random_init`` (there are no pretrained features to preserve); progress is iterations /
 planned iterations only, never wall time, so the same config and data give the same model on
 any machine and under any load (a schedule that also followed the time budget gave demo AbsRel
-gains of 16 %, 30 % and 37 % over the DVL plane in three runs of one config, measured). The
-time budget is a hard stop (``stopped="budget"`` then says the result depends on speed);
-early stopping on the validation SiLog keeps the best weights.
+gains of 16 %, 30 % and 37 % over the DVL plane in three runs of one config, measured).
+Early stopping on the validation SiLog keeps the best weights.
+
+The time budget is a guard, not a stop: when training has not finished (max_epochs or early
+stopping) within ``budget_s``, :func:`finetune` raises :class:`TrainingBudgetExceeded` naming
+the epochs done, and nothing is published. Stopping there and publishing the best weights so
+far would put a model that depends on the machine's speed and load under a key that names
+only the config and data (DESIGN.md "a result depends only on its key"); keying on what was
+actually trained instead would make the key known only after training, so a resume could never
+find the artifact without training again. The result therefore never depends on the budget.
 """
 from __future__ import annotations
 
@@ -19,7 +26,14 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from stages.monodepth.errors import DepthError
+from storage.errors import StageError
+
 logger = logging.getLogger(__name__)
+
+
+class TrainingBudgetExceeded(DepthError, StageError):
+    """Fine-tuning did not finish within monodepth.train_budget_s (nothing is published)."""
 
 
 class ProgressLike(Protocol):
@@ -30,11 +44,11 @@ class TrainResult(NamedTuple):
     model: object                  # the best model (eval mode)
     epochs: int
     steps: int
-    train_s: float                 # [s] wall clock of the loop
+    train_s: float                 # [s] wall clock of the loop (a timing: in no file, in no key)
     best_val_silog: float
     best_epoch: int
-    history: list[dict]            # per epoch: epoch, train_silog, val_silog, lr, elapsed_s
-    stopped: str                   # "early-stop" | "budget" | "max-epochs"
+    history: list[dict]            # per epoch: epoch, train_silog, val_silog, lr (deterministic: no wall times)
+    stopped: str                   # "early-stop" | "max-epochs"
 
 
 def silog_loss(pred, target, mask, lam: float = 0.5, eps: float = 1e-6):
@@ -84,7 +98,9 @@ def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, v
              lr_encoder: float, lr_head_factor: float, lr_random_init: float, weight_decay: float,
              silog_lambda: float, flip: bool, seed: int, progress: ProgressLike | None = None) -> TrainResult:
     """images: [N, 3, H, W] float32 preprocessed; depth_m: [N, H, W] m; mask: [N, H, W] bool;
-    val: [N] bool (held-out frames). Returns the model with the best validation SiLog."""
+    val: [N] bool (held-out frames). Returns the model with the best validation SiLog.
+
+    ``budget_s`` [s]: raise TrainingBudgetExceeded when the loop runs longer (checked every step)."""
     import torch
 
     torch.manual_seed(seed)
@@ -118,13 +134,27 @@ def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, v
     t0 = time.perf_counter()
     best, best_state, best_epoch, bad = float("inf"), None, -1, 0
     it, history, stopped = 0, [], "max-epochs"
+
+    def guard(epochs_done: int) -> None:
+        elapsed = time.perf_counter() - t0
+        if elapsed < budget_s:
+            return
+        per_epoch = elapsed / max(epochs_done + it % steps_per_epoch / steps_per_epoch, 1e-9)
+        raise TrainingBudgetExceeded(
+            f"monodepth.train: fine-tuning used its whole budget (monodepth.train_budget_s = {budget_s:g} s) "
+            f"after {epochs_done} of monodepth.max_epochs = {max_epochs} epochs ({it} steps, about "
+            f"{per_epoch:.1f} s per epoch on this machine now); nothing is published, because a model cut "
+            f"short by the clock would differ from machine to machine under the same cache key. Raise "
+            f"monodepth.train_budget_s (--set monodepth.train_budget_s={max(2 * budget_s, 1.2 * per_epoch * max_epochs):.0f}) "
+            f"or lower monodepth.max_epochs (e.g. --set monodepth.max_epochs={max(1, int(0.8 * budget_s / per_epoch))}) "
+            f"so that training finishes within the budget")
+
     for epoch in range(max_epochs):
         model.train()
         order = rng.permutation(tr_idx)
         run_loss = []
         for s in range(steps_per_epoch):
-            if run_loss and time.perf_counter() - t0 >= budget_s:
-                break                                       # budget spent mid-epoch: validate and stop
+            guard(epoch)
             j = np.sort(order[s * batch_size:(s + 1) * batch_size])
             x, d, m = X[j], D[j], M[j]
             if flip and rng.random() < 0.5:
@@ -140,10 +170,9 @@ def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, v
             opt.step()
             run_loss.append(loss.item())
             it += 1
-        elapsed = time.perf_counter() - t0
         v = evaluate(va_idx) if len(va_idx) else float(np.mean(run_loss))
         history.append({"epoch": epoch, "train_silog": float(np.mean(run_loss)), "val_silog": v,
-                        "lr": float(opt.param_groups[0]["lr"]), "elapsed_s": round(elapsed, 2)})
+                        "lr": float(opt.param_groups[0]["lr"])})
         if progress is not None:
             progress.update(1, train=f"{np.mean(run_loss):.4f}", val=f"{v:.4f}")
         if v < best:
@@ -154,9 +183,8 @@ def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, v
         if bad >= patience:
             stopped = "early-stop"
             break
-        if elapsed >= budget_s:
-            stopped = "budget"
-            break
+        if epoch + 1 < max_epochs:
+            guard(epoch + 1)
     if best_state is not None:
         model.load_state_dict(best_state)
     train_s = time.perf_counter() - t0

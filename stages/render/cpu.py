@@ -36,6 +36,8 @@ logger = logging.getLogger(__name__)
 
 _CSRC = Path(__file__).parent / "csrc"
 _SOURCES = ("render_cpu.cpp", "raster_kernel.inc")
+# the kernels enter the code fingerprint of every stage that reaches this module (storage/hashing.py)
+__fingerprint_files__ = ("csrc/*.cpp", "csrc/*.inc")
 _lock = threading.Lock()
 _ext = None
 _ext_error: RenderError | None = None
