@@ -23,6 +23,16 @@ Output covariances are in GTSAM Pose3 tangent order [rot, trans] with right pert
 T = T̂ Exp(ξ): ξ = blockdiag(R̂ᵀ, R̂ᵀ) [δθ; δp].
 Yaw: the z-gyro bias is unobservable here (no magnetometer); its prior
 ``gyro_bias_sigma_radps`` makes the yaw covariance grow, and the pose graph fixes heading.
+
+IMU gaps. While the IMU is silent the filter keeps fusing DVL and depth; the attitude is held
+(the mean of an unknown turn is no turn), so the position follows the held heading. Roll and
+pitch get ``gap_rotation_psd`` (the attitude filter re-levels them from the accelerometer after
+the gap); the heading gets the variance of an unknown yaw rate of std ``gap_yaw_rate_sigma_radps``
+held over the gap, (σ_ω L)² for a gap of L seconds, spread uniformly over the gap (psd σ_ω² L),
+so the relative-pose covariances of the frames across the gap carry the turn that nobody saw.
+After the gap the odometry heading carries that unknown step: every frame gets the index of its
+continuous IMU segment (``imu_segment``; −1 inside a gap) and the pose graph anchors each segment's
+heading on its own tag sightings.
 """
 from __future__ import annotations
 
@@ -52,7 +62,9 @@ class EkfSection(Section):
     gyro_bias_sigma_radps: float = Field(0.003, ge=0)    # [rad/s] prior std of the residual gyro bias (after attitude)
     gyro_bias_walk: float = Field(2e-5, ge=0)            # [rad/s²/√Hz] gyro bias random walk
     velocity_random_walk: float = Field(0.03, gt=0)      # [m/s/√s] unmodelled acceleration of the vehicle
-    gap_rotation_psd: float = Field(1e-3, ge=0)          # [rad²/s] extra rotation noise while the IMU is silent
+    gap_rotation_psd: float = Field(1e-3, ge=0)          # [rad²/s] extra roll / pitch noise while the IMU is silent
+    gap_yaw_rate_sigma_radps: float = Field(0.1, ge=0)   # [rad/s] std of the unseen yaw rate during an IMU gap
+                                                         # (heading variance (σ L)² over a gap of L s)
     attitude_sigma_rad: float = Field(0.01, gt=0)        # [rad] std of the attitude filter's gravity direction
     attitude_rate_hz: float = Field(10.0, gt=0)          # [Hz] how often roll/pitch are fused
     dvl_sigma_mps: float = Field(0.01, gt=0)             # [m/s] DVL velocity noise per axis
@@ -103,6 +115,21 @@ class EkfResult:
     depth_used: int
     depth_rejected: int
     nees_input: dict | None = None
+    imu_segment: np.ndarray | None = None  # [N] int, continuous IMU segment of each frame (−1: inside a gap)
+
+
+def imu_segments(imu_stamp_s: np.ndarray, imu_gap: np.ndarray, frame_stamp_s: np.ndarray) -> np.ndarray:
+    """[N] int: index of the continuous IMU segment each frame stamp lies in, −1 strictly inside
+    a gap. Segment k starts at the first sample after the k-th gap (``imu_gap`` [T] marks those
+    samples); frames before the first IMU sample belong to segment 0."""
+    ts = np.asarray(imu_stamp_s, np.float64)
+    g = np.flatnonzero(np.asarray(imu_gap, bool))
+    g = g[g > 0]
+    t = np.asarray(frame_stamp_s, np.float64)
+    seg = np.searchsorted(ts[g], t, side="right").astype(int)
+    for j in g:
+        seg[(t > ts[j - 1]) & (t < ts[j])] = -1
+    return seg
 
 
 class _ErrorStateEKF(ExtendedKalmanFilter):
@@ -176,6 +203,7 @@ def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = N
     omega = inp.omega_body[0].copy()
     in_gap = False
     gap_active = False
+    gap_yaw_psd = 0.0
     prev_T = None
     used = {2: 0, 3: 0}
     rejected = {2: 0, 3: 0}
@@ -207,6 +235,7 @@ def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = N
         F[3:6, 6:9] = R * dt
         Q = np.zeros((NA, NA))
         Q[0:3, 0:3] = I3 * (cfg.gyro_noise_density**2 * dt + cfg.gap_rotation_psd * dt * gap_active)
+        Q[2, 2] += gap_yaw_psd * dt * gap_active     # world yaw: unseen turn, (σ_ω L)² over the gap
         Q[6:9, 6:9] = I3 * cfg.velocity_random_walk**2 * dt
         Q[9:12, 9:12] = I3 * cfg.gyro_bias_walk**2 * dt
         kf.F, kf.Q = F, Q
@@ -263,6 +292,8 @@ def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = N
             # a gap follows this sample: no gyro over it, hold the attitude, widen its covariance
             gap_active = bool(i + 1 < len(ts) and inp.imu_gap[i + 1])
             in_gap |= gap_active
+            if gap_active:
+                gap_yaw_psd = cfg.gap_yaw_rate_sigma_radps**2 * (ts[i + 1] - ts[i])
             omega = np.zeros(3) + b if gap_active else inp.omega_body[i]
             tr_T[i] = make_T(R, p)
             tr_v[i] = v
@@ -316,12 +347,15 @@ def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = N
             P[NX:, :] = P[0:6, :]
             P[:, NX:] = P[:, 0:6]
             kf.P = P
+    seg = imu_segments(ts, inp.imu_gap, inp.frame_stamp_s)
     if in_gap:
-        logger.warning("ekf: IMU gaps were bridged with the last angular rate and extra rotation noise")
+        logger.warning("ekf: IMU gap(s) bridged with DVL and depth, attitude held, heading sigma grown by "
+                       "%.3f rad/s x gap length: %d IMU segment(s), %d frame(s) inside a gap",
+                       cfg.gap_yaw_rate_sigma_radps, seg.max() + 1, (seg < 0).sum())
     logger.info("ekf: DVL %d used, %d invalid, %d gated out; depth %d used, %d gated out",
                 used[2], dvl_invalid, rejected[2], used[3], rejected[3])
     return EkfResult(np.asarray(inp.frame_stamp_s, np.float64), out_T, out_cov, out_rel, out_v, out_b,
-                     ts, tr_T, tr_v, used[2], dvl_invalid, rejected[2], used[3], rejected[3])
+                     ts, tr_T, tr_v, used[2], dvl_invalid, rejected[2], used[3], rejected[3], imu_segment=seg)
 
 
 def pose_rows(T: np.ndarray) -> dict[str, np.ndarray]:

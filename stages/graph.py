@@ -19,6 +19,17 @@ detection cannot poison it). With no detection at all, ``on_no_tag`` decides: ``
 (default: a StageError that says what to check) or ``odometry`` (world := odom frame,
 X(0) held by a prior, a warning, and ``anchored = False`` in the result).
 
+Heading per IMU segment. Without a magnetometer the odometry heading drifts with the
+z-gyro bias, and across an IMU gap it carries an unknown step (the turn nobody measured). The
+frames are split into continuous IMU segments (``segment``, from the EKF; −1 inside a gap); each
+segment gets its own heading drift, fitted to its own tag sightings, and its own initial
+T_world_odom, so a gap neither bends the drift fit of the rest of the survey nor leaves the
+frames after it with the wrong heading. The odometry factors across a gap carry the EKF's grown
+heading covariance, so the first tag sightings after the gap re-anchor the heading. A segment
+whose sightings span less than ``yaw_drift_min_span_s`` takes the span-weighted mean drift of the
+fitted segments (the same gyro, unless it was power-cycled). Outliers are judged only against
+this per-segment heading (graduated kernels start from the Huber solution of the anchored graph).
+
 Beyond the paper (off by default): absolute depth factors (PoseTranslationPrior3D on
 the camera's world z, the water-surface level in tag coordinates estimated from the
 first solve) and roll/pitch factors from gravity (AttitudeFactorPose3, GTSAM's
@@ -76,6 +87,8 @@ class GraphSection(Section):
     yaw_drift_correction: bool = True                  # fit a constant heading drift (z-gyro bias) to the tag
                                                        # sightings and remove it from the odometry before solving
     yaw_drift_min_span_s: float = Field(30.0, gt=0)    # [s] detections must span this long to fit the drift
+    gap_turn_rate_walk: float = Field(0.01, ge=0)      # [rad/s/√s] random walk of the body rates across an IMU gap
+                                                       # (turn-rate smoothness factors; 0: none)
 
 
 @dataclass(frozen=True)
@@ -99,7 +112,37 @@ class GraphSolution:
     error_final: float
     solve_s: float
     anchored: bool
-    yaw_drift_radps: float = 0.0  # heading drift removed from the odometry (0: none fitted)
+    yaw_drift_radps: float = 0.0  # heading drift removed from the odometry (span-weighted over segments; 0: none)
+    segments: tuple = ()          # SegmentReport per IMU segment (and one for the frames inside gaps)
+
+
+@dataclass(frozen=True)
+class SegmentDrift:
+    """Heading-drift fit of one continuous IMU segment (``segment`` −1: the frames inside gaps)."""
+    segment: int
+    first_frame: int
+    last_frame: int
+    t_start_s: float
+    t_end_s: float
+    yaw_drift_radps: float    # removed from the odometry over this segment
+    source: str               # fit (own sightings) | pooled (mean of the fitted segments) | none | gap
+    sightings: int            # tag sightings on the segment's frames
+    anchoring: int            # sightings kept by the drift fit (3·MAD), i.e. those that anchor the heading
+    span_s: float             # time spanned by the anchoring sightings
+
+
+@dataclass(frozen=True)
+class SegmentReport:
+    """Per-segment figures of a solve: the drift, its anchoring sightings, the rejected ones."""
+    drift: SegmentDrift
+    rejected_frames: tuple    # frame index of each tag factor beyond outlier_chi2
+    rejected_mahalanobis2: tuple  # their squared Mahalanobis distances
+
+    def as_dict(self) -> dict:
+        d = dict(self.drift.__dict__)
+        d.update(rejected_frames=[int(i) for i in self.rejected_frames],
+                 rejected_mahalanobis2=[round(float(m), 3) for m in self.rejected_mahalanobis2])
+        return d
 
 
 def kernel(name: str, k: float):
@@ -130,20 +173,12 @@ def _anchor_candidates(T_odom_body, T_body_cam, det: TagDetections) -> np.ndarra
     return invert_T(det.T_cam_tag) @ invert_T(T_body_cam) @ invert_T(T_odom_body[det.frame_index])
 
 
-def fit_yaw_drift(T_odom_body: np.ndarray, T_body_cam: np.ndarray, det: TagDetections, stamp_s: np.ndarray,
-                  min_span_s: float) -> float:
-    """Heading drift rate [rad/s] of the odometry frame: the yaw of T_world_odom implied by each
-    detection is ψ_j = a + s (t_j − t_0) when the odometry yaw carries a constant z-gyro bias −s
-    (no magnetometer: the EKF cannot see it, only the tag can). Least squares on the unwrapped
-    yaws with 3·MAD outlier rejection (a few iterations); 0 when the sightings span < min_span_s."""
-    if len(det.frame_index) < 3:
-        return 0.0
-    C = _anchor_candidates(T_odom_body, T_body_cam, det)
-    t = stamp_s[det.frame_index]
-    o = np.argsort(t, kind="stable")
-    t, psi = t[o], np.unwrap(np.arctan2(C[o, 1, 0], C[o, 0, 0]))
-    if t[-1] - t[0] < min_span_s:
-        return 0.0
+def _drift_fit(t: np.ndarray, psi: np.ndarray, min_span_s: float) -> tuple[float, np.ndarray] | None:
+    """Slope [rad/s] of ψ = a + s (t − t_0) by least squares with 3·MAD outlier rejection (a few
+    iterations) and the mask of the kept samples; None when fewer than 3 samples span min_span_s.
+    t [M] s sorted, psi [M] rad unwrapped."""
+    if len(t) < 3 or t[-1] - t[0] < min_span_s:
+        return None
     keep = np.ones(len(t), bool)
     s = 0.0
     for _ in range(5):
@@ -157,23 +192,95 @@ def fit_yaw_drift(T_odom_body: np.ndarray, T_body_cam: np.ndarray, det: TagDetec
         if (new == keep).all():
             break
         keep = new
-    return float(s)
+    return float(s), keep
 
 
-def remove_yaw_drift(T_odom_body: np.ndarray, stamp_s: np.ndarray, rate_radps: float) -> np.ndarray:
-    """[N, 4, 4] odometry with the heading drift removed: R'_i = Rz(s (t_i − t_0)) R_i and the
-    position increments rotated by the drift at their midpoint (frame 0 unchanged)."""
-    if rate_radps == 0.0 or len(T_odom_body) == 0:
+def _candidate_yaws(T_odom_body, T_body_cam, det: TagDetections, stamp_s) -> tuple[np.ndarray, np.ndarray]:
+    """Stamps [M] (sorted) and unwrapped yaws [M] of the T_world_odom implied by each detection."""
+    C = _anchor_candidates(T_odom_body, T_body_cam, det)
+    t = stamp_s[det.frame_index]
+    o = np.argsort(t, kind="stable")
+    return t[o], np.unwrap(np.arctan2(C[o, 1, 0], C[o, 0, 0]))
+
+
+def fit_yaw_drift(T_odom_body: np.ndarray, T_body_cam: np.ndarray, det: TagDetections, stamp_s: np.ndarray,
+                  min_span_s: float) -> float:
+    """Heading drift rate [rad/s] of the odometry frame: the yaw of T_world_odom implied by each
+    detection is ψ_j = a + s (t_j − t_0) when the odometry yaw carries a constant z-gyro bias −s
+    (no magnetometer: the EKF cannot see it, only the tag can). Least squares on the unwrapped
+    yaws with 3·MAD outlier rejection (a few iterations); 0 when the sightings span < min_span_s.
+    One continuous IMU segment: see :func:`fit_segment_drifts` for several."""
+    if len(det.frame_index) < 3:
+        return 0.0
+    r = _drift_fit(*_candidate_yaws(T_odom_body, T_body_cam, det, stamp_s), min_span_s)
+    return 0.0 if r is None else r[0]
+
+
+def _subset(det: TagDetections, m: np.ndarray) -> TagDetections:
+    return TagDetections(det.frame_index[m], det.T_cam_tag[m], det.cov[m])
+
+
+def fit_segment_drifts(T_odom_body: np.ndarray, T_body_cam: np.ndarray, det: TagDetections, stamp_s: np.ndarray,
+                       segment: np.ndarray, min_span_s: float, enabled: bool = True) -> list[SegmentDrift]:
+    """One :class:`SegmentDrift` per IMU segment 0..K−1 (segment [N] int per frame, −1 inside a
+    gap), the drift fitted to that segment's sightings only (:func:`_drift_fit`); segments whose
+    sightings span less than ``min_span_s`` take the mean of the fitted drifts weighted by their
+    spans (a pooled estimate of one gyro's bias). A last entry ``segment = −1`` counts the frames
+    inside gaps (no drift: the EKF holds the attitude there)."""
+    seg_det = segment[det.frame_index] if len(det.frame_index) else np.zeros(0, int)
+    fits = []
+    for k in range(int(segment.max()) + 1 if len(segment) else 0):
+        frames = np.flatnonzero(segment == k)
+        if len(frames) == 0:
+            continue
+        m = seg_det == k
+        r = None
+        if enabled and m.sum() >= 3:
+            t, psi = _candidate_yaws(T_odom_body, T_body_cam, _subset(det, m), stamp_s)
+            r = _drift_fit(t, psi, min_span_s)
+        rate, keep = (r[0], r[1]) if r is not None else (0.0, np.zeros(0, bool))
+        span = float(np.ptp(t[keep])) if keep.any() else 0.0
+        fits.append([k, int(frames[0]), int(frames[-1]), float(stamp_s[frames[0]]), float(stamp_s[frames[-1]]),
+                     rate, "fit" if r is not None else "none", int(m.sum()), int(keep.sum()), span])
+    fitted = [f for f in fits if f[6] == "fit"]
+    if fitted and len(fitted) < len(fits):
+        pooled = float(np.average([f[5] for f in fitted], weights=[max(f[9], 1e-9) for f in fitted]))
+        for f in fits:
+            if f[6] == "none":
+                f[5], f[6] = pooled, "pooled"
+    out = [SegmentDrift(*f) for f in fits]
+    gap = np.flatnonzero(segment < 0)
+    if len(gap):
+        out.append(SegmentDrift(-1, int(gap[0]), int(gap[-1]), float(stamp_s[gap[0]]), float(stamp_s[gap[-1]]),
+                                0.0, "gap", int((seg_det < 0).sum()), 0, 0.0))
+    return out
+
+
+def remove_yaw_drift(T_odom_body: np.ndarray, stamp_s: np.ndarray, rate_radps,
+                     segment: np.ndarray | None = None) -> np.ndarray:
+    """[N, 4, 4] odometry with the heading drift removed: R'_i = Rz(φ_i) R_i and the position
+    increments rotated by the drift at their midpoint, φ_i = Σ_{j≤i} s_j (t_j − t_{j−1}) (frame 0
+    unchanged). ``rate_radps``: one rate [rad/s], or one per segment [K] with ``segment`` [N] (the
+    interval (j−1, j) drifts at its segment's rate when both frames lie in it, else not at all:
+    across a gap the EKF holds the attitude)."""
+    rates = np.atleast_1d(np.asarray(rate_radps, np.float64))
+    if len(T_odom_body) == 0 or not rates.any():
         return T_odom_body
     from stages.geometry import yaw_rotation
 
+    seg = np.zeros(len(T_odom_body), int) if segment is None else np.asarray(segment, int)
+    same = (seg[1:] == seg[:-1]) & (seg[1:] >= 0)
+    r = np.where(same, rates[np.clip(seg[1:], 0, len(rates) - 1)], 0.0)
+    if len(rates) == 1 and seg[0] >= 0 and (seg == seg[0]).all():
+        phi = rates[0] * (stamp_s - stamp_s[0])          # one segment: exactly s (t_i − t_0)
+    else:
+        phi = np.concatenate([[0.0], np.cumsum(r * np.diff(stamp_s))])
     out = np.array(T_odom_body, np.float64, copy=True)
-    dt = stamp_s - stamp_s[0]
     for i in range(len(out)):
-        out[i, :3, :3] = yaw_rotation(rate_radps * dt[i]) @ T_odom_body[i, :3, :3]
+        out[i, :3, :3] = yaw_rotation(phi[i]) @ T_odom_body[i, :3, :3]
         if i:
             dp = T_odom_body[i, :3, 3] - T_odom_body[i - 1, :3, 3]
-            out[i, :3, 3] = out[i - 1, :3, 3] + yaw_rotation(rate_radps * 0.5 * (dt[i] + dt[i - 1])) @ dp
+            out[i, :3, 3] = out[i - 1, :3, 3] + yaw_rotation(0.5 * (phi[i] + phi[i - 1])) @ dp
     return out
 
 
@@ -193,6 +300,44 @@ def anchor_from_detections(T_odom_body: np.ndarray, T_body_cam: np.ndarray, det:
     return cands[int(np.argmin(cost))]
 
 
+def _rate_difference(Ra: gtsam.Rot3, Rb: gtsam.Rot3, Rc: gtsam.Rot3, dt_ab: float, dt_bc: float) -> np.ndarray:
+    """[3] rad/s: mean body rate over (b, c) minus that over (a, b), Log(R_bᵀR_c)/Δt − Log(R_aᵀR_b)/Δt."""
+    return gtsam.Rot3.Logmap(Rb.between(Rc)) / dt_bc - gtsam.Rot3.Logmap(Ra.between(Rb)) / dt_ab
+
+
+def turn_rate_factor(keys: Sequence[int], dt_ab: float, dt_bc: float, sigma_radps: float) -> gtsam.CustomFactor:
+    """Smoothness of the body angular rate over three consecutive poses where no gyro measured it
+    (an IMU gap): the rate is a random walk, so the difference of the mean rates of two adjacent
+    intervals is ~ N(0, σ² I) (a second-order motion prior, cf. Barfoot 2017 §11.3 "white-noise-on-
+    acceleration" priors, here on SO(3) only). Jacobians by central differences in the Pose3
+    tangent (rotation part only: the translation does not enter)."""
+    def err(this, v: gtsam.Values, H):
+        P = [v.atPose3(k) for k in this.keys()]
+        R = [p.rotation() for p in P]
+        e = _rate_difference(*R, dt_ab, dt_bc)
+        if H is not None:
+            eps = 1e-6
+            for j in range(3):
+                J = np.zeros((3, 6))
+                for a in range(3):
+                    d = np.zeros(3)
+                    d[a] = eps
+                    Rp, Rm = list(R), list(R)
+                    Rp[j], Rm[j] = R[j].retract(d), R[j].retract(-d)
+                    J[:, a] = (_rate_difference(*Rp, dt_ab, dt_bc) - _rate_difference(*Rm, dt_ab, dt_bc)) / (2 * eps)
+                H[j] = J
+        return e
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, sigma_radps), list(keys), err)
+
+
+def _runs(a: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of the runs of equal values in a [N]."""
+    cut = np.flatnonzero(np.diff(a)) + 1
+    edges = np.concatenate([[0], cut, [len(a)]])
+    return [(int(x), int(y)) for x, y in zip(edges[:-1], edges[1:])]
+
+
 class PoseGraph:
     """The navigation pose graph; mutable so later stages can add priors and re-solve.
 
@@ -200,25 +345,36 @@ class PoseGraph:
 
     def __init__(self, cfg: GraphSection, T_odom_body: np.ndarray, rel_cov_body: np.ndarray,
                  T_body_cam: np.ndarray, det: TagDetections, depth_m: np.ndarray | None = None,
-                 up_in_body: np.ndarray | None = None, stamp_s: np.ndarray | None = None):
+                 up_in_body: np.ndarray | None = None, stamp_s: np.ndarray | None = None,
+                 segment: np.ndarray | None = None):
         """T_odom_body [N, 4, 4] EKF poses at the frames; rel_cov_body [N, 6, 6] covariance of
         T_{i-1}⁻¹ T_i (row 0 unused); det: tag detections; depth_m [N] body depth (depth
         factors); up_in_body [N, 3] gravity-up direction in the body (gravity factors); stamp_s [N]
-        frame stamps [s] for the yaw-drift fit (default: the frame index, i.e. uniform frames)."""
+        frame stamps [s] for the yaw-drift fit (default: the frame index, i.e. uniform frames);
+        segment [N] int continuous IMU segment of each frame, −1 inside a gap (default: one segment)."""
         self.cfg = cfg
         self.N = len(T_odom_body)
         self.T_body_cam = np.asarray(T_body_cam, np.float64)
         self.stamp_s = np.arange(self.N, dtype=np.float64) if stamp_s is None else np.asarray(stamp_s, np.float64)
+        self.segment = np.zeros(self.N, int) if segment is None else np.asarray(segment, int)
+        if self.segment.shape != (self.N,):
+            raise StageError(f"graph: segment has shape {self.segment.shape}, expected ({self.N},) (one per frame)")
         self.det = det
-        self.yaw_drift_radps = 0.0
-        if cfg.yaw_drift_correction and len(det.frame_index) > 0:
-            self.yaw_drift_radps = fit_yaw_drift(T_odom_body, self.T_body_cam, det, self.stamp_s,
-                                                 cfg.yaw_drift_min_span_s)
-            if self.yaw_drift_radps:
-                logger.info("graph: odometry heading drift %.5f rad/s (%.1f deg over the survey) removed",
-                            self.yaw_drift_radps,
-                            np.degrees(self.yaw_drift_radps * (self.stamp_s[-1] - self.stamp_s[0])))
-                T_odom_body = remove_yaw_drift(T_odom_body, self.stamp_s, self.yaw_drift_radps)
+        self.drifts = fit_segment_drifts(T_odom_body, self.T_body_cam, det, self.stamp_s, self.segment,
+                                         cfg.yaw_drift_min_span_s, cfg.yaw_drift_correction)
+        seg_fits = [f for f in self.drifts if f.segment >= 0]
+        rates = np.zeros(int(self.segment.max()) + 1 if self.N else 1)
+        for f in seg_fits:
+            rates[f.segment] = f.yaw_drift_radps
+        spans = np.array([f.t_end_s - f.t_start_s for f in seg_fits if f.source != "none"])
+        self.yaw_drift_radps = float(np.average([f.yaw_drift_radps for f in seg_fits if f.source != "none"],
+                                                weights=np.maximum(spans, 1e-9))) if len(spans) else 0.0
+        if rates.any():
+            for f in seg_fits:
+                logger.info("graph: IMU segment %d (frames %d-%d): heading drift %.5f rad/s (%s, %d of %d sightings "
+                            "anchor it) removed", f.segment, f.first_frame, f.last_frame, f.yaw_drift_radps, f.source,
+                            f.anchoring, f.sightings)
+            T_odom_body = remove_yaw_drift(T_odom_body, self.stamp_s, rates, self.segment)
         self.T_odom_body = T_odom_body
         self.depth_m = depth_m
         self.up_in_body = up_in_body
@@ -231,13 +387,15 @@ class PoseGraph:
                     "or set graph.on_no_tag=odometry to output the trajectory in the odometry frame")
             logger.warning("graph: no tag detected in %d frames: world := odometry frame (unanchored)", self.N)
             self.T_world_odom = np.eye(4)
+            anchors = np.tile(np.eye(4), (self.N, 1, 1))
         else:
-            self.T_world_odom = anchor_from_detections(T_odom_body, self.T_body_cam, det, cfg.anchor_detections)
+            anchors = self._segment_anchors(T_odom_body)
+            self.T_world_odom = anchors[0]
         T_cam_body = invert_T(self.T_body_cam)
         # -- base factors: odometry, landmark prior (or first-pose prior)
         self.base = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
-        T_wc0 = self.T_world_odom @ T_odom_body @ self.T_body_cam
+        T_wc0 = anchors @ T_odom_body @ self.T_body_cam
         for i in range(self.N):
             self.values.insert(X(i), _pose(T_wc0[i]))
         self.values.insert(L(0), gtsam.Pose3())
@@ -254,6 +412,14 @@ class PoseGraph:
             if cfg.robust_odometry:
                 model = _robust(model, cfg.robust_kernel, cfg.kernel_k)
             self.base.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), _pose(T_rel_cam), model))
+        if cfg.gap_turn_rate_walk > 0 and self.N >= 3:
+            # intervals (i-1, i) without gyro: crossing a segment boundary or inside a gap
+            blind = np.concatenate([[False], (self.segment[1:] != self.segment[:-1]) | (self.segment[1:] < 0)])
+            dts = np.diff(self.stamp_s)
+            for i in range(1, self.N - 1):
+                if (blind[i] or blind[i + 1]) and dts[i - 1] > 0 and dts[i] > 0:
+                    sig = cfg.gap_turn_rate_walk * np.sqrt(0.5 * (dts[i - 1] + dts[i]))
+                    self.base.add(turn_rate_factor([X(i - 1), X(i), X(i + 1)], dts[i - 1], dts[i], sig))
         if cfg.gravity_factors and up_in_body is not None:
             R_cam_body = T_cam_body[:3, :3]
             model = gtsam.noiseModel.Isotropic.Sigma(2, cfg.gravity_sigma_rad)
@@ -264,6 +430,30 @@ class PoseGraph:
         self._priors: list = []
         self.estimate: gtsam.Values | None = None
         self.graph: gtsam.NonlinearFactorGraph | None = None
+
+    def _segment_anchors(self, T_odom_body: np.ndarray) -> np.ndarray:
+        """[N, 4, 4] initial T_world_odom of every frame: its segment's medoid anchor
+        (:func:`anchor_from_detections` on that segment's sightings). A segment without
+        sightings, and the frames inside a gap, keep the anchor of the segment before them
+        (the odometry chain), or of the first anchored one after them at the start."""
+        seg_det = self.segment[self.det.frame_index]
+        out = np.empty((self.N, 4, 4))
+        last = None
+        pending = []
+        for s0, s1 in _runs(self.segment):
+            k = self.segment[s0]
+            m = (seg_det == k) if k >= 0 else np.zeros(len(seg_det), bool)
+            if m.any():
+                last = anchor_from_detections(T_odom_body, self.T_body_cam, _subset(self.det, m),
+                                              self.cfg.anchor_detections)
+                for a, b in pending:
+                    out[a:b] = last
+                pending = []
+            if last is None:
+                pending.append((s0, s1))
+            else:
+                out[s0:s1] = last
+        return out
 
     # -- tag factors --------------------------------------------------------------
     def _tag_models(self, kernel_name: str):
@@ -359,13 +549,23 @@ class PoseGraph:
         sigma = np.sqrt(np.trace(cov[:, 3:, 3:], axis1=1, axis2=2))
         m2 = self.tag_mahalanobis2(values)
         T_world_odom = T[0] @ invert_T(self.T_body_cam) @ invert_T(self.T_odom_body[0])
-        sol = GraphSolution(T, cov, sigma, T_world_odom, len(m2), m2 > cfg.outlier_chi2, m2, it, float(err0),
+        out = m2 > cfg.outlier_chi2
+        sol = GraphSolution(T, cov, sigma, T_world_odom, len(m2), out, m2, it, float(err0),
                             float(graph.error(values)), time.perf_counter() - t0, self.anchored,
-                            self.yaw_drift_radps)
+                            self.yaw_drift_radps, self.segment_reports(m2))
         logger.info("graph: %d poses, %d tag factors (%d beyond χ² %.1f), %d LM iterations, error %.3g -> %.3g, "
                     "%.2f s", self.N, sol.tag_factors, sol.outliers.sum(), cfg.outlier_chi2, it, sol.error_initial,
                     sol.error_final, sol.solve_s)
         return sol
+
+    def segment_reports(self, m2: np.ndarray) -> tuple[SegmentReport, ...]:
+        """Per IMU segment: its drift fit and the tag factors beyond ``outlier_chi2`` (m2 [M])."""
+        seg_det = self.segment[self.det.frame_index] if len(m2) else np.zeros(0, int)
+        out = []
+        for f in self.drifts:
+            j = np.flatnonzero((seg_det == f.segment) & (m2 > self.cfg.outlier_chi2))
+            out.append(SegmentReport(f, tuple(int(i) for i in self.det.frame_index[j]), tuple(float(v) for v in m2[j])))
+        return tuple(out)
 
     def tag_mahalanobis2(self, values: gtsam.Values) -> np.ndarray:
         """[M] squared Mahalanobis distance of each tag factor under its Gaussian (no kernel)."""

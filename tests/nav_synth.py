@@ -5,11 +5,15 @@ altitude with a slow roll / pitch oscillation, heading along the path, optionall
 a static start. Every derivative is analytic, so IMU specific force, gyro and DVL
 velocity are exact before noise:
 
-    gyro  = ω_body                            (+ bias + white noise)
-    acc   = R_wbᵀ (p̈ − g),  g = (0, 0, −9.80665)   (specific force; Solà 2017 §4.1)
+    gyro  = R_biᵀ ω_body                      (+ bias + white noise, IMU frame)
+    acc   = R_biᵀ R_wbᵀ (p̈ − g),  g = (0, 0, −9.80665)   (specific force; Solà 2017 §4.1)
     dvl   = R_bdᵀ (v_b + ω × r_bd),  v_b = R_wbᵀ ṗ   (velocity of the DVL point)
     depth = D_tag − z_body
     tag   = T_cam_tag · Exp(ξ), ξ ~ N(0, Σ_tag)  when the tag is in the camera's view
+
+R_bi = R_body_imu (``imu_rpy_deg``; an FRD-mounted IMU is Rx(180°)), R_bd = R_body_dvl
+(``dvl_yaw_deg``). ``imu_gap`` = (start as a fraction of the duration, length [s]) removes the
+IMU rows of that window (a logger dropout).
 
 The tables have the columns of the ingest / landmark artifacts
 (docs/CONTRIBUTING-stages.md).
@@ -54,7 +58,18 @@ class SynthConfig:
     tag_cov_scale: float = 1.0
     hfov_deg: float = 105.0
     vfov_deg: float = 60.0
+    imu_rpy_deg: tuple = (0.0, 0.0, 0.0)   # R_body_imu as roll, pitch, yaw [deg]; FRD mount: (180, 0, 0)
+    dvl_yaw_deg: float = 0.0        # [deg] yaw of the DVL on its mount (R_body_dvl = Rz)
+    imu_gap: tuple | None = None    # (start as a fraction of the duration, length [s]): IMU rows removed
     seed: int = 0
+
+    @property
+    def T_body_imu(self) -> np.ndarray:
+        return make_T(matrix_from_rpy(np.deg2rad(np.asarray(self.imu_rpy_deg, float))), np.zeros(3))
+
+    @property
+    def T_body_dvl(self) -> np.ndarray:
+        return make_T(matrix_from_rpy(np.array([0.0, 0.0, np.deg2rad(self.dvl_yaw_deg)])), T_BODY_DVL[:3, 3])
 
 
 @dataclass
@@ -67,7 +82,7 @@ class SynthData:
     detections: pd.DataFrame
     truth_T_world_body: np.ndarray      # [N, 4, 4] at frame stamps
     truth_T_world_cam: np.ndarray       # [N, 4, 4]
-    imu_truth_R: np.ndarray             # [T, 3, 3] R_world_body at IMU stamps
+    imu_truth_R: np.ndarray             # [T, 3, 3] R_world_body at IMU stamps (rows kept in ``imu``)
     extra: dict = field(default_factory=dict)
 
     def truth_table(self) -> pd.DataFrame:
@@ -131,19 +146,26 @@ def make_nav_data(cfg: SynthConfig | None = None, **kw) -> SynthData:
     ti = np.arange(0.0, T, 1.0 / cfg.imu_hz)
     p, v, a, R, om = kinematics(cfg, ti)
     f = np.einsum("tji,tj->ti", R, a - np.array([0.0, 0.0, -G]))
+    R_bi = cfg.T_body_imu[:3, :3]
+    om, f = om @ R_bi, f @ R_bi                     # body -> IMU frame: R_biᵀ x (row vectors)
     gyro = om + np.array(cfg.gyro_bias) + rng.normal(0, cfg.gyro_noise * np.sqrt(cfg.imu_hz), om.shape)
     acc = f + np.array(cfg.acc_bias) + rng.normal(0, cfg.acc_noise * np.sqrt(cfg.imu_hz), f.shape)
     imu = pd.DataFrame({"stamp_s": ti + t0, "stamp_raw_s": ti + t0,
                         "gyro_x": gyro[:, 0], "gyro_y": gyro[:, 1], "gyro_z": gyro[:, 2],
                         "acc_x": acc[:, 0], "acc_y": acc[:, 1], "acc_z": acc[:, 2]})
+    if cfg.imu_gap is not None:
+        g0 = cfg.imu_gap[0] * T
+        keep = (ti < g0) | (ti >= g0 + cfg.imu_gap[1])
+        imu, R = imu[keep].reset_index(drop=True), R[keep]
     # DVL
     td = np.arange(0.013, T, 1.0 / cfg.dvl_hz)
     p_d, v_d, _, R_d, om_d = kinematics(cfg, td)
-    vb = np.einsum("tji,tj->ti", R_d, v_d) + np.cross(om_d, T_BODY_DVL[:3, 3])
-    vd = vb @ T_BODY_DVL[:3, :3] + rng.normal(0, cfg.dvl_noise, vb.shape)
+    T_bd = cfg.T_body_dvl
+    vb = np.einsum("tji,tj->ti", R_d, v_d) + np.cross(om_d, T_bd[:3, 3])
+    vd = vb @ T_bd[:3, :3] + rng.normal(0, cfg.dvl_noise, vb.shape)
     dvl = pd.DataFrame({"stamp_s": td + t0, "stamp_raw_s": td + t0, "vel_x": vd[:, 0], "vel_y": vd[:, 1],
                         "vel_z": vd[:, 2], "valid": np.ones(len(td), bool),
-                        "altitude_m": p_d[:, 2] - T_BODY_DVL[2, 3]})
+                        "altitude_m": p_d[:, 2] - T_bd[2, 3]})
     # pressure
     tp = np.arange(0.021, T, 1.0 / cfg.pressure_hz)
     p_p = kinematics(cfg, tp)[0]
@@ -176,12 +198,12 @@ def make_nav_data(cfg: SynthConfig | None = None, **kw) -> SynthData:
     return SynthData(cfg, imu, dvl, pressure, frames, det, T_wb, T_wc, R)
 
 
-def survey_json(extr_cam=T_BODY_CAM, extr_dvl=T_BODY_DVL) -> dict:
+def survey_json(extr_cam=T_BODY_CAM, extr_dvl=T_BODY_DVL, extr_imu=None) -> dict:
     """The survey.json fields the navigation stages read."""
     def ex(T):
         return {"translation": T[:3, 3].tolist(), "rotation_wxyz": matrix_to_quat_wxyz(T[:3, :3]).tolist()}
 
-    return {"name": "nav-synth", "extrinsics": {"camera": ex(extr_cam), "imu": ex(np.eye(4)), "dvl": ex(extr_dvl)},
+    return {"name": "nav-synth", "extrinsics": {"camera": ex(extr_cam), "imu": ex(np.eye(4) if extr_imu is None else extr_imu), "dvl": ex(extr_dvl)},
             "clock_offsets_s": {"camera": 0.0, "imu": 0.0, "dvl": 0.0, "pressure": 0.0},
             "landmark": {"family": "tag36h11", "id": 0, "size_m": 0.3},
             "water": {"density_kg_m3": 1025.0, "surface_pressure_pa": 101325.0},
