@@ -120,6 +120,7 @@ def run_status(workdir: str | Path, run_id: str | None = None) -> dict[str, Any]
             c[kind] = c.get(kind, 0) + 1
         else:
             s["figures"] = ev.get("figures", {})
+            s["timings"] = ev.get("timings", {})   # wall times, beside the figures (never keyed)
             s["key"] = ev.get("key")
         s["wall_s"] = round(s["wall_s"] + float(ev.get("wall_s", 0.0)), 4)
         if kind == "failed":
@@ -138,7 +139,6 @@ def run_status(workdir: str | Path, run_id: str | None = None) -> dict[str, Any]
     if finished is not None:
         state = finished.get("state", "done")
     elif alive:
-            s["timings"] = ev.get("timings", {})   # wall times, beside the figures (never keyed)
         state = "running"
     else:
         state = "interrupted"

@@ -275,7 +275,6 @@ def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, recti
                else {"all": cfg.lr_random_init}),
     })
     formats.write_table(out / "history.parquet", pd.DataFrame(res.history))
-        "timings": {"train_s": round(res.train_s, 2)},
     return {
         "trained": True, "model_source": source, "train_frames": int((~val_rows).sum()),
         "val_frames": int(val.sum()), "epochs": res.epochs, "steps": res.steps, "stopped": res.stopped,
@@ -284,6 +283,7 @@ def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, recti
         "lr_schedule": ("DA-V2: encoder %g, decoder %g, poly 0.9" % (cfg.lr_encoder, cfg.lr_encoder * cfg.lr_head_factor)
                         if pretrained else "random init: all %g, poly 0.9 (DA-V2's 5e-6 is for pretrained encoders)"
                         % cfg.lr_random_init),
+        "timings": {"train_s": round(res.train_s, 2)},
     }
 
 
