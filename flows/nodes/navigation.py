@@ -3,10 +3,13 @@
 Artifacts (docs/CONTRIBUTING-stages.md "Trajectories"):
 - attitude: ``attitude.parquet`` stamp_s, qw, qx, qy, qz (R_odom_body), wx, wy, wz [rad/s], gap
 - ekf: ``odometry_T_odom_body.parquet`` at camera stamps: stamp_s, name, x..qz (T_odom_body), vx, vy, vz,
-  cov_6x6, rel_cov_6x6 (covariance of T_{i-1}⁻¹ T_i; NaN in row 0), sigma_pos_m;
+  cov_6x6, rel_cov_6x6 (covariance of T_{i-1}⁻¹ T_i; NaN in row 0), sigma_pos_m, imu_segment (continuous
+  IMU segment of the frame, −1 inside an IMU gap);
   ``track_T_odom_body.parquet`` full rate (IMU stamps): stamp_s, x..qz, vx, vy, vz
 - graph: ``trajectory.parquet`` stamp_s, name, x..qz (T_world_cam), cov_6x6, sigma_pos_m;
-  ``tags.parquet`` one row per tag factor: stamp_s, name, mahalanobis2, outlier
+  ``tags.parquet`` one row per tag factor: stamp_s, name, mahalanobis2, outlier, imu_segment;
+  ``segments.json`` per IMU segment: frames, fitted heading drift, anchoring sightings, rejected
+  sightings with their squared Mahalanobis distances
 - evaluate_trajectory: ``ate.parquet`` (method, against, align, ate_m, matched, path_length_m,
   ref_path_length_m), ``metrics.json``, ``topdown.png`` (paper Fig. 4)
 """
@@ -85,7 +88,7 @@ def ekf(out: Path, cfg: ekf_alg.EkfSection, ingest: Manifest, attitude: Manifest
         "stamp_s": r.frame_stamp_s, "name": frames["name"].to_numpy(), **ekf_alg.pose_rows(r.T_odom_body),
         "vx": r.v_body[:, 0], "vy": r.v_body[:, 1], "vz": r.v_body[:, 2],
         "cov_6x6": [c.ravel().tolist() for c in cov], "rel_cov_6x6": [c.ravel().tolist() for c in r.rel_cov],
-        "sigma_pos_m": np.sqrt(np.trace(cov[:, 3:, 3:], axis1=1, axis2=2))}))
+        "sigma_pos_m": np.sqrt(np.trace(cov[:, 3:, 3:], axis1=1, axis2=2)), "imu_segment": r.imu_segment}))
     formats.write_table(out / "track_T_odom_body.parquet", pd.DataFrame({
         "stamp_s": r.track_stamp_s, **ekf_alg.pose_rows(r.track_T_odom_body),
         "vx": r.track_v_body[:, 0], "vy": r.track_v_body[:, 1], "vz": r.track_v_body[:, 2]}))
@@ -93,7 +96,9 @@ def ekf(out: Path, cfg: ekf_alg.EkfSection, ingest: Manifest, attitude: Manifest
     return {"frames": int(len(r.frame_stamp_s)), "dvl_used": r.dvl_used, "dvl_invalid": r.dvl_invalid,
             "dvl_rejected": r.dvl_rejected, "depth_used": r.depth_used, "depth_rejected": r.depth_rejected,
             "path_length_m": round(ev_alg.path_length_m(T_cam[:, :3, 3]), 3),
-            "final_sigma_pos_m": round(float(np.sqrt(np.trace(cov[-1, 3:, 3:]))), 4)}
+            "final_sigma_pos_m": round(float(np.sqrt(np.trace(cov[-1, 3:, 3:]))), 4),
+            "imu_segments": int(r.imu_segment.max()) + 1 if len(r.imu_segment) else 0,
+            "frames_in_imu_gaps": int((r.imu_segment < 0).sum())}
 
 
 # -- graph ---------------------------------------------------------------------------
@@ -132,8 +137,9 @@ def build_pose_graph(cfg: graph_alg.GraphSection, ingest: Manifest, ekf_m: Manif
         a = formats.read_table(attitude_m.path("attitude.parquet"))
         j = np.clip(np.searchsorted(a["stamp_s"].to_numpy(), odo["stamp_s"].to_numpy()), 0, len(a) - 1)
         up = quat_wxyz_to_matrix(a[["qw", "qx", "qy", "qz"]].to_numpy(float)[j])[:, 2, :]
+    seg = odo["imu_segment"].to_numpy(int) if "imu_segment" in odo.columns else None   # older ekf artifacts: one
     pg = graph_alg.PoseGraph(cfg, _poses(odo), rel, _extrinsic(survey, "camera"),
-                             tag_detections(det_df, frames), depth, up, odo["stamp_s"].to_numpy(float))
+                             tag_detections(det_df, frames), depth, up, odo["stamp_s"].to_numpy(float), seg)
     return pg, odo
 
 
@@ -148,12 +154,18 @@ def graph(out: Path, cfg: graph_alg.GraphSection, ingest: Manifest, ekf: Manifes
     fi = pg.det.frame_index
     formats.write_table(out / "tags.parquet", pd.DataFrame({
         "stamp_s": odo["stamp_s"].to_numpy()[fi], "name": odo["name"].to_numpy()[fi],
-        "mahalanobis2": sol.tag_mahalanobis2, "outlier": sol.outliers}))
+        "mahalanobis2": sol.tag_mahalanobis2, "outlier": sol.outliers, "imu_segment": pg.segment[fi]}))
+    segs = [s.as_dict() for s in sol.segments]
+    formats.write_json(out / "segments.json", {"segments": segs})
+    real = [s for s in segs if s["segment"] >= 0]
     return {"poses": int(pg.N), "tag_factors": sol.tag_factors, "outliers_rejected": int(sol.outliers.sum()),
             "iterations": sol.iterations, "anchored": sol.anchored,
             "error_initial": round(sol.error_initial, 3), "error_final": round(sol.error_final, 3),
             "kernel": cfg.robust_kernel, "yaw_drift_radps": round(sol.yaw_drift_radps, 6),
             "mean_sigma_pos_m": round(float(np.nanmean(sol.sigma_pos_m)), 4),
+            "imu_segments": len(real), "segment_yaw_drift_radps": [round(s["yaw_drift_radps"], 6) for s in real],
+            "segment_anchoring_sightings": [s["anchoring"] for s in real],
+            "segment_rejected_sightings": [len(s["rejected_frames"]) for s in segs],
             "timings": {"solve_s": round(sol.solve_s, 3)}}
 
 
