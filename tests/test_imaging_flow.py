@@ -104,25 +104,35 @@ def test_bad_frames_are_reported_and_the_rest_processed(survey, tmp_path):
         _run(tmp_path / "work", bad, on_bad_frame="fail")
 
 
-def test_non_dng_raw_from_installed_packages(tmp_path):
-    """A real non-DNG camera RAW, if any installed package ships one (none did when written)."""
-    import site
+def test_non_dng_raw_survey_end_to_end(tmp_path):
+    """A survey of real non-DNG camera RAW frames (the Kodak DC50 .KDC of ../shared/data/raw,
+    under an upper- and a lower-case extension) runs ingest -> develop -> rectify -> landmark.
+    (It replaced a scan of site-packages for a RAW file that no installed package ships, so it
+    always skipped.)"""
+    import shutil
 
-    from storage.survey import RAW_EXTENSIONS
+    import yaml
 
-    exts = RAW_EXTENSIONS - {".dng"}
-    found = []
-    for sp in site.getsitepackages():
-        for p in Path(sp).rglob("*"):
-            if p.suffix.lower() in exts and p.is_file() and p.stat().st_size > 10_000:
-                found.append(p)
-                break
-    if not found:
-        pytest.skip("no non-DNG camera RAW (.nef .cr2 .arw …) ships in any installed package")
-    from stages.develop import develop_bytes
+    from conftest import ROOT
+    from survey_factory import make_survey
 
-    d = develop_bytes(found[0].read_bytes(), found[0].name, DevelopSection())
-    assert d.srgb8.ndim == 3 and d.source == "raw"
+    kdc = ROOT.parent / "shared" / "data" / "raw" / "RAW_KODAK_DC50.KDC"
+    if not kdc.is_file():
+        pytest.skip(f"{kdc} absent (a checkout without ../shared)")
+    root = make_survey(tmp_path / "kdc", frames=0)
+    meta = yaml.safe_load((root / "survey.yaml").read_text())
+    meta["camera"].update(width=768, height=512, fx=600.0, fy=600.0, cx=384.0, cy=256.0)
+    (root / "survey.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    shutil.copy(kdc, root / "images" / "1000000000.KDC")
+    shutil.copy(kdc, root / "images" / "2000000000.kdc")
+    _, ing, arts = _run(tmp_path / "work", root, on_bad_frame="fail")
+    assert ing.figures["frames"] == 2
+    dev = arts["develop"].figures
+    assert dev["frames_ok"] == 2 and dev["frames_failed"] == 0, dev
+    assert arts["rectify"].figures["frames"] == 2 and arts["rectify"].figures["frames_failed"] == 0
+    assert arts["landmark"].figures["detections"] == 0 and arts["landmark"].figures["frames_failed"] == 0
+    table = formats.read_table(arts["develop"].path("frames.parquet"))
+    assert table["ok"].all() and sorted(table["name"]) == ["1000000000.KDC", "2000000000.kdc"]
 
 
 def test_prefect_wiring(survey, tmp_path):
@@ -200,9 +210,8 @@ def test_prefect_resume_looks_cached_frames_up_without_tasks(survey, tmp_path, m
 
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
-    sim = pytest.importorskip("stages.simulate", reason="stages/simulate is not built")
-    if not hasattr(sim, "simulate") or not hasattr(sim, "load_preset"):
-        pytest.skip("stages.simulate has no simulate()/load_preset()")
+    import stages.simulate as sim  # part of the package: a broken simulator fails, never skips
+
     root = tmp_path_factory.mktemp("sim") / "survey"
     cfg = sim.load_preset("demo", {"trajectory.radius_m": 1.5, "trajectory.lines": 1, "camera.rate_hz": 0.4,
                                    "reference.points": 300})

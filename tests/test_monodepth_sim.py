@@ -12,8 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-simulate_mod = pytest.importorskip("stages.simulate", reason="the simulator (stages/simulate) is not there yet")
-rectify_mod = pytest.importorskip("flows.nodes.imaging", reason="the imaging nodes (develop/rectify) are not there yet")
+import stages.simulate as simulate_mod  # part of the package: a broken simulator fails, never skips
 
 
 @pytest.fixture(scope="module")

@@ -101,10 +101,8 @@ def oracle_detections(root: Path, frames: pd.DataFrame, seed: int = 0) -> pd.Dat
 
 @pytest.fixture(scope="module")
 def demo_survey(tmp_path_factory):
-    try:
-        from stages.simulate import load_preset, simulate
-    except ImportError as e:
-        pytest.skip(f"simulator not available: {e}")
+    from stages.simulate import load_preset, simulate  # part of the package: broken fails, never skips
+
     cached = os.environ.get("REEFMAP_DEMO_SURVEY")
     if cached and (Path(cached) / "survey.yaml").is_file():
         return Path(cached)
