@@ -177,9 +177,13 @@ def test_imu_gap_30s_and_nan_rows():
     assert att.gap.sum() == 1
     rms = _rp_rms_deg(quat_wxyz_to_matrix(att.q_odom_body), d.imu_truth_R[keep])
     assert (rms < 1.0).all(), rms
-    pg = PoseGraph(GraphSection(), r.T_odom_body, r.rel_cov, T_BODY_CAM, detections(d))
+    assert r.imu_segment.max() == 1 and (r.imu_segment < 0).sum() > 0
+    pg = PoseGraph(GraphSection(), r.T_odom_body, r.rel_cov, T_BODY_CAM, detections(d),
+                   stamp_s=d.frames["stamp_s"].to_numpy(), segment=r.imu_segment)
     sol = pg.solve()
-    assert rmse(sol.T_world_cam, d.truth_T_world_cam) < 0.3
+    # heading anchored per IMU segment (issue 17): 0.29 m and 52 tag factors beyond χ² with one segment
+    assert rmse(sol.T_world_cam, d.truth_T_world_cam) < 0.06
+    assert sol.outliers.sum() == 0
     # uncertainty is largest during / after the gap
     ti = d.frames["stamp_s"].to_numpy() - t[0]
     assert sol.sigma_pos_m[(ti > 95) & (ti < 115)].max() > np.median(sol.sigma_pos_m)
