@@ -1,5 +1,6 @@
 """Navigation benchmark: pose-graph build + solve + marginals for 5,000 frames (goal < 30 s on
-2 cores) and EKF / attitude throughput (samples per second).
+2 cores), EKF / attitude throughput (samples per second), and the issue-17 survey (one 30 s IMU
+gap, moving start): graph build + solve time and ATE with and without the gap.
 
     .venv/bin/python benchmarks/bench_navigation.py [--frames 5000]
 """
@@ -88,12 +89,27 @@ def bench_filters(seconds_of_data: float = 300.0) -> dict:
     return out
 
 
+def bench_gap() -> dict:
+    """Issue 17's survey (tests/test_navigation_gaps.py) with and without its IMU gap."""
+    from test_navigation_gaps import chain, graph_ate, solve, survey
+
+    out = {}
+    for gap in (False, True):
+        d, _, r = chain(survey(gap))
+        t0 = time.perf_counter()
+        sol = solve(d, r)
+        out["gap" if gap else "no_gap"] = {"build_solve_marginals_s": round(time.perf_counter() - t0, 3),
+                                           "iterations": sol.iterations, "graph_ate_m": round(graph_ate(d, sol.T_world_cam), 4),
+                                           "rejected": int(sol.outliers.sum()), "segments": int(r.imu_segment.max()) + 1}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=5000)
     ap.add_argument("--seconds", type=float, default=300.0)
     args = ap.parse_args()
-    res = {"graph": bench_graph(args.frames), "filters": bench_filters(args.seconds)}
+    res = {"graph": bench_graph(args.frames), "filters": bench_filters(args.seconds), "imu_gap": bench_gap()}
     print(json.dumps(res, indent=1))
 
 
