@@ -153,6 +153,7 @@ def test_camera_clock_offset_and_reference_on_camera_clock(survey):
     assert ref.stamp_s.tolist() == [f"{s // 10**9}.{s % 10**9:09d}" for s in fr.stamp_ns]  # the names' stamps exactly
     truth = pd.read_csv(root / "truth" / "trajectory.csv")
     np.testing.assert_allclose(truth.stamp_s, fr.stamp_s, atol=1e-6)  # truth on the common clock
+    assert truth.image.tolist() == [f"{s}.dng" for s in fr.stamp_ns]  # and names its frame
 
 
 def test_images_follow_the_real_intrinsics(survey):

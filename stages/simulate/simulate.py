@@ -365,7 +365,10 @@ def _write_all(cfg, seed, root: Path, intr, intr_true, rays_raw, scene, traj, fr
                ["%s"] + pose_fmt[1:])
     n_pts, n_obs = sparse.write(root / "reference" / "sparse", intr, names, T_ref)
     tr = root / "truth"
-    _write_csv(tr / "trajectory.csv", pose_hdr, [true_stamp, *_pose_rows(T_wc_all)], pose_fmt)
+    # truth: common clock (true time); the optional `image` column names each row's frame exactly,
+    # whatever the camera's residual clock error (DESIGN.md "The survey folder")
+    _write_csv(tr / "trajectory.csv", pose_hdr + ["image"], [true_stamp, *_pose_rows(T_wc_all), np.array(names, object)],
+               pose_fmt + ["%s"])
     _write_csv(tr / "frames.csv", ["stamp_ns", "stamp_s", "tag_visible", "tag_range_m"],
                [stamp_ns, true_stamp, tag_visible.astype(int), tag_range], ["%d", f9, "%d", "%.4f"])
     st = imu.state
