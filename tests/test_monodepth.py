@@ -404,7 +404,7 @@ def test_nodes_end_to_end_short_training(tmp_path):
     _check_outputs(m, 24)
     f = m.figures
     assert f["model_source"].startswith("random-init") and f["eval_frames"] >= 4
-    for k in ("absrel_plane", "absrel_pseudo_gt", "absrel_model", "delta1_model", "pseudo_gt_coverage", "train_s"):
+    for k in ("absrel_plane", "absrel_pseudo_gt", "absrel_model", "delta1_model", "pseudo_gt_coverage"):
         assert f[k] is not None, k
     assert f["absrel_pseudo_gt"] < 0.02               # interpolated reference depth: ~1 cm points
     # a second call is a cache hit
@@ -478,9 +478,14 @@ def test_finetuning_does_not_depend_on_the_clock(monkeypatch):
         return [(e["train_silog"], e["val_silog"], e["lr"]) for e in r.history]
 
     normal = run()
-    slow = itertools.count(0.0, 700.0)  # a clock where every step takes 700 s of the 1e4 s budget
+    slow = itertools.count(0.0, 2000.0)  # a clock where every step takes 2000 s of the 1e4 s budget
     monkeypatch.setattr(train_mod.time, "perf_counter", lambda: next(slow))
-    assert run()[:1] == normal[:1]  # the budget (hit in epoch 2 on this clock) stops it later
+    # the budget is a guard: hit in epoch 2 on this clock, it fails instead of publishing a shorter
+    # training (tests/test_backbone_keys.py: a slow clock within the budget gives the same history)
+    from stages.monodepth.train import TrainingBudgetExceeded
+
+    with pytest.raises(TrainingBudgetExceeded, match=r"after 1 of monodepth\.max_epochs = 3 epochs"):
+        run()
 
 
 def test_finetuned_model_is_the_same_on_a_slow_clock(monkeypatch):

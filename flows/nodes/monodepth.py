@@ -382,7 +382,6 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
     figures: dict = {"frames": int(len(df)), "frames_ok": int(df["ok"].sum()) if len(df) else 0,
                      "depth_source": source,
                      "model_source": source if model is not None else "none",
-                     "frames_per_s": round(n_pred / t_pred, 3) if t_pred > 0 else None,
                      "eval_frames": len(ev["model"]),
                      "dvl_anchor": bool(cfg.dvl_anchor and model is not None), "dvl_anchored_frames": n_anchored}
     for k, lst in ev.items():
@@ -401,11 +400,13 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
         figures["point_error_median_m"] = round(float(np.median(np.concatenate(point_err))), 4)
     pgf = pseudo_gt.figures
     figures["pseudo_gt_coverage"] = pgf.get("coverage_mean")
-    figures["train_s"] = train.figures.get("train_s")
     if not ev["model"]:
         figures["eval"] = "n/a (no truth/depth in the survey or no held-out frames)"
     logger.info("monodepth: %d depth maps (%s); held-out AbsRel model %s / pseudo-GT %s / DVL plane %s",
                 figures["frames_ok"], source, figures["absrel_model"], figures["absrel_pseudo_gt"], figures["absrel_plane"])
+    # wall times: recorded beside the figures, never in the digest (flows/stage.py)
+    figures["timings"] = {"frames_per_s": round(n_pred / t_pred, 3) if t_pred > 0 else None,
+                          "train_s": train.timings.get("train_s")}
     return figures
 
 
