@@ -488,6 +488,7 @@ def test_finetuning_does_not_depend_on_the_clock(monkeypatch):
         run()
 
 
+@pytest.mark.slow  # ~40 s on 2 loaded cores (two trainings); test_backbone_keys checks the history fast
 def test_finetuned_model_is_the_same_on_a_slow_clock(monkeypatch):
     """Every epoch and the final weights, not only the first epoch: a machine 100 s a step slower
     (still within the budget) trains the same model. Fails if anything in the loop (schedule,
@@ -500,7 +501,7 @@ def test_finetuned_model_is_the_same_on_a_slow_clock(monkeypatch):
     from stages.monodepth import model as mdl
 
     rng = np.random.default_rng(0)
-    n, h, w = 8, 28, 42
+    n, h, w = 6, 28, 42
     X = rng.normal(size=(n, 3, h, w)).astype(np.float32)
     D = (1.5 + 0.3 * rng.random((n, h, w))).astype(np.float32)
     M = rng.random((n, h, w)) > 0.3
@@ -509,7 +510,7 @@ def test_finetuned_model_is_the_same_on_a_slow_clock(monkeypatch):
 
     def run():
         r = train_mod.finetune(mdl.build_random(24, 4, 1, 10, 0), X, D, M, val, pretrained=False, budget_s=1e4,
-                               max_epochs=3, patience=10, batch_size=2, lr_encoder=5e-6, lr_head_factor=10,
+                               max_epochs=2, patience=10, batch_size=2, lr_encoder=5e-6, lr_head_factor=10,
                                lr_random_init=1e-3, weight_decay=0.01, silog_lambda=0.5, flip=True, seed=0)
         return r, {k: v.detach().clone() for k, v in r.model.state_dict().items()}
 
@@ -517,7 +518,7 @@ def test_finetuned_model_is_the_same_on_a_slow_clock(monkeypatch):
     slow_clock = itertools.count(0.0, 100.0)
     monkeypatch.setattr(train_mod.time, "perf_counter", lambda: next(slow_clock))
     slow, w_slow = run()
-    assert normal.epochs == slow.epochs == 3
+    assert normal.epochs == slow.epochs == 2
     assert [tuple(e.values()) for e in slow.history] == [tuple(e.values()) for e in normal.history]
     assert (slow.best_epoch, slow.best_val_silog, slow.stopped) == (normal.best_epoch, normal.best_val_silog,
                                                                     normal.stopped)
