@@ -4,12 +4,12 @@
 
 run:                         # how the run executes; changes no result, keys no cache
   task_runner: threads       # threads | dask (pip install 'reefmapgs[dask]'; needs a Prefect server for processes)
-  max_workers: 2             # workers for per-frame stages (threads, or Dask workers)
+  max_workers: null          # workers for per-frame stages (threads, or Dask workers); null: this machine's cores (affinity mask)
   on_bad_frame: skip         # skip: record an unreadable frame with its reason and go on | fail: stop the run
   progress: auto             # auto (bar on a terminal, log lines when piped) | bar | log | off
   log_level: INFO            # DEBUG | INFO | WARNING | ERROR
   verify_artifacts: true     # check cached artifacts before reuse: full (re-hash every file) | fast (size + mtime_ns; re-hash only what changed) | off; true = fast, false = off
-  until: null                # stop after: ingest | landmark (imaging) | evaluate_landmark | evaluate_trajectory (navigation) | monodepth; null: all
+  until: null                # stop after: ingest | landmark (imaging) | evaluate_landmark | evaluate_trajectory (navigation) | monodepth | evaluate_depth; null: all
 
 ingest:                      # survey folder -> sensor tables on the common clock
   max_gap_warn_s: 1.0        # [s] warn about gaps longer than this in a sensor stream
@@ -133,7 +133,7 @@ monodepth:                     # metric depth: reference cloud -> pseudo-GT -> f
   max_train_frames:       400       # training frames at most (evenly subsampled)
   flip_augment:           true      # random horizontal / vertical flips during training
   seed:                   0         # training and RANSAC seed
-  torch_threads:          2         # CPU threads torch may use
+  torch_threads:          null      # CPU threads torch may use; null: this machine's cores (keys the monodepth stages: torch's sums change in the last bits with the thread count)
   dvl_anchor:             true      # scale each predicted map so its depth at the DVL beam's footprint equals the DVL range; frames without a DVL altitude keep the raw output
   dvl_anchor_radius_frac: 0.03      # window radius at the footprint, × crop width [px]
   no_reference:           dvl_scale # dvl_scale: relative depth scaled to the DVL altitude (a plane when no pretrained model); fail: raise

@@ -20,6 +20,7 @@ from storage.errors import ReefMapError
 logger = logging.getLogger("reefmap")
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+MAX_ITEM_LINES = 50   # status prints one line per item (frame, ring) up to this many items
 
 
 def _setup_logging(level: str = "INFO") -> None:
@@ -60,6 +61,8 @@ def cmd_run(args) -> int:
         tb = summary.get("traceback")
         if tb and cfg.run.log_level == "DEBUG":
             print(tb, file=sys.stderr)
+        print(f"reefmap: the run failed; each failed stage's traceback is in {summary.get('events')} "
+              f"(its \"failed\" events); rerun the same command to resume", file=sys.stderr)
         return EXIT_FAILED
     return EXIT_OK
 
@@ -154,12 +157,21 @@ def print_summary(summary: dict, out) -> None:
     counts = ", ".join(f"{n} {k}" for k, n in sorted(by.items()))
     out.write(f"run {summary.get('run_id')}: {summary.get('state')} in {summary.get('wall_s', 0):.1f} s ({counts})\n")
     width = max((len(n) for n in stages), default=12)
+    states = {name: stage_state(s) for name, s in stages.items()}
+    swidth = max((len(v) for v in states.values()), default=11)
     for name, s in stages.items():
         figs = " ".join(f"{k}={_fmt(v)}" for k, v in list(s.get("figures", {}).items())[:6])
         err = f"  ERROR {s['error']}" if s.get("error") else ""
-        out.write(f"  {name:<{width}} {s['state']:<11} {s.get('wall_s', 0):8.2f} s  {figs}{err}\n")
+        out.write(f"  {name:<{width}} {states[name]:<{swidth}} {s.get('wall_s', 0):8.2f} s  {figs}{err}\n")
     if summary.get("error"):
         out.write(f"error: {summary['error']}\n")
+    if any(s["state"] == "failed" for s in stages.values()) and summary.get("events"):
+        out.write(f"tracebacks: {summary['events']}\n")
+
+
+def stage_state(s: dict) -> str:
+    """A stage's state for the terminal: ``skipped (upstream graph failed)`` names the cause."""
+    return f"skipped ({s['reason']})" if s["state"] == "skipped" and s.get("reason") else s["state"]
 
 
 def _fmt(v) -> str:
@@ -178,7 +190,13 @@ def print_status(st: dict, out) -> None:
     print_summary(st, out)
     for name, s in st["stages"].items():
         if "items" in s:
-            out.write(f"    {name} frames: {s['items']}\n")
+            out.write(f"    {name} items: {s['items']}\n")
+        per = s.get("per_item") or []
+        if 0 < len(per) <= MAX_ITEM_LINES:
+            width = max(len(str(r["item"])) for r in per)
+            for r in per:
+                figs = " ".join(f"{k}={_fmt(v)}" for k, v in list(r.get("figures", {}).items())[:6])
+                out.write(f"      {r['item']:<{width}} {r['state']:<11} {figs}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:

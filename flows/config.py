@@ -22,25 +22,27 @@ from stages.rectify import RectifySection
 from stages.ekf import EkfSection
 from stages.evaluate_trajectory import EvaluateTrajectorySection
 from stages.graph import GraphSection
-from storage.config_base import Section, format_validation_error, read_yaml_mapping
+from storage.config_base import Cores, Section, format_validation_error, machine_cores, read_yaml_mapping
 from storage.errors import ConfigError
 from storage.paths import data_dir
 
 CONFIG_DIR = data_dir("configs")   # the checkout's configs/, or the wheel's copy (storage.paths)
 
 # The stages of the reconstruction flow in order, and the groups it runs them in (a group's
-# stages are mapped over frames together). ``run.until`` names the last stage of a group.
+# stages are mapped over frames together). ``run.until`` names the last stage of a group and
+# stops after it (and the groups before it). flows/reconstruct.py GROUPS says what each group
+# reads; independent groups run concurrently.
 STAGE_GROUPS = (
     ("ingest",),
     ("develop", "rectify", "landmark"),
     ("evaluate_landmark",),
     ("attitude", "ekf", "graph", "evaluate_trajectory"),
     ("monodepth.pseudo_gt", "monodepth.train", "monodepth"),
+    ("evaluate_depth",),
 )
 STAGES = tuple(s for g in STAGE_GROUPS for s in g)
 STOP_POINTS = tuple(g[-1] for g in STAGE_GROUPS)
-UNTIL = Literal["ingest", "landmark", "evaluate_landmark", "evaluate_trajectory", "monodepth"]
-assert UNTIL.__args__ == STOP_POINTS  # noqa: S101 - kept in step with STAGE_GROUPS
+UNTIL = Literal[STOP_POINTS]  # type: ignore[valid-type]  # read from STAGE_GROUPS, never re-spelled
 
 
 def planned_stages(until: str | None) -> tuple[str, ...]:
@@ -59,7 +61,7 @@ class RunSection(Section):
     """How the run is executed (does not change any result, so no stage keys on it)."""
 
     task_runner: Literal["threads", "dask"] = "threads"   # Prefect task runner for per-frame stages
-    max_workers: int = Field(2, ge=1, le=512)             # threads (or Dask workers) for mapped stages
+    max_workers: Cores = Field(default_factory=machine_cores, ge=1, le=512)  # threads (or Dask workers) for mapped stages; null / default: the machine's cores
     on_bad_frame: Literal["skip", "fail"] = "skip"        # unreadable frame: record and go on, or stop
     progress: Literal["auto", "bar", "log", "off"] = "auto"  # auto: bar on a terminal, log lines when piped
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"

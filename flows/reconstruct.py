@@ -5,11 +5,15 @@ built are absent, not stubbed.
 """
 from __future__ import annotations
 
+import contextvars
+import functools
 import logging
+import threading
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from flows import _prefect
 
@@ -17,21 +21,56 @@ _prefect.configure()
 from prefect import flow  # noqa: E402
 from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 
-from flows.config import STAGES, ReefMapConfig, dump_config, planned_stages  # noqa: E402
-from flows.nodes.evaluate import evaluate_landmark  # noqa: E402
+from flows.config import STAGE_GROUPS, ReefMapConfig, dump_config, planned_stages  # noqa: E402
+from flows.nodes.evaluate import evaluate_landmark, evaluation_depth  # noqa: E402
 from flows.nodes.imaging import imaging  # noqa: E402
 from flows.nodes.ingest import ingest  # noqa: E402
-from flows.nodes.monodepth import monodepth  # noqa: E402
+from flows.nodes.monodepth import monodepth_stages  # noqa: E402
 from flows.nodes.navigation import navigation  # noqa: E402
-from flows.runs import RunContext, finish_run, mark_pid, new_run  # noqa: E402
+from flows.runs import RunContext, finish_run, mark_pid, new_run, run_status  # noqa: E402
+from flows.stage import Failed, Skipped, UpstreamFailed, outcome, skip, submit  # noqa: E402
+from storage.errors import StageError  # noqa: E402
 from storage.hashing import use_digest_cache  # noqa: E402
 from storage.store import ArtifactStore, Manifest  # noqa: E402
 
 logger = logging.getLogger("reefmap.flow")
 
-# The stages this flow executes, in order (status lists them as pending until they run);
-# run.until cuts the plan after a group (flows.config.STAGE_GROUPS).
-PLAN = STAGES
+Arts = dict[str, Any]   # stage name -> Manifest | Prefect future | Skipped | Failed
+
+
+@dataclass(frozen=True)
+class Group:
+    """How one group of STAGE_GROUPS is wired: the artifacts of other groups it reads
+    (``needs``) and ``wire(ctx, cfg, survey, arts) -> {stage: result}`` for each of its
+    stages, where ``arts`` holds the needed results (futures until they finish; pass them
+    to flows.stage.submit, which waits for them and skips the stage if one failed; a wiring
+    that reads one in Python calls flows.stage.resolve first, before submitting anything)."""
+
+    needs: tuple[str, ...]
+    wire: Callable[[RunContext, ReefMapConfig, Path, Arts], Arts]
+
+
+# One entry per group of flows.config.STAGE_GROUPS, keyed by its last stage (run.until's
+# names). A new group (e.g. rings -> splat -> evaluate_render, needing "graph" and
+# "monodepth") is one line in STAGE_GROUPS and one entry here; it starts as soon as the
+# groups it needs are wired, runs beside the others, and is skipped if a stage it reads failed.
+GROUPS: dict[str, Group] = {
+    "ingest": Group((), lambda ctx, cfg, survey, a: {
+        "ingest": submit(ingest, ctx, cfg.ingest, survey=survey)}),
+    "landmark": Group(("ingest",), lambda ctx, cfg, survey, a: imaging(
+        ctx, cfg.develop, cfg.rectify, cfg.landmark, a["ingest"], on_bad_frame=cfg.run.on_bad_frame)),
+    "evaluate_landmark": Group(("ingest", "landmark", "rectify"), lambda ctx, cfg, survey, a: {
+        "evaluate_landmark": submit(evaluate_landmark, ctx, None, ingest=a["ingest"], landmark=a["landmark"],
+                                    rectify=a["rectify"])}),
+    "evaluate_trajectory": Group(("ingest", "landmark"), lambda ctx, cfg, survey, a: navigation(
+        ctx, cfg.attitude, cfg.ekf, cfg.graph, cfg.evaluate_trajectory, ingest=a["ingest"], landmark=a["landmark"])),
+    "monodepth": Group(("ingest", "rectify"), lambda ctx, cfg, survey, a: monodepth_stages(
+        ctx, cfg.monodepth, ingest=a["ingest"], rectify=a["rectify"])),
+    "evaluate_depth": Group(("ingest", "rectify", "monodepth.pseudo_gt", "monodepth.train", "monodepth"),
+                            lambda ctx, cfg, survey, a: evaluation_depth(ctx, a["ingest"], a["rectify"], a)),
+}
+_unwired = [g[-1] for g in STAGE_GROUPS if g[-1] not in GROUPS]
+assert not _unwired, f"STAGE_GROUPS groups without an entry in flows.reconstruct.GROUPS: {_unwired}"  # noqa: S101
 
 
 def task_runner(cfg: ReefMapConfig):
@@ -46,27 +85,127 @@ def task_runner(cfg: ReefMapConfig):
     return ThreadPoolTaskRunner(max_workers=cfg.run.max_workers)
 
 
+class _Slots:
+    """The results of every stage, published per group as its wiring returns; a group's
+    thread waits here for the groups it needs (not for their stages to finish)."""
+
+    def __init__(self):
+        self._cv = threading.Condition()
+        self.arts: Arts = {}
+
+    def publish(self, results: Arts) -> None:
+        with self._cv:
+            self.arts.update(results)
+            self._cv.notify_all()
+
+    def wait(self, names: tuple[str, ...]) -> Arts:
+        with self._cv:
+            self._cv.wait_for(lambda: all(n in self.arts for n in names))
+            return {n: self.arts[n] for n in names}
+
+
+def _upstream_of(value: Any) -> list[str] | None:
+    """The failed stages behind a result already known to be Failed / Skipped, else None."""
+    if isinstance(value, Failed):
+        return [value.stage]
+    if isinstance(value, Skipped):
+        return value.upstream
+    return None
+
+
+def _run_group(ctx: RunContext, cfg: ReefMapConfig, survey: Path, stages: tuple[str, ...], group: Group,
+               slots: _Slots) -> None:
+    """One group, in its own thread: wait until its needs are wired, wire it, publish.
+    Always publishes every stage of the group, so that no other group waits for ever."""
+    try:
+        results = _wire_group(ctx, cfg, survey, stages, group, slots)
+    except BaseException as e:  # noqa: BLE001 - e.g. the journal unwritable: the group is lost
+        logger.exception("group %s: %s", stages[-1], e)
+        results = {s: Failed(s, f"{type(e).__name__}: {e}") for s in stages}
+    slots.publish(results)
+
+
+def _wire_group(ctx: RunContext, cfg: ReefMapConfig, survey: Path, stages: tuple[str, ...], group: Group,
+                slots: _Slots) -> Arts:
+    needs = slots.wait(group.needs)
+    failed = sorted({u for v in needs.values() for u in (_upstream_of(v) or [])})
+    if failed:   # an input is known to be lost: none of this group can run
+        return {s: skip(ctx, s, failed) for s in stages}
+    try:
+        results = group.wire(ctx, cfg, survey, needs)
+    except UpstreamFailed as e:   # the wiring read an input that failed (before submitting)
+        return {s: skip(ctx, s, e.upstream) for s in stages}
+    except Exception as e:  # noqa: BLE001 - the wiring's own error: fail this group only
+        return _wiring_failed(ctx, stages, e)
+    missing = set(stages) - set(results)
+    if missing:
+        return _wiring_failed(ctx, stages, StageError(
+            f"the wiring of group {stages} returned no result for {sorted(missing)} (flows/reconstruct.py GROUPS)"))
+    return {s: results[s] for s in stages}
+
+
+def _wiring_failed(ctx: RunContext, stages: tuple[str, ...], e: BaseException) -> Arts:
+    """A wiring raised: its first stage not yet finished fails with the error (unless one
+    of the group's stages failed on its own), the others are skipped."""
+    st = run_status(ctx.workdir, ctx.run_id)["stages"]
+    state = {s: st.get(s, {}).get("state", "pending") for s in stages}
+    out: Arts = {}
+    failed = [s for s in stages if state[s] == "failed"]
+    for s in stages:
+        if state[s] == "failed":
+            out[s] = Failed(s, st[s].get("error") or "")
+        elif state[s] in ("done", "cached"):   # finished, but its result did not reach the flow
+            out[s] = Failed(s, "finished, but its group's wiring failed after it")
+        elif not failed:
+            err = f"{type(e).__name__}: {e}"
+            logger.error("%s: failed: %s", s, err)
+            ctx.log_event(stage=s, event="failed", wall_s=0.0, error=err,
+                          traceback="".join(traceback.format_exception(e))[-4000:])
+            out[s] = Failed(s, err)
+            failed = [s]
+        else:
+            out[s] = skip(ctx, s, failed)
+    return out
+
+
 @flow(name="reconstruct", validate_parameters=False, log_prints=False)
 def reconstruct_flow(ctx: RunContext, cfg: ReefMapConfig, survey: str) -> dict[str, Manifest]:
-    arts: dict[str, Manifest] = {}
-    until = cfg.run.until
-    arts["ingest"] = ingest.task(ctx, cfg.ingest, survey=Path(survey))
-    if until == "ingest":
-        return arts
-    arts.update(imaging(ctx, cfg.develop, cfg.rectify, cfg.landmark, arts["ingest"],
-                        on_bad_frame=cfg.run.on_bad_frame))
-    if until == "landmark":
-        return arts
-    arts["evaluate_landmark"] = evaluate_landmark.task(ctx, None, ingest=arts["ingest"], landmark=arts["landmark"],
-                                                       rectify=arts["rectify"])
-    if until == "evaluate_landmark":
-        return arts
-    arts.update(navigation(ctx, cfg.attitude, cfg.ekf, cfg.graph, cfg.evaluate_trajectory,
-                           ingest=arts["ingest"], landmark=arts["landmark"]))
-    if until == "evaluate_trajectory":
-        return arts
-    arts["monodepth"] = monodepth(ctx, cfg.monodepth, ingest=arts["ingest"], rectify=arts["rectify"])
-    return arts
+    """Every planned group in its own thread, each as soon as the groups it needs are wired,
+    so independent branches (evaluate_landmark, navigation, monodepth) run concurrently; a
+    failed stage skips only what reads it. Raises StageError naming the failed and skipped
+    stages once every branch has finished."""
+    plan = set(planned_stages(cfg.run.until))
+    groups = [g for g in STAGE_GROUPS if g[-1] in plan]
+    slots = _Slots()
+    threads = []
+    for stages in groups:
+        # a copy of this context: the thread submits tasks to this flow run's task runner
+        run = functools.partial(contextvars.copy_context().run, _run_group, ctx, cfg, Path(survey), stages,
+                                GROUPS[stages[-1]], slots)
+        t = threading.Thread(target=run, name=f"reefmap-{stages[-1]}", daemon=True)
+        t.start()
+        threads.append(t)
+    for t in threads:
+        t.join()
+    final = {name: outcome(v) for name, v in slots.arts.items()}
+    failed = {n: o for n, o in final.items() if isinstance(o, Failed)}
+    skipped = {n: o for n, o in final.items() if isinstance(o, Skipped)}
+    _journal_unjournalled(ctx, failed)
+    if failed:
+        raise StageError("; ".join(f"{n} failed: {o.error}" for n, o in failed.items())
+                         + (f" (skipped: {', '.join(skipped)})" if skipped else ""))
+    return final
+
+
+def _journal_unjournalled(ctx: RunContext, failed: dict[str, Failed]) -> None:
+    """A task that failed before its stage journalled (e.g. an input file gone while its key
+    was computed) gets its failed event here, so that status shows it."""
+    if not failed:
+        return
+    st = run_status(ctx.workdir, ctx.run_id)["stages"]
+    for name, f in failed.items():
+        if st.get(name, {}).get("state") != "failed":
+            ctx.log_event(stage=name, event="failed", wall_s=0.0, error=f.error)
 
 
 def run_reconstruction(survey: Path, workdir: Path, cfg: ReefMapConfig, command: list[str]) -> dict[str, Any]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import secrets
 import threading
 import time
@@ -93,8 +94,11 @@ def run_status(workdir: str | Path, run_id: str | None = None) -> dict[str, Any]
     """{run_id, state, wall_s, stages: {name: {state, wall_s, figures, timings, ...}}}.
 
     Stage state: done (computed in this run) / cached (every artifact reused) /
-    failed (with the error) / interrupted (started, never finished: the process died) /
-    running / pending (planned, not started)."""
+    failed (with the error) / skipped (not run because a stage it reads failed: ``upstream``
+    names them, ``reason`` says so) / interrupted (started, never finished: the process
+    died) / running / pending (planned, not started). A stage mapped over items (frames,
+    rings) also has ``items`` (counts) and ``per_item``: [{item, state, key, figures}] in
+    item order (natural sort: "ring-2" before "ring-10")."""
     workdir = Path(workdir)
     run_id = run_id or latest_run_id(workdir)
     if run_id is None:
@@ -105,16 +109,30 @@ def run_status(workdir: str | Path, run_id: str | None = None) -> dict[str, Any]
     finished = json.loads(summary_p.read_text()) if summary_p.is_file() else None
     stages: dict[str, dict[str, Any]] = {n: {"state": "pending", "wall_s": 0.0, "figures": {}} for n in plan.get("stages", [])}
     open_: dict[tuple, dict] = {}
+    per_item: dict[str, dict[str, dict]] = {}
     for ev in read_events(run_dir):
         name = ev.get("stage")
         s = stages.setdefault(name, {"state": "pending", "wall_s": 0.0, "figures": {}})
         item = ev.get("item")
         k = (name, item)
         kind = ev.get("event")
+        if item is not None:
+            rec = per_item.setdefault(name, {}).setdefault(item, {"item": item, "state": "running", "key": None,
+                                                                  "figures": {}})
+            rec["state"] = kind if kind != "start" else rec["state"]
+            rec["key"] = ev.get("key", rec["key"])
+            if kind != "start":
+                rec["figures"] = ev.get("figures", {})
         if kind == "start":
             open_[k] = ev
             continue
         open_.pop(k, None)
+        if kind == "skipped":
+            if s["state"] in ("pending", "skipped"):
+                s["state"] = "skipped"
+                s["upstream"] = ev.get("upstream", [])
+                s["reason"] = f"upstream {', '.join(s['upstream'])} failed"
+            continue
         if item is not None:
             c = s.setdefault("items", {"done": 0, "cached": 0, "failed": 0})
             c[kind] = c.get(kind, 0) + 1
@@ -132,10 +150,14 @@ def run_status(workdir: str | Path, run_id: str | None = None) -> dict[str, Any]
             else:
                 s["state"] = "cached"
     alive = finished is None and _pid_alive(plan.get("pid", -1))
-    for (name, _item) in open_:
+    for (name, item) in open_:
         s = stages[name]
         if s["state"] != "failed":
             s["state"] = "running" if alive else "interrupted"
+        if item is not None and per_item[name][item]["state"] == "running" and not alive:
+            per_item[name][item]["state"] = "interrupted"
+    for name, recs in per_item.items():
+        stages[name]["per_item"] = [recs[i] for i in sorted(recs, key=_natural_key)]
     if finished is not None:
         state = finished.get("state", "done")
     elif alive:
@@ -147,8 +169,14 @@ def run_status(workdir: str | Path, run_id: str | None = None) -> dict[str, Any]
         "state": state,
         "wall_s": finished.get("wall_s") if finished else None,
         "stages": stages,
+        "events": str(run_dir / "events.jsonl"),   # the journal: each failed stage's traceback
         **({"error": finished["error"]} if finished and finished.get("error") else {}),
     }
+
+
+def _natural_key(item: str) -> tuple:
+    """Sort key that orders the digit runs of an item name by value ("f-9" < "f-10")."""
+    return tuple((0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", str(item)) if t)
 
 
 def finish_run(ctx: RunContext, state: str, wall_s: float, error: str | None = None,

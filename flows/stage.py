@@ -190,7 +190,7 @@ class StageSpec:
         logger.log(logging.DEBUG if item is not None else logging.INFO,
                    "%s: cached (artifact %s)", label, key)
         ctx.log_event(stage=self.name, item=item, event="cached", key=key, wall_s=0.0,
-                      figures=hit.figures if item is None else {},
+                      figures=hit.figures,   # per-item figures too: status --json lists them
                       timings=hit.timings if item is None else {})
         return hit
 
@@ -258,7 +258,7 @@ class StageSpec:
         logger.log(logging.DEBUG if item is not None else logging.INFO,
                    "%s: computed in %.2f s", label, wall)
         ctx.log_event(stage=self.name, item=item, event="done", key=key, wall_s=wall,
-                      figures=m.figures if item is None else {},
+                      figures=m.figures,
                       timings=m.timings if item is None else {})
         return m
 
@@ -284,3 +284,129 @@ def stage(name: str, *, version: str = "1", extra_roots: tuple[str, ...] = (), r
         return StageSpec(fn, name, version, extra_roots, retries, config_fields, config_unkeyed)
 
     return deco
+
+
+# -- one idiom for "inside a Prefect flow or not" -----------------------------------------
+# Every node module wires its stages with ``submit`` (and ``submit_map`` / ``resolve``):
+# outside a flow run (tests, notebooks) they run the stage in this thread and return its
+# Manifest; inside one they submit a Prefect task and return its future. An input that is
+# a future is waited for *here*, in the calling thread, before the task is submitted, so a
+# task never holds a worker of the task runner while it waits for another (with bounded
+# max_workers that wait could deadlock the pool). An input that failed, or was skipped,
+# makes the stage :class:`Skipped` without running it: a failed stage stops only what
+# depends on it (DESIGN.md "Caching and resume").
+class UpstreamFailed(StageError):
+    """A stage (or a wiring function) needed an artifact whose stage failed or was skipped."""
+
+    def __init__(self, upstream: list[str]):
+        self.upstream = sorted(set(upstream))
+        super().__init__(f"upstream {', '.join(self.upstream)} failed")
+
+
+class Skipped:
+    """A stage that did not run because ``upstream`` (the stages that failed) did not finish."""
+
+    def __init__(self, stage: str, upstream: list[str]):
+        self.stage, self.upstream = stage, sorted(set(upstream))
+
+    def __repr__(self) -> str:
+        return f"Skipped({self.stage!r}, upstream={self.upstream})"
+
+
+class Failed:
+    """A stage that failed (its error and traceback are in the run journal)."""
+
+    def __init__(self, stage: str, error: str = ""):
+        self.stage, self.error = stage, error
+
+    def __repr__(self) -> str:
+        return f"Failed({self.stage!r})"
+
+
+def in_flow() -> bool:
+    """Whether this thread runs inside a Prefect flow run."""
+    from prefect.context import FlowRunContext
+
+    return FlowRunContext.get() is not None
+
+
+def _is_future(value: Any) -> bool:
+    from prefect.futures import PrefectFuture
+
+    return isinstance(value, PrefectFuture)
+
+
+def outcome(value: Any) -> Manifest | Skipped | Failed:
+    """Wait for ``value`` and say what became of it: its Manifest, Skipped or Failed."""
+    if isinstance(value, (Manifest, Skipped, Failed)):
+        return value
+    if _is_future(value):
+        value.wait()
+        state = value.state
+        name = getattr(value, "reefmap_stage", "?")
+        if state.is_completed():
+            return value.result()
+        try:
+            value.result()
+        except BaseException as e:  # noqa: BLE001 - the state's exception is the stage's error
+            return Failed(name, f"{type(e).__name__}: {e}")
+        return Failed(name, f"Prefect state {state.type.value} {state.name}")
+    raise TypeError(f"not a stage result: {value!r}")
+
+
+def resolve(value: Any) -> Any:
+    """The Manifest of a stage result (waiting for a future); UpstreamFailed when that stage
+    failed or was skipped. Lists are resolved element-wise; other values pass through."""
+    if isinstance(value, (list, tuple)):
+        return type(value)(resolve(v) for v in value)
+    if not (_is_future(value) or isinstance(value, (Skipped, Failed))):
+        return value
+    o = outcome(value)
+    if isinstance(o, Skipped):
+        raise UpstreamFailed(o.upstream)
+    if isinstance(o, Failed):
+        raise UpstreamFailed([o.stage])
+    return o
+
+
+def _resolve_inputs(inputs: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
+    """(inputs with futures replaced by Manifests, the failed stages upstream of them)."""
+    out, failed = {}, []
+    for k, v in inputs.items():
+        try:
+            out[k] = resolve(v)
+        except UpstreamFailed as e:
+            failed.extend(e.upstream)
+    return out, failed
+
+
+def submit(spec: StageSpec, ctx: RunContext, cfg: Any = None, **inputs: Any) -> Any:
+    """Run ``spec`` on ``inputs``: a Manifest outside a flow run, a future inside one, or
+    :class:`Skipped` (journalled) when an input's stage failed or was skipped."""
+    if not in_flow():
+        return spec.run(ctx, cfg, **inputs)
+    ready, failed = _resolve_inputs(inputs)
+    if failed:
+        return skip(ctx, spec.name, failed)
+    future = spec.task.submit(ctx, cfg, **ready)
+    future.reefmap_stage = spec.name  # what outcome() reports when it fails
+    return future
+
+
+def submit_map(spec: StageSpec, ctx: RunContext, cfg: Any, items: list[str], mapped: dict[str, list],
+               fixed: dict[str, Any] | None = None) -> list:
+    """``spec`` per item: inside a flow run StageSpec.map_cached (cached items looked up
+    here, futures for the misses); outside one, the Manifests, computed in this thread."""
+    fixed = fixed or {}
+    if in_flow():
+        return spec.map_cached(ctx, cfg, items, mapped, fixed)
+    return [spec.run(ctx, cfg, item=item, **{k: v[i] for k, v in mapped.items()}, **fixed)
+            for i, item in enumerate(items)]
+
+
+def skip(ctx: RunContext, stage: str, upstream: list[str]) -> Skipped:
+    """Journal ``stage`` as skipped because ``upstream`` failed; the Skipped marker."""
+    s = Skipped(stage, upstream)
+    logger.warning("%s: skipped (upstream %s failed)", stage, ", ".join(s.upstream))
+    ctx.log_event(stage=stage, event="skipped", upstream=s.upstream, wall_s=0.0)
+    return s

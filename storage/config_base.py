@@ -7,15 +7,33 @@ error into one message naming the key, the value and what is allowed.
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from typing import Annotated
+
+from pydantic import BaseModel, BeforeValidator, ConfigDict, ValidationError
 
 
 class Section(BaseModel):
     """A frozen config section: unknown keys are errors, values are validated."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+def machine_cores() -> int:
+    """CPU cores this process may use: its affinity mask (taskset, cgroup cpusets), else
+    os.cpu_count(). The default of the thread-count knobs (run.max_workers,
+    monodepth.torch_threads); max_workers keys nothing, torch_threads keys the monodepth
+    stages (torch's CPU sums change in the last bits with the thread count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):   # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+# A thread / worker count whose default (and null in a config file) is machine_cores().
+Cores = Annotated[int, BeforeValidator(lambda v: machine_cores() if v is None else v)]
 
 
 def format_validation_error(err: ValidationError, prefix: str = "", source: str = "") -> str:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 from conftest import ROOT
+from storage.config_base import machine_cores
 from survey_factory import make_survey
 
 
@@ -37,7 +38,7 @@ def test_run_status_and_summary(tmp_path):
     assert ing["figures"]["frames"] == 4 and ing["figures"]["imu_rate_hz"] == 100.0
     run_dir = wd / "runs" / st["run_id"]
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["config"]["run"]["max_workers"] == 2
+    assert summary["config"]["run"]["max_workers"] == machine_cores()   # the default: this machine's cores
     assert summary["versions"]["prefect"].startswith("3.")
     assert (run_dir / "config.yaml").is_file()
     assert "Traceback" not in r.stderr + r2.stderr

@@ -65,7 +65,8 @@ def test_monodepth_training_knobs_do_not_key_the_pseudo_ground_truth():
     base = MonodepthSection()
     k = monodepth_pseudo_gt.key(base, {})
     for change in ({"max_epochs": 3}, {"lr_random_init": 3e-4}, {"batch_size": 2},
-                   {"torch_threads": 1}, {"dvl_anchor": False}):
+                   {"dvl_anchor": False}):
         assert monodepth_pseudo_gt.key(base.model_copy(update=change), {}) == k, change
-    for change in ({"min_sparse_points": 30}, {"pseudo_gt": "interpolate"}, {"seed": 1}):
+    # torch_threads keys it: a relative model's output changes in the last bits with the thread count
+    for change in ({"min_sparse_points": 30}, {"pseudo_gt": "interpolate"}, {"seed": 1}, {"torch_threads": 1}):
         assert monodepth_pseudo_gt.key(base.model_copy(update=change), {}) != k, change

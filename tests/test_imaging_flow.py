@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from flows.config import IngestSection
-from flows.nodes.imaging import imaging_sync
+from flows.nodes.imaging import imaging
 from flows.nodes.ingest import ingest
 from flows.runs import new_run, read_events
+from flows.stage import resolve
 from stages.develop import DevelopSection
 from stages.landmark import LandmarkSection, rotation_angle_deg
 from stages.rectify import RectifySection
@@ -26,7 +27,7 @@ CFGS = (DevelopSection(), RectifySection(), LandmarkSection())
 def _run(work: Path, survey: Path, on_bad_frame="skip"):
     ctx = new_run(work, "{}", ["ingest", "develop", "rectify", "landmark"], ["test"])
     ing = ingest.run(ctx, IngestSection(), survey=survey)
-    return ctx, ing, imaging_sync(ctx, *CFGS, ingest=ing, on_bad_frame=on_bad_frame)
+    return ctx, ing, imaging(ctx, *CFGS, ingest=ing, on_bad_frame=on_bad_frame)
 
 
 def _counts(ctx, stage):
@@ -149,7 +150,7 @@ def test_prefect_wiring(survey, tmp_path):
     @flow(task_runner=ThreadPoolTaskRunner(max_workers=2))
     def f():
         ing = ingest.task(ctx, IngestSection(), survey=root)
-        return imaging(ctx, *CFGS, ingest=ing)
+        return {k: resolve(v) for k, v in imaging(ctx, *CFGS, ingest=ing).items()}  # futures in a flow
 
     arts = f()
     _, _, sync = _run(work, root)
@@ -177,7 +178,7 @@ def test_prefect_resume_looks_cached_frames_up_without_tasks(survey, tmp_path, m
         @flow(task_runner=ThreadPoolTaskRunner(max_workers=2))
         def f():
             ing = ingest.task(ctx, IngestSection(), survey=root)
-            return imaging(ctx, *CFGS, ingest=ing)
+            return {k: resolve(v) for k, v in imaging(ctx, *CFGS, ingest=ing).items()}  # futures in a flow
 
         return ctx, f()
 

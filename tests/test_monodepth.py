@@ -383,6 +383,14 @@ def test_missing_or_invalid_weights_folder_is_a_clear_error(tmp_path):
 
 
 # -- nodes end to end ------------------------------------------------------------------------
+def _evaluate_depth(ctx, cfg, ing, rect):
+    """The held-out truth metrics of the monodepth stages (cached after monodepth())."""
+    from flows.nodes.evaluate import evaluation_depth
+    from flows.nodes.monodepth import monodepth_stages
+
+    return evaluation_depth(ctx, ing, rect, monodepth_stages(ctx, cfg, ing, rect))["evaluate_depth"]
+
+
 def _check_outputs(m, n):
     df = formats.read_table(m.path("frames.parquet"))
     assert len(df) == n and df["ok"].all()
@@ -402,7 +410,7 @@ def test_nodes_end_to_end_short_training(tmp_path):
                            input_width=112, split_block_frames=4)
     m = monodepth(ctx, cfg, ing, rect)
     _check_outputs(m, 24)
-    f = m.figures
+    f = {**m.figures, **_evaluate_depth(ctx, cfg, ing, rect).figures}   # truth metrics: evaluate_depth
     assert f["model_source"].startswith("random-init") and f["eval_frames"] >= 4
     for k in ("absrel_plane", "absrel_pseudo_gt", "absrel_model", "delta1_model", "pseudo_gt_coverage"):
         assert f[k] is not None, k
@@ -446,8 +454,8 @@ def test_finetuned_model_beats_the_dvl_plane_on_held_out_frames(tmp_path):
 
     ctx, ing, rect = run_upstream(tmp_path, 60)
     cfg = MonodepthSection(train_budget_s=150.0, max_epochs=40, input_width=112, split_block_frames=5)
-    m = monodepth(ctx, cfg, ing, rect)
-    f = m.figures
+    monodepth(ctx, cfg, ing, rect)
+    f = _evaluate_depth(ctx, cfg, ing, rect).figures
     print(json.dumps(f, indent=1))
     assert f["absrel_gain_vs_plane"] >= 0.20, f
     assert f["point_error_median_m"] < 0.05, f

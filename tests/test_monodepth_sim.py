@@ -43,8 +43,12 @@ def test_demo_finetuned_model_beats_the_dvl_plane(demo):
 
     ctx, ing, rect = demo
     # the benchmark (benchmarks/bench_monodepth.py --budget 480) runs this same config: a cache hit then
+    from flows.nodes.evaluate import evaluation_depth
+    from flows.nodes.monodepth import monodepth_stages
+
     m = monodepth(ctx, MonodepthSection(train_budget_s=480.0), ing, rect)
-    f = m.figures
+    stages = monodepth_stages(ctx, MonodepthSection(train_budget_s=480.0), ing, rect)   # cached
+    f = {**m.figures, **evaluation_depth(ctx, ing, rect, stages)["evaluate_depth"].figures}
     print("monodepth figures:", json.dumps(f, indent=1))
     assert f["eval_frames"] >= 10
     assert f["absrel_pseudo_gt"] < f["absrel_plane"]

@@ -42,7 +42,7 @@ def _nav(ctx, ingest, landmark, **graph_kw):
     from flows.nodes.navigation import navigation
 
     return navigation(ctx, AttitudeSection(), EkfSection(), GraphSection(**graph_kw), EvaluateTrajectorySection(),
-                      ingest, landmark, use_prefect=False)
+                      ingest, landmark)
 
 
 def test_navigation_nodes_on_synthetic_artifacts(tmp_path):

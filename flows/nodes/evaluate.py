@@ -1,4 +1,4 @@
-"""Evaluation nodes that read the survey's truth/ (simulated surveys only)."""
+"""Evaluation nodes: the only stages that read the survey's truth/ (DESIGN.md "The survey folder")."""
 from __future__ import annotations
 
 import json
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from flows.stage import stage
+from flows.stage import stage, submit
 from stages import evaluate_landmark as alg
 from stages.geometry import T_from_xyz_quat, invert_T, match_stamps
 from storage import formats
@@ -63,3 +63,96 @@ def evaluate_landmark(out: Path, cfg, ingest: Manifest, landmark: Manifest, rect
     if not should.any():
         figures["why"] = f"n/a: no frame shows the whole tag at >= {MIN_TAG_PX:.0f} px"
     return figures
+
+
+# -- evaluate_depth: the monodepth maps against truth/depth (held-out frames) -------------------
+def _truth_depth(survey: dict, name: str, K_crop: np.ndarray, w: int, h: int) -> np.ndarray | None:
+    """truth/depth/<stem>.npy (undistorted full pinhole view, K of survey.yaml) seen through the crop K."""
+    from stages.monodepth import geometry as geo
+    from stages.monodepth.reference import image_key
+
+    p = Path(survey["root"]) / "truth" / "depth" / f"{image_key(name)}.npy"
+    if not p.is_file():
+        return None
+    cam = survey["camera"]
+    K_full = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]])
+    return geo.resample_depth(np.load(p).astype(np.float32), K_full, K_crop, w, h)
+
+
+DEPTH_METHODS = ("plane", "pseudo_gt", "model", "model_raw", "model_dvl_anchor")
+
+
+@stage("evaluate_depth", version="1")
+def evaluate_depth(out: Path, cfg, ingest: Manifest, rectify: Manifest, pseudo_gt: Manifest, train: Manifest,
+                   monodepth: Manifest) -> dict:
+    """Held-out AbsRel / δ1 (Eigen et al. 2014) of the written depth maps, the raw and the
+    DVL-anchored model output, the pseudo-GT and the DVL plane baseline against truth/depth.
+
+    Frames: the validation split when monodepth.train fine-tuned, else every frame (none of
+    this survey was trained on). The ingest manifest keys truth/ (its ``digests.truth``)."""
+    from flows.nodes.monodepth import _extrinsic, _plane
+    from stages.monodepth import geometry as geo
+    from stages.monodepth.metrics import depth_metrics, pooled
+
+    survey = formats.read_json(ingest.path("survey.json"))
+    if not (Path(survey["root"]) / "truth" / "depth").is_dir():
+        return {"eval_frames": 0, "eval": "n/a (the survey has no truth/depth; only simulated surveys do)"}
+    split = formats.read_json(train.path("split.json"))
+    val = set(split.get("val", []))
+    md = formats.read_table(monodepth.path("frames.parquet"))
+    pg = formats.read_table(pseudo_gt.path("frames.parquet")).set_index("name")
+    art = formats.read_table(rectify.path("frames.parquet")).set_index("name")["artifact"]
+    has_model = monodepth.figures.get("model_source", "none") != "none"
+    ev: dict[str, list] = {k: [] for k in DEPTH_METHODS}
+    point_err: list[np.ndarray] = []
+    for r in md.itertuples(index=False):
+        if not r.depth or (split.get("trained") and r.name not in val):
+            continue
+        intr = formats.read_json(Path(art[r.name]) / "intrinsics.json")["crop"]
+        K, w, h = np.asarray(intr["K"], np.float64), int(intr["width"]), int(intr["height"])
+        truth = _truth_depth(survey, r.name, K, w, h)
+        if truth is None:
+            continue
+        depth = formats.read_exr(monodepth.path(r.depth))
+        mask = formats.read_png(monodepth.path(r.mask)) > 0
+        mask = mask[..., 0] if mask.ndim == 3 else mask
+        alt = float(pg.loc[r.name, "dvl_altitude_m"]) if r.name in pg.index else float("nan")
+        ev["plane"].append(depth_metrics(_plane(survey, K, w, h, alt), truth))
+        ev["model"].append(depth_metrics(depth, truth, mask))
+        if has_model and np.isfinite(r.raw_scale):
+            raw = depth / r.raw_scale                     # written = raw × raw_scale inside the mask
+            ev["model_raw"].append(depth_metrics(raw, truth, mask))
+            if np.isfinite(r.anchor_scale):
+                ev["model_dvl_anchor"].append(depth_metrics(raw * r.anchor_scale, truth, mask))
+        if r.name in pg.index and bool(pg.loc[r.name, "ok"]):
+            z = np.load(pseudo_gt.path(pg.loc[r.name, "file"]))
+            ev["pseudo_gt"].append(depth_metrics(z["depth_m"], truth, z["mask"]))
+        both = mask & (truth > 0)
+        ray = np.linalg.norm(geo.pixel_rays(K, w, h), axis=-1)   # z-depth -> range along the ray
+        point_err.append((np.abs(depth - truth) * ray)[both])
+    figures: dict = {"eval_frames": len(ev["model"]),
+                     "frames": "held-out (validation split)" if split.get("trained") else "all (none trained on)"}
+    for k, lst in ev.items():
+        m = pooled(lst)
+        figures[f"absrel_{k}"] = round(m.absrel, 4) if m.pixels else None
+        figures[f"delta1_{k}"] = round(m.delta1, 4) if m.pixels else None
+    figures["absrel"] = figures["absrel_model"]
+    figures["delta1"] = figures["delta1_model"]
+    if figures["absrel_model"] is not None and figures["absrel_plane"]:
+        figures["absrel_gain_vs_plane"] = round(1.0 - figures["absrel_model"] / figures["absrel_plane"], 4)
+        if figures["absrel_model_raw"] is not None:
+            figures["absrel_gain_raw_vs_plane"] = round(1.0 - figures["absrel_model_raw"] / figures["absrel_plane"], 4)
+    if point_err:
+        figures["point_error_median_m"] = round(float(np.median(np.concatenate(point_err))), 4)
+    if not ev["model"]:
+        figures["eval"] = "n/a (no truth/depth for the evaluated frames)"
+    logger.info("evaluate_depth: %d frames; AbsRel model %s / pseudo-GT %s / DVL plane %s", figures["eval_frames"],
+                figures["absrel_model"], figures["absrel_pseudo_gt"], figures["absrel_plane"])
+    return figures
+
+
+def evaluation_depth(ctx, ingest, rectify, stages: dict) -> dict:
+    """Wiring: {"evaluate_depth"} from the monodepth stages' results (flows.stage.submit)."""
+    return {"evaluate_depth": submit(evaluate_depth, ctx, None, ingest=ingest, rectify=rectify,
+                                     pseudo_gt=stages["monodepth.pseudo_gt"], train=stages["monodepth.train"],
+                                     monodepth=stages["monodepth"])}

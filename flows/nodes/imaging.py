@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from flows.stage import stage
+from flows.stage import resolve, stage, submit, submit_map
 from stages import develop as dev_alg
 from stages import landmark as lm_alg
 from stages import rectify as rect_alg
@@ -206,42 +206,27 @@ def frame_plan(ingest: Manifest) -> FramePlan:
 
 
 def imaging(ctx, cfg_develop: DevelopSection, cfg_rectify: RectifySection, cfg_landmark: LandmarkSection,
-            ingest: Manifest, on_bad_frame: str = "skip") -> dict[str, Manifest]:
-    """Inside a Prefect flow: map the per-frame tasks over the frames, then aggregate.
+            ingest: Manifest, on_bad_frame: str = "skip") -> dict[str, Any]:
+    """Map the per-frame stages over the frames, then aggregate each (flows.stage.submit:
+    futures inside a Prefect flow, Manifests outside one).
 
-    Returns {"develop", "rectify", "landmark"} aggregate manifests. ``on_bad_frame`` is
+    Returns {"develop", "rectify", "landmark"} aggregates. ``on_bad_frame`` is
     cfg.run.on_bad_frame ("skip" | "fail")."""
     from flows.progress import track
 
+    ingest = resolve(ingest)
     plan = frame_plan(ingest)
     logger.info("imaging: %d frames", len(plan.names))
-    # map_cached: frames whose artifact exists are looked up here, without a Prefect task
-    dev_f = develop_frame.map_cached(ctx, cfg_develop, plan.names,
-                                     {"frame": plan.paths, "ext": plan.exts})
-    dev = track(dev_f, "develop")
-    out = {"develop": develop_aggregate.task(ctx, cfg_develop, ingest=ingest, frames=dev, on_bad_frame=on_bad_frame)}
-    rect_f = rectify_frame.map_cached(ctx, cfg_rectify, plan.names, {"developed": dev},
-                                      {"camera": plan.camera})
-    land_f = landmark_frame.map_cached(ctx, cfg_landmark, plan.names, {"rectified": rect_f},
-                                       {"landmark": plan.landmark})
+    # submit_map: frames whose artifact exists are looked up without a Prefect task
+    dev = track(submit_map(develop_frame, ctx, cfg_develop, plan.names,
+                           {"frame": plan.paths, "ext": plan.exts}), "develop")
+    out = {"develop": submit(develop_aggregate, ctx, cfg_develop, ingest=ingest, frames=dev,
+                             on_bad_frame=on_bad_frame)}
+    rect_f = submit_map(rectify_frame, ctx, cfg_rectify, plan.names, {"developed": dev}, {"camera": plan.camera})
+    land_f = submit_map(landmark_frame, ctx, cfg_landmark, plan.names, {"rectified": rect_f},
+                        {"landmark": plan.landmark})
     rect = track(rect_f, "rectify")
-    out["rectify"] = rectify_aggregate.task(ctx, cfg_rectify, ingest=ingest, frames=rect)
+    out["rectify"] = submit(rectify_aggregate, ctx, cfg_rectify, ingest=ingest, frames=rect)
     land = track(land_f, "landmark")
-    out["landmark"] = landmark_aggregate.task(ctx, cfg_landmark, ingest=ingest, frames=land)
-    return out
-
-
-def imaging_sync(ctx, cfg_develop: DevelopSection, cfg_rectify: RectifySection, cfg_landmark: LandmarkSection,
-                 ingest: Manifest, on_bad_frame: str = "skip") -> dict[str, Manifest]:
-    """The same DAG as :func:`imaging`, run in this thread without Prefect (tests, notebooks)."""
-    plan = frame_plan(ingest)
-    dev = [develop_frame.run(ctx, cfg_develop, item=n, frame=p, ext=e)
-           for n, p, e in zip(plan.names, plan.paths, plan.exts)]
-    out = {"develop": develop_aggregate.run(ctx, cfg_develop, ingest=ingest, frames=dev, on_bad_frame=on_bad_frame)}
-    rect = [rectify_frame.run(ctx, cfg_rectify, item=n, developed=d, camera=plan.camera)
-            for n, d in zip(plan.names, dev)]
-    out["rectify"] = rectify_aggregate.run(ctx, cfg_rectify, ingest=ingest, frames=rect)
-    land = [landmark_frame.run(ctx, cfg_landmark, item=n, rectified=r, landmark=plan.landmark)
-            for n, r in zip(plan.names, rect)]
-    out["landmark"] = landmark_aggregate.run(ctx, cfg_landmark, ingest=ingest, frames=land)
+    out["landmark"] = submit(landmark_aggregate, ctx, cfg_landmark, ingest=ingest, frames=land)
     return out

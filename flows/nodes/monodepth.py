@@ -1,6 +1,6 @@
 """monodepth nodes: reference cloud -> pseudo-GT -> fine-tuned metric Depth Anything -> depth maps.
 
-Three cached stages, wired by :func:`monodepth`:
+Three cached stages, wired by :func:`monodepth_stages`:
 
 - ``monodepth.pseudo_gt``  per rectified crop: sparse metric depth from the reference cloud and
   poses, densified (aligned relative model, or interpolation) -> ``pgt/<stem>.npz``; DVL
@@ -9,7 +9,10 @@ Three cached stages, wired by :func:`monodepth`:
   -> ``model/`` (save_pretrained), ``split.json``, ``history.parquet``.
 - ``monodepth``            metric depth of every crop -> ``depth/<stem>.exr`` (float32 m, 0 =
   invalid), ``mask/<stem>.png`` (255 = valid), ``frames.parquet`` (stamp_s, name, ok, reason,
-  depth, mask [paths relative to the artifact: ``manifest.path(row.depth)``], source); figures incl. held-out AbsRel / δ1 against truth/ when the survey has it.
+  depth, mask [paths relative to the artifact: ``manifest.path(row.depth)``], source, raw_scale
+  [written depth = model output × raw_scale; NaN without a metric model], anchor_scale [the DVL
+  anchor's scale, NaN where none]). It never reads truth/: the held-out AbsRel / δ1 against
+  truth/ are the ``evaluate_depth`` stage's (flows/nodes/evaluate.py).
 """
 from __future__ import annotations
 
@@ -20,13 +23,12 @@ import numpy as np
 import pandas as pd
 
 from flows.progress import Progress
-from flows.stage import stage
+from flows.stage import resolve, stage, submit
 from stages.geometry import T_from_xyz_quat
 from stages.monodepth import geometry as geo
 from stages.monodepth import model as mdl
 from stages.monodepth.config import MonodepthSection
 from stages.monodepth.errors import DepthError
-from stages.monodepth.metrics import depth_metrics, pooled
 from stages.monodepth.pseudo_gt import frame_pseudo_gt, frame_sparse, interpolate_altitude
 from stages.monodepth.reference import image_key, load_sparse, load_trajectory, pose_for_frame
 from stages.monodepth.train import finetune, split_frames
@@ -91,27 +93,20 @@ def _set_threads(cfg: MonodepthSection) -> None:
     torch.set_num_threads(cfg.torch_threads)
 
 
-def _truth_depth(survey: dict, name: str, K_crop: np.ndarray, w: int, h: int) -> np.ndarray | None:
-    """truth/depth/<stem>.npy (undistorted full pinhole view, K of survey.yaml) seen through the crop K."""
-    p = Path(survey["root"]) / "truth" / "depth" / f"{image_key(name)}.npy"
-    if not p.is_file():
-        return None
-    cam = survey["camera"]
-    K_full = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]])
-    return geo.resample_depth(np.load(p).astype(np.float32), K_full, K_crop, w, h)
-
-
 # -- stage 1: pseudo ground truth ------------------------------------------------------
 # Keyed on the fields it reads only: a fine-tuning or inference knob must not recompute
 # the pseudo ground truth (the whole monodepth section keyed it before).
 PSEUDO_GT_FIELDS = ("pseudo_gt", "relative_weights", "min_altitude_m", "min_depth_m",
                     "max_depth_m", "input_width", "min_sparse_points", "outlier_rel",
                     "interp_max_gap_frac", "align_inlier_rel", "align_ransac_iters",
-                    "align_huber_k", "seed")
+                    "align_huber_k", "seed", "torch_threads")
+# torch_threads keys every monodepth stage: torch's CPU kernels split their sums by thread,
+# so a relative model's output (align mode), fine-tuning and inference change in the last bits
+# with the thread count (measured: 1 vs 3 threads, depth 1e-6 m apart, gradients 1e-4). Its
+# default is the machine's cores, so another machine recomputes rather than mixing results.
 
 
-@stage("monodepth.pseudo_gt", version="1", config_fields=PSEUDO_GT_FIELDS,
-       config_unkeyed=("torch_threads",))
+@stage("monodepth.pseudo_gt", version="1", config_fields=PSEUDO_GT_FIELDS)
 def monodepth_pseudo_gt(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify: Manifest,
                         reference: Path | None = None, relative_dir: Path | None = None) -> dict:
     """``reference`` / ``relative_dir`` are passed only so their bytes key the cache."""
@@ -228,13 +223,9 @@ def _train_arrays(pgt: Manifest, rectify: Manifest, rows: pd.DataFrame, cfg: Mon
 # train_budget_s is a guard (training finishes identically or fails), so it keys nothing
 GUARD_FIELDS = ("train_budget_s",)
 KEYED_FIELDS = tuple(f for f in MonodepthSection.model_fields if f not in GUARD_FIELDS)
-# torch_threads (default: the machine's cores) is a performance knob: it keys neither
-# fine-tuning nor inference (tests/test_backbone_dag.py checks the model does not depend on it)
-MONODEPTH_UNKEYED = (*GUARD_FIELDS, "torch_threads")
-MONODEPTH_FIELDS = tuple(f for f in MonodepthSection.model_fields if f not in MONODEPTH_UNKEYED)
 
 
-@stage("monodepth.train", version="1", config_fields=MONODEPTH_FIELDS, config_unkeyed=MONODEPTH_UNKEYED)
+@stage("monodepth.train", version="1", config_fields=KEYED_FIELDS, config_unkeyed=GUARD_FIELDS)
 def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, rectify: Manifest,
                     weights_dir: Path | None = None, relative_dir: Path | None = None) -> dict:
     _set_threads(cfg)
@@ -287,8 +278,8 @@ def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, recti
     }
 
 
-# -- stage 3: inference + evaluation ----------------------------------------------------
-@stage("monodepth", version="1")
+# -- stage 3: inference (no truth/: held-out metrics are evaluate_depth's, flows/nodes/evaluate.py)
+@stage("monodepth", version="2", config_fields=KEYED_FIELDS, config_unkeyed=GUARD_FIELDS)
 def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify: Manifest, pseudo_gt: Manifest,
                     train: Manifest) -> dict:
     import time
@@ -297,8 +288,6 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
     survey = formats.read_json(ingest.path("survey.json"))
     frames = _rectified(rectify)
     pg = formats.read_table(pseudo_gt.path("frames.parquet")).set_index("name")
-    split = formats.read_json(train.path("split.json"))
-    val_names = set(split.get("val", []))
     model, rel, source = None, None, ""
     if train.path("model/config.json").is_file():
         model = mdl.load_folder(train.path("model"), "weights")
@@ -314,15 +303,14 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
         logger.warning("monodepth: %s", source)
     (out / "depth").mkdir()
     (out / "mask").mkdir()
-    rows, ev = [], {"plane": [], "pseudo_gt": [], "model": [], "model_raw": [], "model_dvl_anchor": []}
+    rows = []
     n_anchored = 0
-    point_err: list[np.ndarray] = []
     t_pred, n_pred = 0.0, 0
     with Progress(len(frames), "monodepth") as prog:
         for fr in frames.itertuples(index=False):
             prog.update(1)
             row = {"stamp_s": fr.stamp_s, "name": fr.name, "ok": False, "reason": "", "depth": "", "mask": "",
-                   "source": source}
+                   "source": source, "raw_scale": float("nan"), "anchor_scale": float("nan")}
             if not bool(fr.ok):
                 rows.append({**row, "reason": f"rectify: {fr.reason}"})
                 continue
@@ -336,16 +324,17 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
                 t_pred += time.perf_counter() - t0
                 n_pred += 1
             anchor = geo.dvl_footprint(K, w, h, _extrinsic(survey, "camera"), _extrinsic(survey, "dvl"), alt)
-            anchored = None
             if model is not None:
                 depth = out_raw
+                row["raw_scale"] = 1.0
                 if anchor is not None:
                     s = geo.anchor_scale(out_raw, anchor[0], anchor[1], cfg.dvl_anchor_radius_frac * w)
-                    anchored = (out_raw * s).astype(np.float32) if np.isfinite(s) else None
-                if cfg.dvl_anchor:
-                    if anchored is not None:
-                        depth = anchored
-                        n_anchored += 1
+                    if np.isfinite(s):
+                        row["anchor_scale"] = float(s)
+                        if cfg.dvl_anchor:
+                            depth = (out_raw * s).astype(np.float32)
+                            row["raw_scale"] = float(s)
+                            n_anchored += 1
             elif rel is not None:
                 # fallback: metric depth = s / disparity with s such that the median matches the DVL plane
                 disp = np.maximum(out_raw, 1e-6)
@@ -360,50 +349,17 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
             formats.write_png(out / "mask" / f"{stem}.png", (mask * 255).astype(np.uint8))
             rows.append({**row, "ok": bool(mask.any()), "reason": "" if mask.any() else "no valid depth",
                          "depth": f"depth/{stem}.exr", "mask": f"mask/{stem}.png"})
-            # held-out frames when this run trained; otherwise no frame of this survey was trained on
-            if fr.name in val_names or not split.get("trained"):
-                truth = _truth_depth(survey, fr.name, K, w, h)
-                if truth is not None:
-                    ev["plane"].append(depth_metrics(plane, truth))
-                    ev["model"].append(depth_metrics(depth, truth, mask))
-                    if model is not None:
-                        ev["model_raw"].append(depth_metrics(out_raw, truth, mask))
-                    if anchored is not None:
-                        ev["model_dvl_anchor"].append(depth_metrics(anchored, truth, mask))
-                    if fr.name in pg.index and bool(pg.loc[fr.name, "ok"]):
-                        z = np.load(pseudo_gt.path(pg.loc[fr.name, "file"]))
-                        ev["pseudo_gt"].append(depth_metrics(z["depth_m"], truth, z["mask"]))
-                    both = mask & (truth > 0)
-                    ray = np.linalg.norm(geo.pixel_rays(K, w, h), axis=-1)
-                    point_err.append((np.abs(depth - truth) * ray)[both])
     df = pd.DataFrame(rows)
     # figures keep the artifact's manifest small: aggregate numbers only
     formats.write_table(out / "frames.parquet", df)
     figures: dict = {"frames": int(len(df)), "frames_ok": int(df["ok"].sum()) if len(df) else 0,
                      "depth_source": source,
                      "model_source": source if model is not None else "none",
-                     "eval_frames": len(ev["model"]),
                      "dvl_anchor": bool(cfg.dvl_anchor and model is not None), "dvl_anchored_frames": n_anchored}
-    for k, lst in ev.items():
-        m = pooled(lst)
-        figures[f"absrel_{k}"] = round(m.absrel, 4) if m.pixels else None
-        figures[f"delta1_{k}"] = round(m.delta1, 4) if m.pixels else None
     if figures["dvl_anchor"]:
         figures["depth_source"] += f" + per-frame scale anchored to the DVL range ({n_anchored} frames)"
-    figures["absrel"] = figures["absrel_model"]
-    figures["delta1"] = figures["delta1_model"]
-    if figures["absrel_model"] is not None and figures["absrel_plane"]:
-        figures["absrel_gain_vs_plane"] = round(1.0 - figures["absrel_model"] / figures["absrel_plane"], 4)
-        if figures["absrel_model_raw"] is not None:
-            figures["absrel_gain_raw_vs_plane"] = round(1.0 - figures["absrel_model_raw"] / figures["absrel_plane"], 4)
-    if point_err:
-        figures["point_error_median_m"] = round(float(np.median(np.concatenate(point_err))), 4)
-    pgf = pseudo_gt.figures
-    figures["pseudo_gt_coverage"] = pgf.get("coverage_mean")
-    if not ev["model"]:
-        figures["eval"] = "n/a (no truth/depth in the survey or no held-out frames)"
-    logger.info("monodepth: %d depth maps (%s); held-out AbsRel model %s / pseudo-GT %s / DVL plane %s",
-                figures["frames_ok"], source, figures["absrel_model"], figures["absrel_pseudo_gt"], figures["absrel_plane"])
+    figures["pseudo_gt_coverage"] = pseudo_gt.figures.get("coverage_mean")
+    logger.info("monodepth: %d depth maps (%s)", figures["frames_ok"], source)
     # wall times: recorded beside the figures, never in the digest (flows/stage.py)
     figures["timings"] = {"frames_per_s": round(n_pred / t_pred, 3) if t_pred > 0 else None,
                           "train_s": train.timings.get("train_s")}
@@ -415,9 +371,10 @@ def _opt_path(p) -> Path | None:
     return Path(p) if p else None
 
 
-def monodepth(ctx, cfg_monodepth: MonodepthSection, ingest: Manifest, rectify: Manifest) -> Manifest:
-    """pseudo_gt -> train -> inference. Returns the ``monodepth`` manifest (depth/, mask/,
-    frames.parquet). Works both inside a Prefect flow (tasks) and without it (``.run``)."""
+def monodepth_stages(ctx, cfg_monodepth: MonodepthSection, ingest: Manifest, rectify: Manifest) -> dict:
+    """pseudo_gt -> train -> inference (flows.stage.submit: futures inside a Prefect flow,
+    Manifests outside one): {"monodepth.pseudo_gt", "monodepth.train", "monodepth"}."""
+    ingest = resolve(ingest)
     survey = formats.read_json(ingest.path("survey.json"))
     for field in ("weights", "relative_weights"):
         v = getattr(cfg_monodepth, field)
@@ -426,20 +383,15 @@ def monodepth(ctx, cfg_monodepth: MonodepthSection, ingest: Manifest, rectify: M
     ref = _opt_path(survey.get("reference_sparse"))
     rel = _opt_path(cfg_monodepth.relative_weights)
     wts = _opt_path(cfg_monodepth.weights)
-    call = _call()
-    pg = call(monodepth_pseudo_gt, ctx, cfg_monodepth, ingest=ingest, rectify=rectify, reference=ref, relative_dir=rel)
-    tr = call(monodepth_train, ctx, cfg_monodepth, pseudo_gt=pg, rectify=rectify, weights_dir=wts, relative_dir=rel)
-    return call(monodepth_infer, ctx, cfg_monodepth, ingest=ingest, rectify=rectify, pseudo_gt=pg, train=tr)
+    pg = submit(monodepth_pseudo_gt, ctx, cfg_monodepth, ingest=ingest, rectify=rectify, reference=ref,
+                relative_dir=rel)
+    tr = submit(monodepth_train, ctx, cfg_monodepth, pseudo_gt=pg, rectify=rectify, weights_dir=wts,
+                relative_dir=rel)
+    return {"monodepth.pseudo_gt": pg, "monodepth.train": tr,
+            "monodepth": submit(monodepth_infer, ctx, cfg_monodepth, ingest=ingest, rectify=rectify,
+                                pseudo_gt=pg, train=tr)}
 
 
-def _call():
-    """Inside a Prefect flow run: submit as tasks (states, logs, retries); otherwise run directly."""
-    try:
-        from prefect.context import FlowRunContext
-
-        in_flow = FlowRunContext.get() is not None
-    except Exception:  # pragma: no cover
-        in_flow = False
-    if in_flow:
-        return lambda spec, ctx, cfg, **kw: spec.task(ctx, cfg, **kw)
-    return lambda spec, ctx, cfg, **kw: spec.run(ctx, cfg, **kw)
+def monodepth(ctx, cfg_monodepth: MonodepthSection, ingest: Manifest, rectify: Manifest):
+    """The ``monodepth`` artifact (depth/, mask/, frames.parquet) of :func:`monodepth_stages`."""
+    return monodepth_stages(ctx, cfg_monodepth, ingest, rectify)["monodepth"]

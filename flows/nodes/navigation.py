@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from flows.stage import stage
+from flows.stage import stage, submit
 from stages import attitude as att_alg
 from stages import ekf as ekf_alg
 from stages import evaluate_trajectory as ev_alg
@@ -293,13 +293,11 @@ def plot_topdown(path: Path, xyz: dict[str, np.ndarray], against: str, title: st
 
 
 # -- wiring ----------------------------------------------------------------------------
-def navigation(ctx, cfg_attitude, cfg_ekf, cfg_graph, cfg_eval, ingest: Manifest, landmark: Manifest,
-               use_prefect: bool = True) -> dict[str, Manifest]:
-    """attitude -> ekf -> graph -> evaluate_trajectory. ``use_prefect=False`` runs synchronously (tests)."""
-    call = (lambda spec, cfg, **kw: spec.task(ctx, cfg, **kw)) if use_prefect else \
-        (lambda spec, cfg, **kw: spec.run(ctx, cfg, **kw))
-    a = call(attitude, cfg_attitude, ingest=ingest)
-    e = call(ekf, cfg_ekf, ingest=ingest, attitude=a)
-    g = call(graph, cfg_graph, ingest=ingest, ekf=e, landmark=landmark, attitude=a)
-    v = call(evaluate_trajectory, cfg_eval, ingest=ingest, ekf=e, graph=g)
+def navigation(ctx, cfg_attitude, cfg_ekf, cfg_graph, cfg_eval, ingest: Manifest, landmark: Manifest) -> dict:
+    """attitude -> ekf -> graph -> evaluate_trajectory (flows.stage.submit: futures inside
+    a Prefect flow, Manifests outside one; a failed stage skips the ones after it)."""
+    a = submit(attitude, ctx, cfg_attitude, ingest=ingest)
+    e = submit(ekf, ctx, cfg_ekf, ingest=ingest, attitude=a)
+    g = submit(graph, ctx, cfg_graph, ingest=ingest, ekf=e, landmark=landmark, attitude=a)
+    v = submit(evaluate_trajectory, ctx, cfg_eval, ingest=ingest, ekf=e, graph=g)
     return {"attitude": a, "ekf": e, "graph": g, "evaluate_trajectory": v}

@@ -5,7 +5,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from storage.config_base import Section
+from storage.config_base import Cores, Section, machine_cores
 
 
 class MonodepthSection(Section):
@@ -46,7 +46,7 @@ class MonodepthSection(Section):
     max_train_frames: int = Field(400, ge=1)  # training frames at most (evenly subsampled)
     flip_augment: bool = True  # random horizontal / vertical flips during training
     seed: int = 0  # training and RANSAC seed
-    torch_threads: int = Field(2, ge=1)  # CPU threads torch may use
+    torch_threads: Cores = Field(default_factory=machine_cores, ge=1)  # CPU threads torch may use; null / default: the machine's cores (it keys the monodepth stages: torch's sums change in the last bits with it)
 
     # -- DVL scale anchor (inference)
     dvl_anchor: bool = True  # scale each predicted map so its depth at the DVL beam's footprint equals the DVL range (the model's per-frame scale is its weakest part); frames without a DVL altitude keep the raw output
