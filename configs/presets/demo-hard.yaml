@@ -3,7 +3,8 @@
 # so the pose graph alone is off by about as much as on a real reef. ~190 frames at 640x360;
 # simulates in < 1 min and runs through navigation in minutes on 2 cores.
 # Every error field is documented (unit, datasheet / paper) in stages/simulate/config.py; the
-# values below are typical sizes, not worst cases. survey.yaml keeps the nominal calibration.
+# values below are the LARGEST PLAUSIBLE sizes (each at a datasheet limit or a real misconfiguration);
+# demo-typical has typical ones. survey.yaml keeps the nominal calibration.
 name: demo-hard-rosette
 scene:
   margin_m: 3.5
@@ -23,20 +24,20 @@ camera:
   distortion: [-0.12, 0.02, 0.0, 0.0, 0.0]
   rate_hz: 0.85
   clock_offset_s: 0.12            # nominal camera clock offset, in survey.yaml (issue 13: a non-zero one)
-  clock_offset_error_s: 0.02      # residual sync error: software-stamped camera
+  clock_offset_error_s: 0.05      # residual sync error: software-stamped camera (10-50 ms)
   stamp_jitter_s: 0.003
-  extrinsic_error_rpy_deg: [0.3, -0.4, 0.5]
+  extrinsic_error_rpy_deg: [0.5, -1.0, 1.0]   # CAD-drawing mount, never calibrated
   extrinsic_error_m: [0.01, -0.01, 0.015]
   focal_error: 0.004
   principal_point_error_px: [2.0, -1.5]
 imu:
-  gyro_scale_error: [0.005, -0.004, 0.008]   # within the ICM-20602's +-1 % tolerance
+  gyro_scale_error: [0.01, -0.01, 0.01]      # the ICM-20602's +-1 % tolerance
   gyro_bias_instability_radps: 4.85e-5       # 10 deg/h
 dvl:
   extrinsic: {translation: [-0.15, 0.0, -0.25], rotation_wxyz: [1.0, 0.0, 0.0, 0.0]}
   scale_error: 0.004
-  sound_speed_error: 0.003
-  misalignment_rpy_deg: [0.3, 0.5, 1.0]
+  sound_speed_error: 0.027        # DVL left at a fixed 1500 m/s in 28 C sea water (c = 1541 m/s)
+  misalignment_rpy_deg: [0.5, 1.0, 2.0]   # uncalibrated mount (Kinsey & Whitcomb 2007: 0.5-2 deg)
   bottom_lock_model: true
   outlier_fraction: 0.01
 reference:
