@@ -140,6 +140,49 @@ class _ErrorStateEKF(ExtendedKalmanFilter):
         pass
 
 
+# -- process and measurement models (tests/test_ekf_jacobians.py checks F and H numerically) --
+def nominal_step(R: np.ndarray, p: np.ndarray, v: np.ndarray, w_body: np.ndarray, dt: float):
+    """Nominal propagation over dt [s] with the bias-corrected rate w_body [3] rad/s and constant
+    v_body [3] m/s: R' = R Exp(w dt), p' = p + ½ (R + R') v dt (trapezoid). Returns (R', p')."""
+    R_new = R @ so3_exp(w_body * dt)
+    return R_new, p + 0.5 * (R + R_new) @ v * dt
+
+
+def error_transition(R: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
+    """F [NA, NA] of the error state over dt, first order (Solà 2017 §5.4.3 with the world-frame
+    attitude error R = Exp(δθ) R̂ and a constant-velocity model):
+    δθ' = δθ − R δb dt,  δp' = δp − [R v]× δθ dt + R δv dt;  δv, δb and the clone are kept."""
+    F = np.eye(NA)
+    F[0:3, 9:12] = -R * dt
+    F[3:6, 0:3] = -skew(R @ v) * dt
+    F[3:6, 6:9] = R * dt
+    return F
+
+
+def attitude_model(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gravity-up in the body, h = Rᵀ e_z [3], and H [3, NA]: Exp(δθ)ᵀ ≈ I − [δθ]× gives
+    ∂h/∂δθ = Rᵀ [e_z]×."""
+    H = np.zeros((3, NA))
+    H[:, 0:3] = R.T @ skew(E_Z)
+    return R[2].copy(), H
+
+
+def dvl_model(v: np.ndarray, w_body: np.ndarray, R_bd: np.ndarray, r_bd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity of the DVL point in the DVL frame, h = R_bdᵀ (v + ω × r_bd) [3] with ω = ω_m − b,
+    and H [3, NA]: ∂h/∂δv = R_bdᵀ, ∂h/∂δb = R_bdᵀ [r_bd]× (since −δb × r = r × δb)."""
+    H = np.zeros((3, NA))
+    H[:, 6:9] = R_bd.T
+    H[:, 9:12] = R_bd.T @ skew(r_bd)
+    return R_bd.T @ (v + np.cross(w_body, r_bd)), H
+
+
+def depth_model(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Depth below the surface, h = −p_z [1] (odom z up), and H [1, NA]."""
+    H = np.zeros((1, NA))
+    H[0, 5] = -1.0
+    return np.array([-p[2]]), H
+
+
 def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = None) -> EkfResult:
     """Run the filter over the IMU time base; poses at every camera stamp and IMU sample.
 
@@ -218,10 +261,7 @@ def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = N
         dt = t - t_cur
         if dt <= 0:
             return
-        w = omega - b
-        R_new = R @ so3_exp(w * dt)
-        p = p + 0.5 * (R + R_new) @ v * dt
-        R = R_new
+        R, p = nominal_step(R, p, v, omega - b, dt)
         t_cur = t
 
     def propagate_cov():
@@ -229,10 +269,7 @@ def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = N
         dt = t_cur - t_cov
         if dt <= 0:
             return
-        F = np.eye(NA)
-        F[0:3, 9:12] = -R * dt                   # δθ' = δθ − R δb dt
-        F[3:6, 0:3] = -skew(R @ v) * dt           # δp' = δp − [R v]× δθ dt + R δv dt
-        F[3:6, 6:9] = R * dt
+        F = error_transition(R, v, dt)
         Q = np.zeros((NA, NA))
         Q[0:3, 0:3] = I3 * (cfg.gyro_noise_density**2 * dt + cfg.gap_rotation_psd * dt * gap_active)
         Q[2, 2] += gap_yaw_psd * dt * gap_active     # world yaw: unseen turn, (σ_ω L)² over the gap
@@ -303,23 +340,16 @@ def run_ekf(inp: EkfInputs, cfg: EkfSection, T_odom_body0: np.ndarray | None = N
         propagate_cov()
         if k == 1:
             z = R_att[i][2]                     # R_attᵀ e_z: gravity-up in the body
-            h = R[2].copy()
-            H = np.zeros((3, NA))
-            H[:, 0:3] = R.T @ skew(E_Z)
+            h, H = attitude_model(R)
             gated_update(z, h, H, Rm_att, np.inf)
         elif k == 2:
-            w = omega - b
-            h = Rbd.T @ (v + np.cross(w, r_bd))
-            H = np.zeros((3, NA))
-            H[:, 6:9] = Rbd.T
-            H[:, 9:12] = Rbd.T @ skew(r_bd)      # ω = ω_m − b: ∂((ω_m − b) × r)/∂b = [r]×
+            h, H = dvl_model(v, omega - b, Rbd, r_bd)
             ok = gated_update(inp.dvl_vel[i], h, H, Rm_dvl, cfg.dvl_gate_chi2)
             used[2] += ok
             rejected[2] += not ok
         elif k == 3:
-            H = np.zeros((1, NA))
-            H[0, 5] = -1.0
-            ok = gated_update(np.array([inp.depth_m[i]]), np.array([-p[2]]), H, Rm_dep, cfg.depth_gate_chi2)
+            h, H = depth_model(p)
+            ok = gated_update(np.array([inp.depth_m[i]]), h, H, Rm_dep, cfg.depth_gate_chi2)
             used[3] += ok
             rejected[3] += not ok
         elif k == 4:
