@@ -70,6 +70,7 @@ ekf:                         # error-state EKF: attitude + DVL + depth -> T_odom
   initial_attitude_sigma_rad: 0.02   # [rad] prior std of the initial roll/pitch
   estimate_gyro_bias: false      # true: update the bias states | false: they only widen the covariance
   observability_constrained: true   # true: yaw + horizontal position never updated (unobservable; OC-EKF)
+  gap_yaw_rate_sigma_radps: 0.1     # [rad/s] std of the unseen yaw rate during an IMU gap (heading variance grows as (σ·L)² over a gap of L s)
 
 graph:                       # GTSAM pose graph (world = tag frame)
   robust_kernel: huber       # huber (paper) | geman_mcclure | cauchy | none, on the tag factors
@@ -95,6 +96,7 @@ graph:                       # GTSAM pose graph (world = tag frame)
   marginals: true            # marginal covariance of every pose
   yaw_drift_correction: true # fit the heading drift (z-gyro bias) to the tag sightings, remove it from the odometry
   yaw_drift_min_span_s: 30.0 # [s] detections must span this long to fit the drift
+  gap_turn_rate_walk: 0.01        # [rad/s/√s] random walk of the body rates across an IMU gap
 
 evaluate_trajectory:         # ATE (evo, Umeyama) + path length vs reference/ and truth/
   max_time_diff_s: 0.02      # [s] stamps closer than this are associated
@@ -138,3 +140,57 @@ monodepth:                     # metric depth: reference cloud -> pseudo-GT -> f
   dvl_anchor_radius_frac: 0.03      # window radius at the footprint, × crop width [px]
   no_reference:           dvl_scale # dvl_scale: relative depth scaled to the DVL altitude (a plane when no pretrained model); fail: raise
   min_altitude_m:         0.3       # [m] DVL altitudes below this are glitches and ignored
+
+rings:                       # frames grouped by horizontal distance from the tag (paper Sec. III-C)
+  ring_width_m:           1.0       # [m] ring width (the paper's public prototype: 1 m)
+  min_ring_frames:        4         # a ring with fewer usable frames joins the next outward ring
+  seed_min_frames:        8         # the seed ring grows outward until it has this many usable frames
+  heldout_every:          8         # every k-th frame (by stamp) is held out of mapping, only tracked; 0 = none
+
+splat:                       # the ReefMapGS loop: seed, ring-by-ring track / densify / map / factors, final pass
+  poses:                  graph     # initial poses: the pose graph, or the survey's reference
+  init:                   monodepth # seed Gaussians: metric depth maps, or the reference sparse cloud
+  schedule:               incremental # ring by ring, or plain 3DGS on all frames at once
+  reopt:                  true      # feed refined poses back into the graph and re-solve it
+  backend:                auto      # renderer backend (stages.render)
+  threads:                null      # torch threads; null = the machine's cores (the key records the count used)
+  seed:                   0         # RNG seed of frame sampling and initialisation
+  background:             [0.0, 0.0, 0.0] # render background colour (linear 0..1)
+  init_pixel_stride:      4         # [px] back-project every k-th pixel of a depth map
+  voxel_m:                0.02      # [m] voxel-downsampling of the back-projected points
+  init_opacity:           0.1       # initial opacity (3DGS: 0.1)
+  knn:                    3         # neighbours for the initial scale (3DGS distCUDA2: 3)
+  max_gaussians:          400000    # hard cap: densification stops adding beyond it
+  track_iterations:       100       # at most this many steps per frame (MonoGS: 100)
+  track_lr_rot:           0.003     # [rad] Adam lr of the rotation part (MonoGS: 0.003)
+  track_lr_trans:         0.001     # [m] Adam lr of the translation part (MonoGS: 0.001)
+  track_min_alpha:        0.95      # pixels whose rendered alpha is below this are ignored
+  track_min_pixels:       500       # fewer opaque pixels than this: no refinement (rejected)
+  track_downscale:        2         # track on images downscaled by this factor (speed)
+  track_converged:        0.0001    # stop when a step moves the pose by less than this [m, rad] (MonoGS)
+  track_max_step_m:       0.5       # [m] a correction larger than this is implausible: rejected
+  track_max_step_deg:     10.0      # [deg] a correction larger than this is implausible: rejected
+  densify_alpha:          0.5       # add Gaussians at pixels whose rendered alpha is below this
+  densify_pixel_stride:   4         # [px] candidate pixel grid
+  map_iterations_per_frame: 10       # mapping steps per new frame of a ring
+  map_min_iterations:     100       # at least this many mapping steps per ring
+  final_iterations_per_frame: 3      # splat.final: steps per mapped frame over all frames
+  lr_means:               0.00016   # × scene extent [m] (3DGS position_lr_init × spatial_lr_scale)
+  lr_log_scales:          0.005     # 3DGS scaling_lr
+  lr_opacity:             0.05      # 3DGS opacity_lr (0.05; gsplat 5e-2)
+  lr_colors:              0.0025    # 3DGS feature_lr on the SH DC coefficients
+  lambda_ssim:            0.2       # λ1 of paper Eq. 3 (3DGS lambda_dssim = 0.2)
+  lambda_depth_tv:        0.1       # λ2 of paper Eq. 3, edge-aware depth smoothness (Godard et al. 2017: 0.1)
+  densify_every:          100       # clone / split / prune every k mapping steps (3DGS densification_interval)
+  densify_grad:           0.0002    # NDC gradient threshold (3DGS densify_grad_threshold)
+  percent_dense:          0.01      # × extent: clone below, split above this scale (3DGS percent_dense)
+  prune_opacity:          0.005     # prune below this opacity (3DGS min_opacity 0.005)
+  prune_screen_frac:      0.15      # prune Gaussians larger than this fraction of the image (gsplat prune_scale2d)
+  opacity_reset_every:    3000      # reset opacities to 0.01 every k mapping steps (3DGS opacity_reset_interval)
+  sigma_3dgs_rot_rad:     0.01      # [rad] Σ_3DGS rotation std of a refined-pose prior
+  sigma_3dgs_m:           0.02      # [m] Σ_3DGS translation std of a refined-pose prior
+  reopt_factor:           2.0       # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
+
+evaluate_render:             # PSNR / SSIM / LPIPS of the final map
+  lpips_weights:          null      # local folder with LPIPS-VGG weights (vgg16 features + lpips linear layers); null = n/a
+  examples_per_ring:      2         # side-by-side PNGs (frame | render | error) per ring

@@ -19,6 +19,7 @@ from stages.develop import DevelopSection
 from stages.landmark import LandmarkSection
 from stages.monodepth.config import MonodepthSection
 from stages.rectify import RectifySection
+from stages.splat.config import EvaluateRenderSection, RingsSection, SplatSection
 from stages.ekf import EkfSection
 from stages.evaluate_trajectory import EvaluateTrajectorySection
 from stages.graph import GraphSection
@@ -86,6 +87,9 @@ class ReefMapConfig(Section):
     graph: GraphSection = GraphSection()
     evaluate_trajectory: EvaluateTrajectorySection = EvaluateTrajectorySection()
     monodepth: MonodepthSection = MonodepthSection()
+    rings: RingsSection = RingsSection()
+    splat: SplatSection = SplatSection()
+    evaluate_render: EvaluateRenderSection = EvaluateRenderSection()
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> ReefMapConfig:

@@ -1,0 +1,566 @@
+"""ReefMapGS loop nodes: rings -> splat.seed -> splat.ring (one per ring) -> splat (final pass).
+
+Artifacts:
+- rings: ``rings.parquet`` one row per graph pose: index, stamp_s, name, ring (-1 = unusable),
+  heldout, distance_m, sigma_pos_m, usable, reason, x..qz (the initial T_world_cam);
+  ``rings.json`` per-ring figures and the scene extent.
+- splat.seed / splat.ring (item ``ring-000``, ``ring-001``, ...): the loop's state after that
+  ring — ``map.npz`` (Gaussians, Adam moments, step), ``map.ply`` (standard 3DGS PLY),
+  ``graph_state.npz`` (the graph's current estimate [N, 4, 4], σ_pos, cov, the 3DGS pose
+  priors so far, re-solve count), ``poses.parquet`` (per frame: status seed | refined |
+  rejected | pending, the pose the map uses, the tracking figures), ``tracks.parquet``
+  (this ring's tracking results).
+- splat: the final map after a pass over every frame: ``map.ply``, ``map.npz``,
+  ``trajectory.parquet`` + ``trajectory.tum`` (the poses the map is built with),
+  ``trajectory_resolved.parquet`` + ``.tum`` (the graph with the 3DGS priors), ``ate.parquet``.
+
+Each ring iteration is keyed on the previous ring's artifact, the rings artifact, the
+upstream artifacts and the config, and it rebuilds everything it needs (the map, the
+optimiser, the graph with its priors and warm-start values) from those files: a run killed
+in ring k resumes at ring k and continues exactly as an uninterrupted run would.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import pandas as pd
+import torch
+
+from flows.progress import Progress
+from flows.stage import stage
+from stages import ekf as ekf_alg
+from stages import evaluate_trajectory as ev_alg
+from stages.geometry import T_from_xyz_quat, matrix_to_quat_wxyz
+from stages.graph import GraphSection
+from stages.splat import bridge
+from stages.splat.config import EvaluateRenderSection, RingsSection, SplatSection
+from stages.splat.frames import Frame
+from stages.splat.gaussians import GaussianMap, scene_extent
+from stages.splat.loop import inv, ring_iteration, seed_map
+from stages.splat.mapping import optimise
+from stages.splat.ply import to_ply_fields
+from stages.splat.rings import assign_rings, ring_table, should_resolve
+from storage import formats
+from storage.errors import StageError
+from storage.store import Manifest
+
+logger = logging.getLogger(__name__)
+POSE_COLS = ["x", "y", "z", "qw", "qx", "qy", "qz"]
+
+
+# -- helpers (I/O) ----------------------------------------------------------------------
+def _poses_of(df: pd.DataFrame) -> np.ndarray:
+    return T_from_xyz_quat(df[["x", "y", "z"]].to_numpy(float), df[["qw", "qx", "qy", "qz"]].to_numpy(float))
+
+
+def resolve_threads(cfg: SplatSection) -> int:
+    """torch threads of the splat stages: the config's, else this machine's cores. The count is
+    passed to the stages as a keyed input: the cpu kernels sum the pose gradient per thread,
+    so another count gives another float rounding (and another artifact)."""
+    if cfg.threads:
+        return int(cfg.threads)
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _backend(cfg: SplatSection) -> str:
+    return cfg.backend
+
+
+def _rectified(rectify: Manifest) -> pd.DataFrame:
+    return formats.read_table(rectify.path("frames.parquet")).set_index("name")
+
+
+def _depths(monodepth: Manifest) -> pd.DataFrame:
+    return formats.read_table(monodepth.path("frames.parquet")).set_index("name")
+
+
+def _reference_T_world_cam(survey: dict, names: np.ndarray, stamps: np.ndarray,
+                           T_graph: np.ndarray, max_diff_s: float) -> np.ndarray:
+    """Reference poses of the frames, moved into the tag frame by the SE(3) Umeyama fit of the
+    reference camera centres to the graph's (the reference may be in any world frame)."""
+    from evo.core.geometry import umeyama_alignment
+
+    from flows.nodes.navigation import _associate, reference_trajectories
+
+    refs = reference_trajectories(survey)
+    if "reference" not in refs:
+        raise StageError("splat.poses=reference, but the survey has no reference/trajectory.csv; "
+                         "use splat.poses=graph or add the reference trajectory")
+    path, df, offset = refs["reference"]
+    frames = pd.DataFrame({"name": names, "stamp_s": stamps})
+    a = _associate("reference", path, df, offset, frames, max_diff_s)
+    T_ref = _poses_of(df.iloc[a.ref_index])
+    R, t, _ = umeyama_alignment(T_ref[:, :3, 3].T, T_graph[a.frame_index, :3, 3].T, False)
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = R, t
+    out = np.full((len(names), 4, 4), np.nan)
+    out[a.frame_index] = A @ T_ref
+    return out
+
+
+# -- rings ------------------------------------------------------------------------------
+@stage("rings", version="1")
+def rings(out: Path, cfg: RingsSection, ingest: Manifest, graph: Manifest, rectify: Manifest,
+          monodepth: Manifest, poses: str, max_time_diff_s: float) -> dict:
+    survey = formats.read_json(ingest.path("survey.json"))
+    traj = formats.read_table(graph.path("trajectory.parquet"))
+    T = _poses_of(traj)
+    names = traj["name"].astype(str).to_numpy()
+    stamps = traj["stamp_s"].to_numpy(float)
+    if poses == "reference":
+        T = _reference_T_world_cam(survey, names, stamps, T, max_time_diff_s)
+    rect, dep = _rectified(rectify), _depths(monodepth)
+    usable, reason = [], []
+    for i, n in enumerate(names):
+        why = ""
+        if n not in rect.index or not bool(rect.loc[n, "ok"]):
+            why = "not rectified"
+        elif n not in dep.index or not bool(dep.loc[n, "ok"]):
+            why = "no depth map"
+        elif not np.isfinite(T[i]).all():
+            why = "no reference pose" if poses == "reference" else "no pose"
+        usable.append(why == "")
+        reason.append(why)
+    usable = np.asarray(usable)
+    if usable.sum() == 0:
+        raise StageError(f"rings: none of the {len(names)} frames is usable (rectified, with a depth map and a "
+                         f"pose); see the rectify and monodepth artifacts' frames.parquet")
+    r = assign_rings(np.where(np.isfinite(T), T, 0.0), usable, cfg.ring_width_m, cfg.min_ring_frames,
+                     cfg.seed_min_frames, cfg.heldout_every)
+    sigma = traj["sigma_pos_m"].to_numpy(float)
+    table = ring_table(r, sigma)
+    formats.write_table(out / "rings.parquet", pd.DataFrame({
+        "index": np.arange(len(names)), "stamp_s": stamps, "name": names, "ring": r.ring, "heldout": r.heldout,
+        "distance_m": r.distance_m, "sigma_pos_m": sigma, "usable": usable, "reason": reason,
+        **ekf_alg.pose_rows(np.where(np.isfinite(T), T, np.eye(4)))}))
+    extent = scene_extent(T[usable])
+    formats.write_json(out / "rings.json", {"rings": table, "extent_m": extent, "poses": poses})
+    seed_s = table[0]["mean_sigma_pos_m"] if table else None
+    others = [t["mean_sigma_pos_m"] for t in table[1:] if t["mean_sigma_pos_m"] is not None]
+    if seed_s is not None and others and seed_s > min(others):
+        logger.warning("rings: the seed ring's mean σ_pos %.4f m is not the lowest (%.4f m): the tag region is "
+                       "not the best-constrained one", seed_s, min(others))
+    logger.info("rings: %d rings of %.2f m, seed %d frames, %d held out, %d unusable", r.count, cfg.ring_width_m,
+                table[0]["frames"] if table else 0, int(r.heldout.sum()), int((~usable).sum()))
+    return {"rings": r.count, "seed_frames": table[0]["frames"] if table else 0,
+            "heldout_frames": int(r.heldout.sum()), "unusable_frames": int((~usable).sum()),
+            "extent_m": round(extent, 3), "per_ring": table}
+
+
+def _load_frames(rings_df: pd.DataFrame, rows: np.ndarray, rectify: Manifest, monodepth: Manifest) -> list[Frame]:
+    rect, dep = _rectified(rectify), _depths(monodepth)
+    frames = []
+    for i in rows:
+        row = rings_df.iloc[int(i)]
+        n = str(row["name"])
+        a = Path(rect.loc[n, "artifact"])
+        intr = formats.read_json(a / "intrinsics.json")["crop"]
+        rgb = formats.read_png(a / "crop.png")
+        scale = 65535.0 if rgb.dtype == np.uint16 else 255.0
+        depth = formats.read_exr(monodepth.path(dep.loc[n, "depth"]))
+        depth = np.asarray(depth, np.float32).reshape(rgb.shape[:2])
+        frames.append(Frame(int(row["index"]), n, float(row["stamp_s"]), int(row["ring"]), bool(row["heldout"]),
+                            torch.as_tensor(rgb.astype(np.float32) / scale), depth, np.asarray(intr["K"], np.float64)))
+    return frames
+
+
+# -- state between rings ----------------------------------------------------------------------
+class LoopState:
+    """What one ring hands the next (read from / written to a ring artifact)."""
+
+    def __init__(self, gmap: GaussianMap, step: int, estimate: np.ndarray, sigma_pos: np.ndarray, cov: np.ndarray,
+                 prior_index: np.ndarray, prior_T: np.ndarray, resolves: int, poses: pd.DataFrame):
+        self.gmap, self.step = gmap, step
+        self.estimate, self.sigma_pos, self.cov = estimate, sigma_pos, cov
+        self.prior_index, self.prior_T, self.resolves = prior_index, prior_T, resolves
+        self.poses = poses
+
+    @classmethod
+    def read(cls, m: Manifest) -> "LoopState":
+        gmap, extra = GaussianMap.from_npz(m.path("map.npz"))
+        g = np.load(m.path("graph_state.npz"))
+        return cls(gmap, int(extra["step"]), g["estimate"], g["sigma_pos"], g["cov"], g["prior_index"],
+                   g["prior_T"], int(g["resolves"]), formats.read_table(m.path("poses.parquet")))
+
+    def write(self, out: Path) -> None:
+        (out / "map.npz").write_bytes(self.gmap.to_npz_bytes({"step": np.asarray(self.step, np.int64)}))
+        formats.write_ply(out / "map.ply", to_ply_fields(self.gmap.arrays()))
+        with open(out / "graph_state.npz", "wb") as f:
+            np.savez(f, estimate=self.estimate, sigma_pos=self.sigma_pos, cov=self.cov,
+                     prior_index=self.prior_index.astype(np.int64), prior_T=self.prior_T,
+                     resolves=np.asarray(self.resolves, np.int64))
+        formats.write_table(out / "poses.parquet", self.poses)
+
+    def mapped_T(self) -> dict[str, np.ndarray]:
+        """name -> T_world_cam the map uses, for every frame mapped so far."""
+        p = self.poses[self.poses["status"] != "pending"]
+        T = _poses_of(p)
+        return dict(zip(p["name"].astype(str), T))
+
+
+def _initial_poses_table(rings_df: pd.DataFrame) -> pd.DataFrame:
+    n = len(rings_df)
+    return pd.DataFrame({
+        "index": rings_df["index"].to_numpy(), "name": rings_df["name"].astype(str).to_numpy(),
+        "stamp_s": rings_df["stamp_s"].to_numpy(), "ring": rings_df["ring"].to_numpy(),
+        "heldout": rings_df["heldout"].to_numpy(), "status": np.full(n, "pending", object),
+        **{c: rings_df[c].to_numpy(float) for c in POSE_COLS},
+        "correction_m": np.full(n, np.nan), "correction_deg": np.full(n, np.nan),
+        "loss_initial": np.full(n, np.nan), "loss_final": np.full(n, np.nan),
+        "iterations": np.zeros(n, np.int64), "reason": np.full(n, "", object)})
+
+
+def _set_pose(df: pd.DataFrame, rows: np.ndarray, T: np.ndarray) -> None:
+    xyz, q = T[:, :3, 3], matrix_to_quat_wxyz(T[:, :3, :3])
+    for j, c in enumerate(("x", "y", "z")):
+        df.loc[rows, c] = xyz[:, j]
+    for j, c in enumerate(("qw", "qx", "qy", "qz")):
+        df.loc[rows, c] = q[:, j]
+
+
+def _progress_fn(p: Progress):
+    return lambda k, **post: p.update(k, **post) if k else None
+
+
+# -- splat.seed ------------------------------------------------------------------------------
+@stage("splat.seed", version="1")
+def splat_seed(out: Path, cfg: SplatSection, rings: Manifest, graph: Manifest, rectify: Manifest,
+               monodepth: Manifest, ingest: Manifest, threads: int) -> dict:
+    torch.set_num_threads(threads)
+    rdf = formats.read_table(rings.path("rings.parquet"))
+    extent = float(formats.read_json(rings.path("rings.json"))["extent_m"])
+    traj = formats.read_table(graph.path("trajectory.parquet"))
+    cov = np.stack(traj["cov_6x6"].map(lambda c: np.asarray(c, float).reshape(6, 6)))
+    ring = rdf["ring"].to_numpy()
+    held = rdf["heldout"].to_numpy(bool)
+    if cfg.schedule == "batch":
+        rows = np.flatnonzero((ring >= 0) & ~held)
+    else:
+        rows = np.flatnonzero((ring == 0) & ~held)
+    frames = _load_frames(rdf, rows, rectify, monodepth)
+    for f in frames:
+        f.ring = 0 if cfg.schedule == "batch" else f.ring
+    T0 = _poses_of(rdf)
+    T_by_name = {f.name: T0[f.index] for f in frames}
+    points = _sfm_points(ingest, rdf, T0) if cfg.init == "sfm" else None
+    n_frames_total = int(((ring >= 0) & ~held).sum())
+    if cfg.schedule == "batch":
+        # the same number of steps the incremental schedule spends on all rings
+        steps = max(cfg.map_min_iterations, cfg.map_iterations_per_frame * n_frames_total)
+    else:
+        steps = max(cfg.map_min_iterations, cfg.map_iterations_per_frame * len(frames))
+    with Progress(steps, "splat.seed", unit="steps") as prog:
+        gmap, step, rep, n0 = seed_map(frames, T_by_name, cfg, extent, steps, _backend(cfg), points,
+                                       progress=_progress_fn(prog))
+    poses = _initial_poses_table(rdf)
+    done = rows if cfg.schedule == "incremental" else np.flatnonzero(ring >= 0)
+    poses.loc[done, "status"] = "seed"
+    state = LoopState(gmap, step, T0.copy(), traj["sigma_pos_m"].to_numpy(float), cov, np.zeros(0, np.int64),
+                      np.zeros((0, 4, 4)), 0, poses)
+    state.write(out)
+    logger.info("splat.seed: %d frames, %d Gaussians from %s -> %d after %d steps (L1 %.4f)", len(frames), n0,
+                cfg.init, gmap.num, rep.steps, rep.mean_l1)
+    return {"frames": len(frames), "gaussians_initial": n0, "gaussians": gmap.num, "steps": rep.steps,
+            "mean_l1": round(rep.mean_l1, 5), "cloned": rep.cloned, "split": rep.split, "pruned": rep.pruned,
+            "init": cfg.init, "schedule": cfg.schedule}
+
+
+def _sfm_points(ingest: Manifest, rdf: pd.DataFrame, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The reference sparse cloud in the tag frame: its images' camera centres fitted (SE(3)
+    Umeyama) to the frames' poses, colours from the COLMAP points."""
+    import pycolmap
+    from evo.core.geometry import umeyama_alignment
+
+    from stages.monodepth.reference import image_key
+
+    survey = formats.read_json(ingest.path("survey.json"))
+    sp = survey.get("reference_sparse")
+    if not sp:
+        raise StageError("splat.init=sfm needs the survey's reference/sparse COLMAP model; use splat.init=monodepth")
+    rec = pycolmap.Reconstruction(str(sp))
+    by_key = {image_key(n): i for i, n in enumerate(rdf["name"].astype(str))}
+    A, B = [], []
+    for _, im in rec.images.items():
+        i = by_key.get(image_key(im.name))
+        if i is None or not im.has_pose:
+            continue
+        Tcw = np.eye(4)
+        Tcw[:3, :] = np.asarray(im.cam_from_world().matrix())
+        A.append(inv(Tcw)[:3, 3])
+        B.append(T_world_cam[i, :3, 3])
+    if len(A) < 3:
+        raise StageError(f"splat.init=sfm: only {len(A)} images of {sp} match frames; cannot place the cloud")
+    R, t, _ = umeyama_alignment(np.array(A).T, np.array(B).T, False)
+    ids = sorted(rec.points3D)
+    xyz = np.array([rec.points3D[i].xyz for i in ids], np.float64).reshape(-1, 3)
+    rgb = np.array([rec.points3D[i].color for i in ids], np.float64).reshape(-1, 3) / 255.0
+    return xyz @ R.T + t, rgb
+
+
+# -- splat.ring -------------------------------------------------------------------------------
+@stage("splat.ring", version="1")
+def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ring: int, rectify: Manifest,
+               monodepth: Manifest, ingest: Manifest, ekf: Manifest, landmark: Manifest, attitude: Manifest,
+               graph_cfg: GraphSection, threads: int) -> dict:
+    torch.set_num_threads(threads)
+    rdf = formats.read_table(rings.path("rings.parquet"))
+    info = formats.read_json(rings.path("rings.json"))
+    extent = float(info["extent_m"])
+    st = LoopState.read(prev)
+    ring_of = rdf["ring"].to_numpy()
+    new_rows = np.flatnonzero(ring_of == ring)
+    mapped = st.poses[(st.poses["status"] != "pending") & ~st.poses["heldout"].to_numpy(bool)]
+    new_frames = _load_frames(rdf, new_rows, rectify, monodepth)
+    mapped_frames = _load_frames(rdf, mapped.index.to_numpy(), rectify, monodepth)
+    T_init = {f.name: st.estimate[f.index] for f in new_frames}
+    with Progress(len(new_frames), f"splat ring {ring}: track", unit="frames") as pt:
+        def prog(k, **post):
+            if post.get("stage") == "track":
+                pt.update(1)
+        steps = max(cfg.map_min_iterations, cfg.map_iterations_per_frame * sum(not f.heldout for f in new_frames))
+        with Progress(steps, f"splat ring {ring}: map", unit="steps") as pm:
+            def both(k, **post):
+                if post.get("stage") == "track":
+                    pt.update(1)
+                elif k:
+                    pm.update(k, **post)
+            res = ring_iteration(st.gmap, st.step, ring, new_frames, mapped_frames, T_init, st.mapped_T(), cfg,
+                                 extent, _backend(cfg), progress=both)
+    poses = st.poses.copy()
+    rows = np.array([f.index for f in new_frames], np.int64)
+    T_new = np.stack([res.T_world_cam[f.name] for f in new_frames]) if new_frames else np.zeros((0, 4, 4))
+    if len(rows):
+        _set_pose(poses, rows, T_new)
+    tracks = []
+    for f in new_frames:
+        r = res.tracks[f.name]
+        poses.loc[f.index, ["status", "reason"]] = ["refined" if r.accepted else "rejected", r.reason]
+        poses.loc[f.index, ["correction_m", "correction_deg", "loss_initial", "loss_final"]] = [
+            r.correction_m, r.correction_deg, r.loss_initial, r.loss_final]
+        poses.loc[f.index, "iterations"] = r.iterations
+        tracks.append({"name": f.name, "index": f.index, "heldout": f.heldout, "accepted": r.accepted,
+                       "reason": r.reason, "loss_initial": r.loss_initial, "loss_final": r.loss_final,
+                       "iterations": r.iterations, "pixels": r.pixels, "correction_m": r.correction_m,
+                       "correction_deg": r.correction_deg})
+    tdf = pd.DataFrame(tracks, columns=["name", "index", "heldout", "accepted", "reason", "loss_initial",
+                                        "loss_final", "iterations", "pixels", "correction_m", "correction_deg"])
+    # -- factors: accepted refined poses become Σ_3DGS priors; the re-solve rule (paper Sec. III-C)
+    acc = tdf[tdf["accepted"]] if len(tdf) else tdf
+    prior_index, prior_T = st.prior_index, st.prior_T
+    estimate, sigma, cov, resolves = st.estimate, st.sigma_pos, st.cov, st.resolves
+    seed_sigma = float(np.nanmean(sigma[ring_of == 0])) if (ring_of == 0).any() else float("nan")
+    frontier_sigma = float(np.nanmean(sigma[new_rows])) if len(new_rows) else float("nan")
+    resolved = False
+    if cfg.reopt and len(acc):
+        prior_index = np.concatenate([prior_index, acc["index"].to_numpy(np.int64)])
+        prior_T = np.concatenate([prior_T, np.stack([res.T_world_cam[n] for n in acc["name"]])])
+        if should_resolve(frontier_sigma, seed_sigma, cfg.reopt_factor):
+            estimate, sigma, cov = _resolve(graph_cfg, ingest, ekf, landmark, attitude, st.estimate, prior_index,
+                                            prior_T, cfg)
+            resolves += 1
+            resolved = True
+    state = LoopState(st.gmap, res.step, estimate, sigma, cov, prior_index, prior_T, resolves, poses)
+    state.write(out)
+    formats.write_table(out / "tracks.parquet", tdf)
+    n_acc = int(tdf["accepted"].sum()) if len(tdf) else 0
+    figs = {"ring": ring, "frames": len(new_frames), "heldout": int(sum(f.heldout for f in new_frames)),
+            "refined": n_acc, "rejected": int(len(tdf) - n_acc),
+            "mean_correction_m": round(float(acc["correction_m"].mean()), 5) if n_acc else None,
+            "mean_correction_deg": round(float(acc["correction_deg"].mean()), 4) if n_acc else None,
+            "added": res.added, "gaussians": st.gmap.num, "steps": res.report.steps,
+            "mean_l1": round(res.report.mean_l1, 5), "cloned": res.report.cloned, "split": res.report.split,
+            "pruned": res.report.pruned, "resolved": resolved, "frontier_sigma_pos_m": _r(frontier_sigma),
+            "seed_sigma_pos_m": _r(seed_sigma), "priors": int(len(prior_index))}
+    logger.info("splat ring %d: %d frames (%d refined, %d rejected), +%d Gaussians -> %d, %d steps, L1 %.4f%s",
+                ring, figs["frames"], figs["refined"], figs["rejected"], res.added, st.gmap.num, res.report.steps,
+                res.report.mean_l1, ", graph re-solved" if resolved else "")
+    return figs
+
+
+def _r(x: float, nd: int = 5):
+    return round(float(x), nd) if np.isfinite(x) else None
+
+
+def _resolve(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, landmark: Manifest, attitude: Manifest,
+             estimate: np.ndarray, prior_index: np.ndarray, prior_T: np.ndarray, cfg: SplatSection
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The graph rebuilt from its artifacts, every 3DGS prior so far (Σ_3DGS, paper Eq. 1-2),
+    warm-started from ``estimate``, solved with marginals."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    from flows.nodes.navigation import build_pose_graph
+
+    pg, _ = build_pose_graph(graph_cfg, ingest, ekf, landmark, attitude)
+    if pg.N != len(estimate):
+        raise StageError(f"splat: the graph has {pg.N} poses, the loop state {len(estimate)}; the graph artifact "
+                         "changed under the loop (recompute from the rings stage)")
+    pg.add_pose_priors(prior_index, prior_T, bridge.sigma3dgs(cfg.sigma_3dgs_rot_rad, cfg.sigma_3dgs_m))
+    v = gtsam.Values()
+    for i in range(pg.N):
+        v.insert(X(i), gtsam.Pose3(np.asarray(estimate[i], np.float64)))
+    v.insert(L(0), gtsam.Pose3())
+    pg.estimate = v
+    sol = pg.solve(warm_start=True, marginals=True)
+    return sol.T_world_cam, sol.sigma_pos_m, sol.cov
+
+
+# -- splat (final pass) -------------------------------------------------------------------------
+@stage("splat", version="1")
+def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, rectify: Manifest,
+                monodepth: Manifest, ingest: Manifest, ring_artifacts: list, threads: int,
+                max_time_diff_s: float) -> dict:
+    torch.set_num_threads(threads)
+    rdf = formats.read_table(rings.path("rings.parquet"))
+    extent = float(formats.read_json(rings.path("rings.json"))["extent_m"])
+    st = LoopState.read(last)
+    ring_figures = [m.figures for m in ring_artifacts]
+    poses = st.poses.copy()
+    # frames the loop never reached keep the graph's latest estimate
+    pend = poses.index[poses["status"] == "pending"].to_numpy()
+    if len(pend):
+        _set_pose(poses, pend, st.estimate[pend])
+    T_final = _poses_of(poses)
+    mapped = poses[(poses["status"] != "pending") & ~poses["heldout"].to_numpy(bool)]
+    frames = _load_frames(rdf, mapped.index.to_numpy(), rectify, monodepth)
+    steps = cfg.final_iterations_per_frame * len(frames)
+    from stages.splat.loop import map_params
+
+    bg = torch.tensor(cfg.background, dtype=torch.float32)
+    with Progress(max(steps, 1), "splat final pass", unit="steps") as prog:
+        step, rep = optimise(st.gmap, frames, {f.name: inv(T_final[f.index]) for f in frames}, steps,
+                             map_params(cfg, extent, _backend(cfg)), np.random.default_rng([cfg.seed, 10**6]),
+                             st.step, bg, progress=_progress_fn(prog))
+    (out / "map.npz").write_bytes(st.gmap.to_npz_bytes({"step": np.asarray(step, np.int64)}))
+    formats.write_ply(out / "map.ply", to_ply_fields(st.gmap.arrays()))
+    traj = pd.DataFrame({"stamp_s": poses["stamp_s"], "name": poses["name"], "status": poses["status"],
+                         "ring": poses["ring"], "heldout": poses["heldout"], **{c: poses[c] for c in POSE_COLS}})
+    formats.write_table(out / "trajectory.parquet", traj)
+    _write_tum(out / "trajectory.tum", poses["stamp_s"].to_numpy(float), T_final)
+    resolved = pd.DataFrame({"stamp_s": poses["stamp_s"], "name": poses["name"],
+                             **ekf_alg.pose_rows(st.estimate), "sigma_pos_m": st.sigma_pos})
+    formats.write_table(out / "trajectory_resolved.parquet", resolved)
+    _write_tum(out / "trajectory_resolved.tum", poses["stamp_s"].to_numpy(float), st.estimate)
+    survey = formats.read_json(ingest.path("survey.json"))
+    ate_rows = trajectory_ate(survey, poses["name"].astype(str).to_numpy(), poses["stamp_s"].to_numpy(float),
+                              {"splat": T_final, "splat_resolved": st.estimate}, max_time_diff_s)
+    formats.write_table(out / "ate.parquet", pd.DataFrame(ate_rows, columns=["method", "against", "ate_m", "matched"]))
+    acc = poses[poses["status"] == "refined"]
+    figs = {"rings_done": (1 + len(ring_figures)) if cfg.schedule == "incremental" else 0, "reopt_count": st.resolves,
+            "frames_refined": int(len(acc)), "frames_rejected": int((poses["status"] == "rejected").sum()),
+            "mean_correction_m": _r(acc["correction_m"].mean()) if len(acc) else None,
+            "mean_correction_deg": _r(acc["correction_deg"].mean(), 4) if len(acc) else None,
+            "gaussians": st.gmap.num, "final_steps": rep.steps, "final_mean_l1": _r(rep.mean_l1),
+            "priors": int(len(st.prior_index)), "schedule": cfg.schedule, "reopt": cfg.reopt, "poses": cfg.poses,
+            "init": cfg.init, "per_ring": ring_figures}
+    for r in ate_rows:
+        suffix = "" if r["against"] == "reference" else "_truth"
+        key = "ate" if r["method"] == "splat" else "ate_resolved"
+        figs[f"{key}{suffix}_m"] = round(r["ate_m"], 4)
+    for k in ("ate_m", "ate_truth_m"):
+        figs.setdefault(k, None)
+    logger.info("splat: %d rings, %d refined / %d rejected, %d re-solves, %d Gaussians, ATE %s m (truth %s m)",
+                figs["rings_done"], figs["frames_refined"], figs["frames_rejected"], figs["reopt_count"],
+                figs["gaussians"], figs["ate_m"], figs["ate_truth_m"])
+    return figs
+
+
+def _write_tum(path: Path, stamp_s: np.ndarray, T: np.ndarray) -> None:
+    """TUM text: stamp tx ty tz qx qy qz qw (Sturm et al. 2012; evo's ``tum`` format)."""
+    q = matrix_to_quat_wxyz(T[:, :3, :3])
+    with open(path, "w") as f:
+        for s, t, qq in zip(stamp_s, T[:, :3, 3], q):
+            f.write(f"{s:.9f} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} {qq[1]:.9f} {qq[2]:.9f} {qq[3]:.9f} {qq[0]:.9f}\n")
+
+
+def trajectory_ate(survey: dict, names: np.ndarray, stamps: np.ndarray, estimates: dict[str, np.ndarray],
+                   max_diff_s: float) -> list[dict]:
+    """ATE RMSE (SE(3) Umeyama, evo; as graph.ate_m) of each estimate [N, 4, 4] against the
+    survey's reference and truth trajectories (the evaluate_trajectory association)."""
+    from flows.nodes.navigation import _associate, reference_trajectories
+
+    frames = pd.DataFrame({"name": names, "stamp_s": stamps})
+    rows = []
+    for against, (path, df, offset) in reference_trajectories(survey).items():
+        a = _associate(against, path, df, offset, frames, max_diff_s)
+        ref = ev_alg.Traj(stamps[a.frame_index], df[["x", "y", "z"]].to_numpy(float)[a.ref_index],
+                          df[["qw", "qx", "qy", "qz"]].to_numpy(float)[a.ref_index])
+        for method, T in estimates.items():
+            Tm = T[a.frame_index]
+            r = ev_alg.ate(ev_alg.Traj(stamps[a.frame_index], Tm[:, :3, 3], matrix_to_quat_wxyz(Tm[:, :3, :3])),
+                           ref, "se3", max_diff_s)
+            rows.append({"method": method, "against": against, "ate_m": r.ate_rmse_m, "matched": r.matched})
+    return rows
+
+
+# -- wiring --------------------------------------------------------------------------------------
+def ring_items(n: int) -> list[str]:
+    return [f"ring-{k:03d}" for k in range(n)]
+
+
+# -- evaluate_render --------------------------------------------------------------------------
+@stage("evaluate_render", version="1")
+def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, rings: Manifest, rectify: Manifest,
+                    monodepth: Manifest, background: tuple, backend: str, threads: int,
+                    lpips_dir: Optional[Path] = None) -> dict:
+    """PSNR / SSIM (/ LPIPS) of the final map rendered at the final poses, on the frames the
+    map was trained on (as the paper) and on the held-out frames (tracked only)."""
+    from stages.render import render
+    from stages.splat.losses import psnr, ssim
+
+    torch.set_num_threads(threads)
+    rdf = formats.read_table(rings.path("rings.parquet"))
+    traj = formats.read_table(splat.path("trajectory.parquet"))
+    T = _poses_of(traj)
+    gmap, _ = GaussianMap.from_npz(splat.path("map.npz"))
+    g = gmap.detached()
+    lp, lp_reason = None, "n/a (no evaluate_render.lpips_weights folder: LPIPS needs pretrained VGG weights)"
+    if lpips_dir is not None:
+        from stages.splat.lpips import load_lpips
+
+        lp, lp_reason = load_lpips(lpips_dir), ""
+    rows_eval = np.flatnonzero(rdf["ring"].to_numpy() >= 0)
+    frames = _load_frames(rdf, rows_eval, rectify, monodepth)
+    bg = torch.tensor(background, dtype=torch.float32)
+    (out / "examples").mkdir()
+    shown: dict[int, int] = {}
+    rows = []
+    with Progress(len(frames), "evaluate_render") as prog:
+        for f in frames:
+            with torch.no_grad():
+                r = render(g, f.camera, torch.as_tensor(inv(T[f.index]), dtype=torch.float32), bg, backend=backend)
+                pred = r.color.clamp(0, 1)
+                row = {"name": f.name, "ring": f.ring, "heldout": f.heldout, "psnr_db": psnr(pred, f.rgb),
+                       "ssim": float(ssim(pred, f.rgb)), "lpips": float(lp(pred, f.rgb)) if lp is not None else np.nan,
+                       "coverage": float((r.alpha > 0.5).float().mean())}
+            rows.append(row)
+            if shown.get(f.ring, 0) < cfg.examples_per_ring:
+                shown[f.ring] = shown.get(f.ring, 0) + 1
+                err = (pred - f.rgb).abs().mean(-1, keepdim=True).expand(-1, -1, 3).clamp(0, 1)
+                img = torch.cat([f.rgb, pred, err / max(float(err.max()), 1e-6)], 1)
+                formats.write_png(out / "examples" / f"ring{f.ring:03d}_{Path(f.name).stem}.png",
+                                  (img.numpy() * 255 + 0.5).astype(np.uint8))
+            prog.update(1)
+    df = pd.DataFrame(rows, columns=["name", "ring", "heldout", "psnr_db", "ssim", "lpips", "coverage"])
+    formats.write_table(out / "frames.parquet", df)
+    tr, ho = df[~df["heldout"]], df[df["heldout"]]
+
+    def mean(s):
+        return round(float(s.mean()), 4) if len(s) and np.isfinite(s).all() else None
+
+    figs = {"frames": int(len(tr)), "heldout_frames": int(len(ho)),
+            "psnr_db": mean(tr["psnr_db"]), "ssim": mean(tr["ssim"]),
+            "lpips": mean(tr["lpips"]) if lp is not None else lp_reason,
+            "psnr_heldout_db": mean(ho["psnr_db"]), "ssim_heldout": mean(ho["ssim"]),
+            "lpips_heldout": mean(ho["lpips"]) if lp is not None else lp_reason,
+            "coverage": mean(df["coverage"])}
+    if not len(ho):
+        figs["psnr_heldout_db"] = figs["ssim_heldout"] = "n/a (no held-out frames: rings.heldout_every is 0)"
+    logger.info("evaluate_render: PSNR %s dB / SSIM %s on %d training frames, %s dB / %s on %d held-out",
+                figs["psnr_db"], figs["ssim"], figs["frames"], figs["psnr_heldout_db"], figs["ssim_heldout"],
+                figs["heldout_frames"])
+    return figs

@@ -1,0 +1,91 @@
+"""Config sections of the ReefMapGS loop: rings, splat (seed, ring loop, final pass) and
+evaluate_render (DESIGN.md "The stages and their artifacts"; paper Sec. III-C).
+
+Defaults follow the sources named beside each field: the 3DGS reference trainer (Kerbl et
+al. 2023, graphdeco-inria/gaussian-splatting ``arguments/__init__.py``), gsplat's
+``DefaultStrategy``, MonoGS' tracking (Matsuki et al. 2024, ``configs/mono``) and the
+ReefMapGS paper (ring-by-ring loop, Eq. 1-3, the 2x uncertainty rule).
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from storage.config_base import Section
+
+
+class RingsSection(Section):
+    """Frames grouped into rings by horizontal distance of their pose from the tag."""
+
+    ring_width_m: float = Field(1.0, gt=0)         # [m] ring width (the paper's public prototype: 1 m)
+    min_ring_frames: int = Field(4, ge=1)          # a ring with fewer usable frames joins the next outward ring
+    seed_min_frames: int = Field(8, ge=1)          # the seed ring grows outward until it has this many usable frames
+    heldout_every: int = Field(8, ge=0)            # every k-th frame (by stamp) is held out of mapping, only tracked; 0 = none
+
+
+class SplatSection(Section):
+    """Incremental 3DGS with pose refinement and 3DGS pose factors (paper Sec. III-C)."""
+
+    # -- the Table II switches (one run each; they share every upstream artifact)
+    poses: Literal["graph", "reference"] = "graph"          # initial poses: the pose graph, or the survey's reference
+    init: Literal["monodepth", "sfm"] = "monodepth"         # seed Gaussians: metric depth maps, or the reference sparse cloud
+    schedule: Literal["incremental", "batch"] = "incremental"  # ring by ring, or plain 3DGS on all frames at once
+    reopt: bool = True                                       # feed refined poses back into the graph and re-solve it
+
+    # -- numerics and execution (keyed: the cpu kernels' pose-gradient reduction is per thread)
+    backend: Literal["auto", "cpu", "reference", "gsplat"] = "auto"  # renderer backend (stages.render)
+    threads: int | None = Field(None, ge=1, le=512)         # torch threads; null = the machine's cores (the key records the count used)
+    seed: int = 0                                            # RNG seed of frame sampling and initialisation
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)  # render background colour (linear 0..1)
+
+    # -- initialisation from metric depth (3DGS init: kNN scale, low opacity)
+    init_pixel_stride: int = Field(4, ge=1)        # [px] back-project every k-th pixel of a depth map
+    voxel_m: float = Field(0.02, gt=0)             # [m] voxel-downsampling of the back-projected points
+    init_opacity: float = Field(0.1, gt=0, lt=1)   # initial opacity (3DGS: 0.1)
+    knn: int = Field(3, ge=1)                      # neighbours for the initial scale (3DGS distCUDA2: 3)
+    max_gaussians: int = Field(400_000, ge=1000)   # hard cap: densification stops adding beyond it
+
+    # -- tracking (MonoGS-style: Adam on the se(3) increment, photometric L1 on opaque pixels)
+    track_iterations: int = Field(100, ge=1)       # at most this many steps per frame (MonoGS: 100)
+    track_lr_rot: float = Field(3e-3, gt=0)        # [rad] Adam lr of the rotation part (MonoGS: 0.003)
+    track_lr_trans: float = Field(1e-3, gt=0)      # [m] Adam lr of the translation part (MonoGS: 0.001)
+    track_min_alpha: float = Field(0.95, gt=0, lt=1)  # pixels whose rendered alpha is below this are ignored
+    track_min_pixels: int = Field(500, ge=1)       # fewer opaque pixels than this: no refinement (rejected)
+    track_downscale: int = Field(2, ge=1, le=8)    # track on images downscaled by this factor (speed)
+    track_converged: float = Field(1e-4, gt=0)     # stop when a step moves the pose by less than this [m, rad] (MonoGS)
+    track_max_step_m: float = Field(0.5, gt=0)     # [m] a correction larger than this is implausible: rejected
+    track_max_step_deg: float = Field(10.0, gt=0)  # [deg] a correction larger than this is implausible: rejected
+
+    # -- densification from depth where the map is empty
+    densify_alpha: float = Field(0.5, gt=0, lt=1)  # add Gaussians at pixels whose rendered alpha is below this
+    densify_pixel_stride: int = Field(4, ge=1)     # [px] candidate pixel grid
+
+    # -- mapping (3DGS learning rates and adaptive density control)
+    map_iterations_per_frame: int = Field(10, ge=1)   # mapping steps per new frame of a ring
+    map_min_iterations: int = Field(100, ge=1)        # at least this many mapping steps per ring
+    final_iterations_per_frame: int = Field(3, ge=0)  # splat.final: steps per mapped frame over all frames
+    lr_means: float = Field(1.6e-4, gt=0)         # × scene extent [m] (3DGS position_lr_init × spatial_lr_scale)
+    lr_log_scales: float = Field(5e-3, gt=0)      # 3DGS scaling_lr
+    lr_opacity: float = Field(5e-2, gt=0)         # 3DGS opacity_lr (0.05; gsplat 5e-2)
+    lr_colors: float = Field(2.5e-3, gt=0)        # 3DGS feature_lr on the SH DC coefficients
+    lambda_ssim: float = Field(0.2, ge=0, le=1)   # λ1 of paper Eq. 3 (3DGS lambda_dssim = 0.2)
+    lambda_depth_tv: float = Field(0.1, ge=0)     # λ2 of paper Eq. 3, edge-aware depth smoothness (Godard et al. 2017: 0.1)
+    densify_every: int = Field(100, ge=1)         # clone / split / prune every k mapping steps (3DGS densification_interval)
+    densify_grad: float = Field(2e-4, gt=0)       # NDC gradient threshold (3DGS densify_grad_threshold)
+    percent_dense: float = Field(0.01, gt=0)      # × extent: clone below, split above this scale (3DGS percent_dense)
+    prune_opacity: float = Field(0.005, gt=0)     # prune below this opacity (3DGS min_opacity 0.005)
+    prune_screen_frac: float = Field(0.15, gt=0)  # prune Gaussians larger than this fraction of the image (gsplat prune_scale2d)
+    opacity_reset_every: int = Field(3000, ge=1)  # reset opacities to 0.01 every k mapping steps (3DGS opacity_reset_interval)
+
+    # -- 3DGS pose factors and the re-solve rule (paper Eq. 1-2, Sec. III-C)
+    sigma_3dgs_rot_rad: float = Field(0.01, gt=0)  # [rad] Σ_3DGS rotation std of a refined-pose prior
+    sigma_3dgs_m: float = Field(0.02, gt=0)        # [m] Σ_3DGS translation std of a refined-pose prior
+    reopt_factor: float = Field(2.0, gt=0)         # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
+
+
+class EvaluateRenderSection(Section):
+    """PSNR / SSIM / LPIPS of the final map on training and held-out frames."""
+
+    lpips_weights: str | None = None   # local folder with LPIPS-VGG weights (vgg16 features + lpips linear layers); null = n/a
+    examples_per_ring: int = Field(2, ge=0)  # side-by-side PNGs (frame | render | error) per ring

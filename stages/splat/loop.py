@@ -1,0 +1,119 @@
+"""One seed and one ring iteration of the ReefMapGS loop (paper Sec. III-C), pure: frames,
+poses and the map in, the map and the refined poses out. The node module
+(:mod:`flows.nodes.splat`) reads and writes the artifacts around these and does the graph
+side (3DGS pose factors, the re-solve rule).
+
+ring iteration k:
+  1. track every frame of ring k against the map, from its current graph pose;
+  2. grow the map from metric depth where it is empty, at the refined poses;
+  3. optimise the map over every mapped frame so far, sampling rings evenly;
+(4. factors and 5. checkpoint are the node's.)
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .config import SplatSection
+from .frames import Frame
+from .gaussians import GaussianMap, LearningRates, init_arrays, voxel_downsample
+from .mapping import MapParams, MapReport, grow_from_depth, optimise
+from .track import TrackParams, TrackResult, track_frame
+
+logger = logging.getLogger(__name__)
+
+
+def map_params(sp: SplatSection, extent: float, backend: str) -> MapParams:
+    return MapParams(sp.lambda_ssim, sp.lambda_depth_tv, sp.densify_every, sp.densify_grad, sp.percent_dense,
+                     sp.prune_opacity, sp.prune_screen_frac, sp.opacity_reset_every, sp.max_gaussians, extent,
+                     backend)
+
+
+def track_params(sp: SplatSection, backend: str) -> TrackParams:
+    return TrackParams(sp.track_iterations, sp.track_lr_rot, sp.track_lr_trans, sp.track_min_alpha,
+                       sp.track_min_pixels, sp.track_downscale, sp.track_converged, sp.track_max_step_m,
+                       sp.track_max_step_deg, backend)
+
+
+def learning_rates(sp: SplatSection, extent: float) -> LearningRates:
+    # 3DGS scales the position lr by the scene extent (spatial_lr_scale = cameras_extent)
+    return LearningRates(sp.lr_means * extent, sp.lr_log_scales, sp.lr_opacity, sp.lr_colors)
+
+
+def inv(T: np.ndarray) -> np.ndarray:
+    return np.linalg.inv(np.asarray(T, np.float64))
+
+
+def seed_map(frames: Sequence[Frame], T_world_cam: dict[str, np.ndarray], sp: SplatSection, extent: float,
+             steps: int, backend: str, points: Optional[tuple[np.ndarray, np.ndarray]] = None,
+             progress: Optional[Callable] = None) -> tuple[GaussianMap, int, MapReport, int]:
+    """Gaussians from the metric depth of ``frames`` (or ``points`` = (xyz [M, 3], rgb [M, 3]),
+    the reference cloud for ``init: sfm``), voxel-downsampled, kNN scale, low opacity;
+    then ``steps`` mapping steps on those frames. Returns (map, global step, report, initial count)."""
+    if points is None:
+        P, C = [], []
+        for f in frames:
+            p, c = f.backproject(T_world_cam[f.name], sp.init_pixel_stride)
+            P.append(p)
+            C.append(c)
+        pts = np.concatenate(P) if P else np.zeros((0, 3))
+        col = np.concatenate(C) if C else np.zeros((0, 3))
+    else:
+        pts, col = points
+    pts, col = voxel_downsample(pts, col, sp.voxel_m)
+    if len(pts) > sp.max_gaussians:
+        keep = np.random.default_rng(sp.seed).choice(len(pts), sp.max_gaussians, replace=False)
+        pts, col = pts[np.sort(keep)], col[np.sort(keep)]
+    gmap = GaussianMap(init_arrays(pts, col, sp.init_opacity, sp.knn), learning_rates(sp, extent))
+    n0 = gmap.num
+    bg = torch.tensor(sp.background, dtype=torch.float32)
+    rng = np.random.default_rng([sp.seed, 0])
+    step, rep = optimise(gmap, frames, {f.name: inv(T_world_cam[f.name]) for f in frames}, steps,
+                         map_params(sp, extent, backend), rng, 0, bg, progress=progress)
+    return gmap, step, rep, n0
+
+
+@dataclass
+class RingOutcome:
+    tracks: dict[str, TrackResult] = field(default_factory=dict)   # frame name -> result
+    T_world_cam: dict[str, np.ndarray] = field(default_factory=dict)  # the poses the ring's frames are mapped at
+    added: int = 0
+    step: int = 0
+    report: MapReport = field(default_factory=MapReport)
+
+
+def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence[Frame],
+                   mapped_frames: Sequence[Frame], T_world_cam_init: dict[str, np.ndarray],
+                   T_world_cam_mapped: dict[str, np.ndarray], sp: SplatSection, extent: float, backend: str,
+                   progress: Optional[Callable] = None) -> RingOutcome:
+    """Track, grow and map for one ring. ``new_frames``: the ring's frames (held-out ones
+    are tracked only); ``mapped_frames``: the frames of earlier rings, mapped at
+    ``T_world_cam_mapped``; ``T_world_cam_init``: the current graph pose of each new frame."""
+    bg = torch.tensor(sp.background, dtype=torch.float32)
+    tp = track_params(sp, backend)
+    out = RingOutcome()
+    g = gmap.detached()
+    for f in new_frames:
+        r = track_frame(g, f.camera, inv(T_world_cam_init[f.name]), f.rgb, bg, tp)
+        out.tracks[f.name] = r
+        out.T_world_cam[f.name] = inv(r.T_cam_world)
+        if progress is not None:
+            progress(0, stage="track")
+    for f in new_frames:
+        if f.heldout:
+            continue
+        out.added += grow_from_depth(gmap, f, out.T_world_cam[f.name], sp.densify_alpha, sp.densify_pixel_stride,
+                                     sp.voxel_m, sp.init_opacity, sp.knn, bg, backend, sp.max_gaussians)
+    train_new = [f for f in new_frames if not f.heldout]
+    frames = list(mapped_frames) + train_new
+    poses = {**{f.name: inv(T_world_cam_mapped[f.name]) for f in mapped_frames},
+             **{f.name: inv(out.T_world_cam[f.name]) for f in train_new}}
+    steps = max(sp.map_min_iterations, sp.map_iterations_per_frame * len(train_new))
+    rng = np.random.default_rng([sp.seed, ring + 1])
+    out.step, out.report = optimise(gmap, frames, poses, steps, map_params(sp, extent, backend), rng, step, bg,
+                                    progress=progress)
+    return out

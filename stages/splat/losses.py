@@ -1,0 +1,78 @@
+"""Losses of the map and of tracking (paper Eq. 3).
+
+L_map = (1 − λ1) · L1 + λ1 · (1 − SSIM) + λ2 · L_depth-TV
+
+- L1 and SSIM as 3DGS (Kerbl et al. 2023, ``train.py``: λ1 = 0.2, an 11-px Gaussian
+  window, σ 1.5 — pytorch-msssim's ``ssim`` with its defaults);
+- L_depth-TV: the edge-aware smoothness of Godard et al. 2017 ("Unsupervised monocular
+  depth estimation with left-right consistency", Eq. 3) on the rendered mean-normalised
+  inverse depth: |∂x d*| e^{−|∂x I|} + |∂y d*| e^{−|∂y I|}.
+
+The photometric L1 takes an optional per-pixel weight [H, W] (the uncertainty issue's β
+plugs in there without touching the loop): L1 = Σ w |Î − I| / Σ w over the pixels.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import torch
+
+
+def l1(pred: torch.Tensor, target: torch.Tensor, weight: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """pred, target [H, W, 3]; weight [H, W] >= 0 (None = 1). Weighted mean absolute error."""
+    err = (pred - target).abs().mean(dim=-1)  # [H, W]
+    if weight is None:
+        return err.mean()
+    w = weight.to(err.dtype)
+    return (w * err).sum() / w.sum().clamp_min(1e-12)
+
+
+def ssim(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM of two [H, W, 3] images in 0..1 (pytorch-msssim: 11-px Gaussian window, σ 1.5)."""
+    from pytorch_msssim import ssim as _ssim
+
+    return _ssim(pred.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], data_range=1.0, size_average=True)
+
+
+def depth_tv(depth: torch.Tensor, alpha: torch.Tensor, image: torch.Tensor, min_alpha: float = 0.5) -> torch.Tensor:
+    """Edge-aware smoothness of the rendered inverse depth (Godard et al. 2017, Eq. 3).
+
+    depth [H, W] expected depth (not divided by alpha), alpha [H, W], image [H, W, 3]
+    (the target frame: its edges let depth jump). Only pixel pairs both opaque enough
+    (alpha > ``min_alpha``) count."""
+    z = depth / alpha.clamp_min(1e-6)
+    ok = (alpha > min_alpha) & (z > 1e-3)
+    if int(ok.sum()) < 4:
+        return depth.sum() * 0.0
+    disp = torch.where(ok, 1.0 / z.clamp_min(1e-3), torch.zeros_like(z))
+    disp = disp / disp[ok].mean().detach().clamp_min(1e-6)
+    gx = (disp[:, 1:] - disp[:, :-1]).abs()
+    gy = (disp[1:, :] - disp[:-1, :]).abs()
+    ix = (image[:, 1:] - image[:, :-1]).abs().mean(-1)
+    iy = (image[1:, :] - image[:-1, :]).abs().mean(-1)
+    mx = (ok[:, 1:] & ok[:, :-1]).to(gx.dtype)
+    my = (ok[1:, :] & ok[:-1, :]).to(gy.dtype)
+    return ((gx * torch.exp(-ix) * mx).sum() + (gy * torch.exp(-iy) * my).sum()) / (mx.sum() + my.sum()).clamp_min(1)
+
+
+class MapLoss(NamedTuple):
+    total: torch.Tensor
+    l1: float
+    ssim: float
+    depth_tv: float
+
+
+def map_loss(color: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, target: torch.Tensor,
+             lambda_ssim: float, lambda_depth_tv: float, weight: Optional[torch.Tensor] = None) -> MapLoss:
+    """Paper Eq. 3 on one render. ``weight`` [H, W] weights the L1 term only."""
+    a = l1(color, target, weight)
+    s = ssim(color, target) if lambda_ssim > 0 else torch.ones((), dtype=color.dtype)
+    tv = depth_tv(depth, alpha, target) if lambda_depth_tv > 0 else torch.zeros((), dtype=color.dtype)
+    total = (1 - lambda_ssim) * a + lambda_ssim * (1 - s) + lambda_depth_tv * tv
+    return MapLoss(total, float(a.detach()), float(s.detach()), float(tv.detach()))
+
+
+def psnr(pred: torch.Tensor, target: torch.Tensor) -> float:
+    """[dB] of two images in 0..1: −10 log10(MSE)."""
+    mse = float(((pred - target) ** 2).mean())
+    return float("inf") if mse <= 0 else -10.0 * float(torch.log10(torch.tensor(mse)))

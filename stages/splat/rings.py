@@ -1,0 +1,91 @@
+"""Rings: frames grouped by the horizontal distance of their pose from the tag (the world
+origin), the seed ring first (paper Sec. III-C: the map grows outward from the tag,
+where the pose graph is most certain).
+
+Ring r holds the frames with r·w <= d < (r+1)·w (w = ring width, d = |xy| of the camera
+centre in the tag frame). Rings with fewer than ``min_ring_frames`` usable frames join the
+next ring outward (the last one joins the previous), and the seed ring (ring 0) grows
+outward until it has ``seed_min_frames`` usable frames. The seed is reported with its
+mean marginal σ_pos beside every other ring's, so a survey where the tag region is not
+the most certain one is visible (a warning is logged).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Rings:
+    ring: np.ndarray         # [N] int ring of each frame (-1: not usable)
+    distance_m: np.ndarray   # [N] horizontal distance of the camera from the tag
+    heldout: np.ndarray      # [N] bool: held out of mapping (tracked and evaluated only)
+
+    @property
+    def count(self) -> int:
+        r = self.ring[self.ring >= 0]
+        return int(r.max() + 1) if len(r) else 0
+
+
+def assign_rings(T_world_cam: np.ndarray, usable: np.ndarray, width_m: float, min_ring_frames: int,
+                 seed_min_frames: int, heldout_every: int = 0) -> Rings:
+    """T_world_cam [N, 4, 4] (world = tag frame), usable [N] bool (rectified and with depth)."""
+    usable = np.asarray(usable, bool)
+    d = np.linalg.norm(np.asarray(T_world_cam)[:, :2, 3], axis=1)
+    raw = np.floor(d / width_m).astype(np.int64)
+    labels = sorted(set(raw[usable].tolist()))
+    # merge: walk outward, accumulating raw rings until a group is big enough
+    groups: list[list[int]] = []
+    cur: list[int] = []
+    count = 0
+    need = seed_min_frames
+    for lab in labels:
+        cur.append(lab)
+        count += int(((raw == lab) & usable).sum())
+        if count >= need:
+            groups.append(cur)
+            cur, count, need = [], 0, min_ring_frames
+    if cur:
+        if groups:
+            groups[-1].extend(cur)
+        else:
+            groups.append(cur)
+    lut = {lab: g for g, labs in enumerate(groups) for lab in labs}
+    ring = np.array([lut.get(int(r), -1) if u else -1 for r, u in zip(raw, usable)], np.int64)
+    held = np.zeros(len(ring), bool)
+    if heldout_every > 0:
+        idx = np.flatnonzero(ring >= 0)
+        held[idx[heldout_every - 1::heldout_every]] = True
+        # a ring must keep at least one mapping frame
+        for r in np.unique(ring[ring >= 0]):
+            m = ring == r
+            if not (m & ~held).any():
+                held[np.flatnonzero(m)[0]] = False
+    return Rings(ring, d, held)
+
+
+def ring_table(rings: Rings, sigma_pos_m: np.ndarray) -> list[dict]:
+    """Figures per ring: frames, held-out frames, distance span [m], mean σ_pos [m]."""
+    out = []
+    for r in range(rings.count):
+        m = rings.ring == r
+        s = np.asarray(sigma_pos_m)[m]
+        s = s[np.isfinite(s)]
+        out.append({"ring": r, "frames": int(m.sum()), "heldout": int((m & rings.heldout).sum()),
+                    "d_min_m": round(float(rings.distance_m[m].min()), 3),
+                    "d_max_m": round(float(rings.distance_m[m].max()), 3),
+                    "mean_sigma_pos_m": round(float(s.mean()), 5) if len(s) else None})
+    return out
+
+
+def should_resolve(frontier_sigma_m: float, seed_sigma_m: float, factor: float) -> bool:
+    """The paper's re-optimisation rule: re-solve the graph with the 3DGS pose priors only
+    while the frontier ring's mean pose uncertainty is at most ``factor`` (2) × the seed
+    ring's (Sec. III-C). Unknown uncertainties (NaN: marginals off) never trigger it."""
+    if not (np.isfinite(frontier_sigma_m) and np.isfinite(seed_sigma_m)):
+        return False
+    return bool(frontier_sigma_m <= factor * seed_sigma_m)
