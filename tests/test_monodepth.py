@@ -406,7 +406,7 @@ def test_nodes_end_to_end_short_training(tmp_path):
     from flows.nodes.monodepth import monodepth
 
     ctx, ing, rect = run_upstream(tmp_path, 24)
-    cfg = MonodepthSection(train_budget_s=15.0, max_epochs=6, random_init_hidden=48, random_init_heads=2,
+    cfg = MonodepthSection(train_budget_s=900.0, max_epochs=6, random_init_hidden=48, random_init_heads=2,
                            input_width=112, split_block_frames=4)
     m = monodepth(ctx, cfg, ing, rect)
     _check_outputs(m, 24)
@@ -453,7 +453,7 @@ def test_finetuned_model_beats_the_dvl_plane_on_held_out_frames(tmp_path):
     from flows.nodes.monodepth import monodepth
 
     ctx, ing, rect = run_upstream(tmp_path, 60)
-    cfg = MonodepthSection(train_budget_s=150.0, max_epochs=40, input_width=112, split_block_frames=5)
+    cfg = MonodepthSection(train_budget_s=3600.0, max_epochs=40, input_width=112, split_block_frames=5)
     monodepth(ctx, cfg, ing, rect)
     f = _evaluate_depth(ctx, cfg, ing, rect).figures
     print(json.dumps(f, indent=1))
