@@ -46,8 +46,8 @@ def test_demo_finetuned_model_beats_the_dvl_plane(demo):
     from flows.nodes.evaluate import evaluation_depth
     from flows.nodes.monodepth import monodepth_stages
 
-    m = monodepth(ctx, MonodepthSection(max_epochs=40)   # configs/demo.yaml; the budget is a guard, ing, rect)
-    stages = monodepth_stages(ctx, MonodepthSection(max_epochs=40)   # configs/demo.yaml; the budget is a guard, ing, rect)   # cached
+    m = monodepth(ctx, MonodepthSection(max_epochs=40), ing, rect)  # configs/demo.yaml: 40 epochs; the budget is a guard
+    stages = monodepth_stages(ctx, MonodepthSection(max_epochs=40), ing, rect)  # configs/demo.yaml: 40 epochs; the budget is a guard   # cached
     f = {**m.figures, **evaluation_depth(ctx, ing, rect, stages)["evaluate_depth"].figures}
     print("monodepth figures:", json.dumps(f, indent=1))
     assert f["eval_frames"] >= 10
