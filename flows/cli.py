@@ -4,6 +4,7 @@
     reefmap simulate --preset NAME --out DIR [--seed N] [--set k=v ...]
     reefmap run      --survey DIR --workdir DIR [--config FILE] [--set k=v ...]
     reefmap status   --workdir DIR [--json] [--run ID]
+    reefmap export   --workdir DIR --format ply,colmap,nerfstudio,tum,parquet --out DIR
     reefmap bench    render|pipeline [...]
 """
 from __future__ import annotations
@@ -129,6 +130,26 @@ def cmd_demo(args) -> int:
     return cmd_run(ns)
 
 
+def cmd_export(args) -> int:
+    """reefmap export: the latest run's map and poses (flows/export.py)."""
+    from flows.export import export_run, parse_formats
+
+    fmts = parse_formats(args.format)
+    rep = export_run(args.workdir, fmts, args.out, run_id=args.run, copy_images=not args.no_images)
+    for f in fmts:
+        print(f"{f}: {len(rep.written.get(f, []))} file(s)")
+    for n in rep.notes:
+        print(f"  {n}")
+    for m in rep.missing:
+        print(f"missing: {m}", file=sys.stderr)
+    failed = rep.failed_formats(fmts)
+    if failed:
+        print(f"reefmap: nothing exported for {', '.join(failed)} (see the missing lines above)", file=sys.stderr)
+        return EXIT_FAILED
+    print(f"exported run {rep.run_id} to {rep.out}")
+    return EXIT_OK
+
+
 def cmd_bench(args) -> int:
     """Run benchmarks/bench_<what>.py as ``python benchmarks/bench_<what>.py REST`` would
     (sys.argv, its folder first on sys.path), from the checkout or the wheel's copy."""
@@ -229,6 +250,14 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--run", default=None, help="a run id (default: the latest)")
     st.add_argument("--json", action="store_true")
     st.set_defaults(func=cmd_status)
+
+    e = sub.add_parser("export", help="the latest run's map and poses as 3DGS PLY, COLMAP, nerfstudio, TUM, Parquet")
+    e.add_argument("--workdir", required=True)
+    e.add_argument("--format", required=True, help="ply,colmap,nerfstudio,tum,parquet (comma-separated)")
+    e.add_argument("--out", required=True)
+    e.add_argument("--run", default=None, help="a run id (default: the latest)")
+    e.add_argument("--no-images", action="store_true", help="colmap / nerfstudio: do not copy the rectified crops")
+    e.set_defaults(func=cmd_export)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
     b.add_argument("what", choices=["render", "pipeline", "simulate"])
