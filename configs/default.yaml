@@ -194,3 +194,15 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
 evaluate_render:             # PSNR / SSIM / LPIPS of the final map
   lpips_weights:          null      # local folder with LPIPS-VGG weights (vgg16 features + lpips linear layers); null = n/a
   examples_per_ring:      2         # side-by-side PNGs (frame | render | error) per ring
+
+baseline:                    # COLMAP SfM on the rectified crops (pycolmap): the COLMAP row of Tables I and III
+  colmap:                 false     # run the baseline.colmap stage (slow; configs/paper-tables.yaml turns it on)
+  matching:               auto      # auto (exhaustive up to exhaustive_max_frames, else sequential) | exhaustive | sequential (+ loop pairs by the survey's own bag of words)
+  exhaustive_max_frames:  200       # auto: exhaustive matching up to this many frames
+  sequential_overlap:     10        # sequential: each frame with the next k frames (COLMAP default 10; quadratic overlap on)
+  loop_candidates:        5         # sequential: loop-closure pairs per frame retrieved by bag-of-words similarity (0 = none)
+  vocabulary_words:       256       # visual words of the vocabulary trained (k-means) on the survey's SIFT descriptors
+  max_num_features:       4096      # SIFT features per image at most (COLMAP default 8192)
+  min_num_matches:        15        # image pairs with fewer verified matches are ignored (COLMAP default 15)
+  seed:                   0         # vocabulary k-means and COLMAP mapper seed
+  threads:                null      # COLMAP threads; null = all cores (performance only: keys no cache; COLMAP's multi-threaded mapper is not bit-reproducible)

@@ -15,6 +15,7 @@ import yaml
 from pydantic import Field, ValidationError
 
 from stages.attitude import AttitudeSection
+from stages.baseline_colmap import BaselineSection
 from stages.develop import DevelopSection
 from stages.landmark import LandmarkSection
 from stages.monodepth.config import MonodepthSection
@@ -40,19 +41,22 @@ STAGE_GROUPS = (
     ("attitude", "ekf", "graph", "evaluate_trajectory"),
     ("monodepth.pseudo_gt", "monodepth.train", "monodepth"),
     ("evaluate_depth",),
+    ("baseline.colmap",),
 )
+# Groups a config switch turns off (not planned, as if absent): the group's last stage -> the switch.
+GROUP_SWITCHES = {"baseline.colmap": lambda cfg: cfg.baseline.colmap}
 STAGES = tuple(s for g in STAGE_GROUPS for s in g)
 STOP_POINTS = tuple(g[-1] for g in STAGE_GROUPS)
 UNTIL = Literal[STOP_POINTS]  # type: ignore[valid-type]  # read from STAGE_GROUPS, never re-spelled
 
 
-def planned_stages(until: str | None) -> tuple[str, ...]:
-    """The stages a run with ``run.until = until`` executes, in order."""
-    if until is None:
-        return STAGES
+def planned_stages(until: str | None, cfg: "ReefMapConfig | None" = None) -> tuple[str, ...]:
+    """The stages a run with ``run.until = until`` executes, in order; with ``cfg``, without
+    the groups its switches turn off (GROUP_SWITCHES)."""
     out: list[str] = []
     for group in STAGE_GROUPS:
-        out.extend(group)
+        on = cfg is None or GROUP_SWITCHES.get(group[-1], lambda c: True)(cfg)
+        out.extend(group if on else ())
         if group[-1] == until:
             break
     return tuple(out)
@@ -90,6 +94,7 @@ class ReefMapConfig(Section):
     rings: RingsSection = RingsSection()
     splat: SplatSection = SplatSection()
     evaluate_render: EvaluateRenderSection = EvaluateRenderSection()
+    baseline: BaselineSection = BaselineSection()
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> ReefMapConfig:
@@ -102,6 +107,7 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
         if not path.is_file():
             raise ConfigError(f"config file {path} not found (see configs/default.yaml for every knob)")
         data = read_yaml_mapping(path, ConfigError, "config file", "a mapping of sections")
+        data.pop("tables", None)   # the matrix of `reefmap tables` (flows/tables.py); no run reads it
     overrides = list(overrides)
     data = apply_overrides(data, overrides)
     if overrides:

@@ -22,6 +22,7 @@ from prefect import flow  # noqa: E402
 from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 
 from flows.config import STAGE_GROUPS, ReefMapConfig, dump_config, planned_stages  # noqa: E402
+from flows.nodes.baseline import baseline  # noqa: E402
 from flows.nodes.evaluate import evaluate_landmark, evaluation_depth  # noqa: E402
 from flows.nodes.imaging import imaging  # noqa: E402
 from flows.nodes.ingest import ingest  # noqa: E402
@@ -68,6 +69,8 @@ GROUPS: dict[str, Group] = {
         ctx, cfg.monodepth, ingest=a["ingest"], rectify=a["rectify"])),
     "evaluate_depth": Group(("ingest", "rectify", "monodepth.pseudo_gt", "monodepth.train", "monodepth"),
                             lambda ctx, cfg, survey, a: evaluation_depth(ctx, a["ingest"], a["rectify"], a)),
+    "baseline.colmap": Group(("ingest", "rectify"), lambda ctx, cfg, survey, a: baseline(
+        ctx, cfg.baseline, cfg.evaluate_trajectory.max_time_diff_s, ingest=a["ingest"], rectify=a["rectify"])),
 }
 _unwired = [g[-1] for g in STAGE_GROUPS if g[-1] not in GROUPS]
 assert not _unwired, f"STAGE_GROUPS groups without an entry in flows.reconstruct.GROUPS: {_unwired}"  # noqa: S101
@@ -174,7 +177,7 @@ def reconstruct_flow(ctx: RunContext, cfg: ReefMapConfig, survey: str) -> dict[s
     so independent branches (evaluate_landmark, navigation, monodepth) run concurrently; a
     failed stage skips only what reads it. Raises StageError naming the failed and skipped
     stages once every branch has finished."""
-    plan = set(planned_stages(cfg.run.until))
+    plan = set(planned_stages(cfg.run.until, cfg))
     groups = [g for g in STAGE_GROUPS if g[-1] in plan]
     slots = _Slots()
     threads = []
@@ -213,7 +216,7 @@ def run_reconstruction(survey: Path, workdir: Path, cfg: ReefMapConfig, command:
     workdir.mkdir(parents=True, exist_ok=True)
     _prefect.reap_orphaned_servers()
     ArtifactStore(workdir).clean_stale_tmp()
-    ctx = new_run(workdir, dump_config(cfg), planned_stages(cfg.run.until), command,
+    ctx = new_run(workdir, dump_config(cfg), planned_stages(cfg.run.until, cfg), command,
                   cfg.run.verify_artifacts)
     mark_pid(ctx)
     logger.info("run %s: survey %s, workdir %s", ctx.run_id, survey, workdir)
