@@ -229,3 +229,74 @@ def test_bottom_lock_from_beam_geometry(tmp_path):
     assert ok.in_lock.all() and ok.valid.mean() > 0.95
     lost = lock(**{"dvl.beam_min_range_m": 3.0})
     assert not lost.in_lock.any() and not lost.valid.any() and not lost.vel.any()
+
+
+CURRENT = {"water.current_mps": [0.12, -0.06], "water.current_variation_mps": 0.03, "water.current_period_s": 40.0}
+
+
+def _yaw(q_wxyz: np.ndarray) -> np.ndarray:
+    R = Rotation.from_quat(q_wxyz[:, [1, 2, 3, 0]]).as_matrix()
+    return np.arctan2(R[:, 1, 0], R[:, 0, 0])  # body x (forward) in the world
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def test_water_current_crab_angle_from_the_files(tmp_path):
+    """With a current the heading follows the velocity through the water (v - c), not the course over
+    ground; the bottom-track DVL still reports the velocity over ground, now with a sideslip."""
+    tiny = {**SMALL, "max_frames": 2, "camera.width": 96, "camera.height": 54, "reference.points": 50}
+    still, wet = tmp_path / "still", tmp_path / "wet"
+    simulate(load_preset("demo", tiny), still, seed=2)
+    simulate(load_preset("demo", {**tiny, **CURRENT}), wet, seed=2)
+    assert not (still / "truth" / "water_current.csv").exists()
+    body, cur = pd.read_csv(wet / "truth" / "body.csv"), pd.read_csv(wet / "truth" / "water_current.csv")
+    np.testing.assert_allclose(cur.stamp_s, body.stamp_s, atol=1e-6)   # both at the IMU instants
+    c = cur[["current_x", "current_y"]].to_numpy()
+    dev = c - [0.12, -0.06]
+    assert np.abs(dev).max() <= 0.03 + 1e-6 and np.abs(dev).max() > 0.01   # mean + amplitude 3 cm/s
+    v = body[["vx", "vy"]].to_numpy()
+    fast = np.linalg.norm(v, axis=1) > 0.15
+    yaw = _yaw(body[["qw", "qx", "qy", "qz"]].to_numpy())
+    through_water = np.arctan2(*(v - c)[:, ::-1].T)
+    assert np.abs(_wrap(yaw - through_water))[fast].max() < 1e-3           # nose into the relative flow
+    crab = np.abs(_wrap(yaw - np.arctan2(v[:, 1], v[:, 0])))[fast]
+    # |c| ~0.13 m/s against a ground speed of 0.15-0.25 m/s: crab angles of tens of degrees
+    assert np.degrees(np.median(crab)) > 5
+    still_body = pd.read_csv(still / "truth" / "body.csv")
+    crab0 = np.abs(_wrap(_yaw(still_body[["qw", "qx", "qy", "qz"]].to_numpy())
+                         - np.arctan2(still_body.vy, still_body.vx)))[np.hypot(still_body.vx, still_body.vy) > 0.15]
+    assert np.degrees(crab0.max()) < 0.1                                   # still water: no crab
+    # bottom track: measured = velocity over ground (demo: 0.4 cm/s + 1 % noise), sideslip in body y
+    m, t = pd.read_csv(wet / "sensors" / "dvl.csv"), pd.read_csv(wet / "truth" / "dvl.csv")
+    ok = m.valid == 1
+    assert np.median(np.abs(m.vel_y[ok] - t.vel_y[ok])) < 0.01
+    assert np.median(np.abs(t.vel_y[ok])) > 0.03 and np.median(np.abs(pd.read_csv(still / "truth" / "dvl.csv").vel_y)) < 0.01
+
+
+def test_dvl_water_track_fallback_reports_velocity_through_the_water():
+    """Bottom lock lost everywhere (3 m minimum beam range at 2 m altitude): with the fallback every
+    ping reports the DVL's velocity through the water, (v_ground - current) in the DVL frame."""
+    from stages.simulate.scene import make_scene
+    from stages.simulate.sensors import simulate_dvl
+    from stages.simulate.simulate import _STREAMS, error_rngs
+    from stages.simulate.trajectory import Trajectory, WaterCurrent
+
+    cfg = load_preset("demo", {**SMALL, **CURRENT, "dvl.bottom_lock_model": True, "dvl.beam_min_range_m": 3.0,
+                               "dvl.invalid_fraction": 0.0, "scene.coral_density_per_m2": 0.0})
+    r = [np.random.default_rng(s) for s in np.random.SeedSequence(0).spawn(len(_STREAMS))]
+    scene = make_scene(cfg.scene, cfg.landmark, cfg.difficulty, cfg.trajectory.radius_m, r[0], tag_px_per_cell=4)
+    traj = Trajectory(cfg.trajectory, scene, r[1], WaterCurrent.from_config(cfg.water, error_rngs(0)["current"]))
+    off = simulate_dvl(traj, scene, cfg.dvl, 0.0, np.random.default_rng(4), np.random.default_rng(1))
+    assert not off.valid.any() and off.water_track is None
+    on = simulate_dvl(traj, scene, cfg.dvl.model_copy(update={"water_track_fallback": True}), 0.0,
+                      np.random.default_rng(4), np.random.default_rng(1))
+    assert on.valid.all() and on.water_track.all() and not on.in_lock.any()
+    st = traj.sample(on.t_true)
+    r_bd = np.asarray(cfg.dvl.extrinsic.translation)
+    v_w = st.v + np.einsum("tij,tj->ti", st.R_wb, np.cross(st.omega_b, r_bd))
+    want = np.einsum("tji,tj->ti", st.R_wb, v_w - traj.current.velocity(on.t_true))  # DVL = body axes here
+    err = np.linalg.norm(on.vel - want, axis=1)
+    assert np.median(err) < 0.012                        # noise: 0.4 cm/s + 1 % of |v| per axis
+    assert np.median(np.linalg.norm(on.vel - on.vel_true, axis=1)) > 0.08   # |current| ~0.13 m/s off the ground velocity

@@ -205,6 +205,14 @@ class DvlConfig(Section):
     # std [m/s] of their error per axis: the EKF's innovation gate must reject them.
     outlier_fraction: float = Field(0.0, ge=0, lt=0.5)
     outlier_std_mps: float = Field(0.2, ge=0)
+    # Water-track fallback (off = a ping without bottom lock is valid=0): a ping that lost bottom lock
+    # (bottom_lock_model) reports the water-mass velocity instead, i.e. the DVL's velocity through the
+    # water (v_ground - water.current_mps), flagged valid=1, with the same scale / mount errors and noise.
+    # Teledyne RDI DVLs output both (PD6 records :BI bottom-track and :WI water-mass, instrument frame;
+    # "WorkHorse Navigator / Pathfinder DVL Guide"); a driver that forwards "the best available
+    # velocity" without its reference puts velocities through the water into sensors/dvl.csv, which has
+    # no reference column. The product's motion model cannot tell them apart.
+    water_track_fallback: bool = False
 
 
 class PressureConfig(Section):
@@ -225,6 +233,17 @@ class WaterConfig(Section):
     attenuation_per_m: Vec3 = (0.45, 0.10, 0.14)  # [1/m] beta^D (direct signal) per R G B
     backscatter_per_m: Vec3 = (0.35, 0.12, 0.12)  # [1/m] beta^B per R G B
     veiling_rgb: Vec3 = (0.02, 0.10, 0.13)  # B^inf: backscatter at infinite range, linear sRGB
+    # ---- water current (issue 12; all 0 = still water, the default). The vehicle keeps its track over
+    # ground and points its nose into the flow it moves through: heading = direction of the velocity
+    # through the water (v_ground - current), so a cross-current turns the heading off the course by
+    # the crab angle asin(c_cross / |v_water|) and the body-frame ground velocity gains a sideslip.
+    # A bottom-track DVL still measures velocity over ground (the current changes it only through
+    # that attitude); dvl.water_track_fallback makes the current enter the DVL itself.
+    # Reef-flat and fore-reef flows of 0.05-0.3 m/s, wave- and tide-driven, varying over minutes to
+    # hours (Monismith 2007, "Hydrodynamics of coral reefs", Annu. Rev. Fluid Mech. 39:37-55).
+    current_mps: tuple[float, float] = (0.0, 0.0)  # [m/s] mean current, world x, y (towards)
+    current_variation_mps: float = Field(0.0, ge=0)  # [m/s] amplitude of the slow sinusoidal variation per axis
+    current_period_s: float = Field(900.0, gt=0)  # [s] period of that variation on x (y: 1.31x, random phases)
 
 
 class DifficultyConfig(Section):

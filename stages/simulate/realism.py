@@ -125,13 +125,14 @@ def measure_survey(root: Path, every: int = 1) -> RealismFigures:
 
 def predict_tag_visibility(cfg: SimulateConfig, seed: int) -> dict[str, float]:
     """Geometric tag figures of a whole preset without rendering (corners inside the frame)."""
-    from .simulate import _STREAMS, _frame_times, _tag_px_per_cell  # same streams as simulate()
+    from .simulate import _STREAMS, _frame_times, _tag_px_per_cell, error_rngs  # same streams as simulate()
+    from .trajectory import WaterCurrent
 
     rngs = dict(zip(_STREAMS, (np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(len(_STREAMS)))))
     intr = intrinsics_from_config(cfg.camera)
     scene = make_scene(cfg.scene, cfg.landmark, cfg.difficulty, cfg.trajectory.radius_m, rngs["scene"],
                        tag_px_per_cell=_tag_px_per_cell(cfg, intr))
-    traj = Trajectory(cfg.trajectory, scene, rngs["trajectory"])
+    traj = Trajectory(cfg.trajectory, scene, rngs["trajectory"], WaterCurrent.from_config(cfg.water, error_rngs(seed)["current"]))
     t, _ = _frame_times(cfg, traj.duration_s, rngs["frames"])
     st = traj.sample(t)
     T_bc = make_T(quat_wxyz_to_matrix(cfg.camera.extrinsic.rotation_wxyz), np.asarray(cfg.camera.extrinsic.translation))

@@ -41,6 +41,8 @@ class DvlData:
     altitude_m: np.ndarray  # [M] measured range to the seafloor along the DVL's -z axis
     altitude_true_m: np.ndarray  # [M]
     dropout_s: tuple[float, float] | None  # [s since start] interval with no pings
+    water_track: np.ndarray | None = None  # [M] bool: valid pings reporting velocity through the water
+    #                                        (dvl.water_track_fallback; None when off)
 
 
 @dataclass(frozen=True)
@@ -178,8 +180,10 @@ def simulate_dvl(traj: Trajectory, scene: Scene, cfg: DvlConfig, epoch: float, r
     altitude = range along the DVL's -z axis with near-zero glitches; plus the systematic
     errors of ``cfg``: the real mount is the nominal one rotated by ``misalignment_rpy_deg``,
     velocities scale by (1 + scale_error)(1 + sound_speed_error), bottom lock from the beam
-    geometry, outlier pings (drawn from ``err_rng``). ``vel_true`` is the error-free velocity in
-    the NOMINAL DVL frame (what survey.yaml's mount and an ideal DVL would report)."""
+    geometry, outlier pings (drawn from ``err_rng``), and with ``water_track_fallback`` the
+    water-mass velocity (through ``traj.current``) on pings without bottom lock. ``vel_true`` is
+    the error-free velocity over ground in the NOMINAL DVL frame (what survey.yaml's mount and an
+    ideal bottom-tracking DVL would report)."""
     dt = 1.0 / cfg.rate_hz
     t = np.arange(rng.uniform(0, dt), traj.duration_s, dt)
     drop = None
@@ -197,18 +201,27 @@ def simulate_dvl(traj: Trajectory, scene: Scene, cfg: DvlConfig, epoch: float, r
     k_scale = (1.0 + cfg.scale_error) * (1.0 + cfg.sound_speed_error)
     vel_meas = k_scale * (v_b @ R_bd_real)  # what the real (misaligned, mis-scaled) DVL measures
     std = cfg.vel_noise_std_mps + cfg.vel_noise_rel * np.linalg.norm(vel_true, axis=1, keepdims=True)
-    vel = vel_meas + std * rng.standard_normal(vel_true.shape)
+    noise = rng.standard_normal(vel_true.shape)
+    vel = vel_meas + std * noise
     valid = rng.random(len(t)) >= cfg.invalid_fraction
     erng = err_rng if err_rng is not None else np.random.default_rng(0)
     in_lock = np.ones(len(t), bool)
+    water = np.zeros(len(t), bool)
     if cfg.bottom_lock_model:
         R_w_dvl = np.einsum("tij,jk->tik", st.R_wb, R_bd_real)
         in_lock = bottom_lock(scene, st.p + np.einsum("tij,j->ti", st.R_wb, r_bd), R_w_dvl, t, cfg)
+        if cfg.water_track_fallback:
+            water = valid & ~in_lock
         valid &= in_lock
     outlier = np.zeros(len(t), bool)
     if cfg.outlier_fraction > 0:
         outlier = valid & (erng.random(len(t)) < cfg.outlier_fraction)
         vel[outlier] += erng.normal(0, cfg.outlier_std_mps, (int(outlier.sum()), 3))
+    if water.any():  # water-mass velocity: the DVL point's velocity through the (moving) water
+        c_w = traj.current.velocity(t) if traj.current is not None else np.zeros_like(v_w)
+        v_rel_b = np.einsum("tji,tj->ti", st.R_wb, v_w - c_w)
+        vel[water] = (k_scale * (v_rel_b @ R_bd_real) + std * noise)[water]
+        valid |= water
     vel[~valid] = 0.0
     origin = st.p + np.einsum("tij,j->ti", st.R_wb, r_bd)
     down_w = np.einsum("tij,j->ti", st.R_wb, R_bd @ np.array([0.0, 0.0, -1.0]))
@@ -223,7 +236,8 @@ def simulate_dvl(traj: Trajectory, scene: Scene, cfg: DvlConfig, epoch: float, r
     glitch = rng.random(m) < cfg.altitude_glitch_prob
     alt[glitch] = rng.uniform(0.0, 0.05, int(glitch.sum()))
     stamps = _stamps(t, epoch, cfg.clock_offset_s, cfg.stamp_jitter_s, rng)
-    return DvlData(stamps, t, vel, vel_true, valid, in_lock, outlier, np.maximum(alt, 0.0), alt_true, drop)
+    return DvlData(stamps, t, vel, vel_true, valid, in_lock, outlier, np.maximum(alt, 0.0), alt_true, drop,
+                   water if cfg.water_track_fallback else None)
 
 
 def simulate_pressure(traj: Trajectory, cfg: PressureConfig, site_depth_m: float, epoch: float,

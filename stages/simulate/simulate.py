@@ -29,14 +29,14 @@ from .reference import SparseBuilder, noisy_poses
 from .render import Lighting, cast, motion_blur, shade, vignette
 from .scene import TAG_PX_PER_CELL, Scene, make_scene
 from .sensors import rpy_deg_matrix, simulate_dvl, simulate_imu, simulate_pressure
-from .trajectory import Trajectory
+from .trajectory import Trajectory, WaterCurrent
 
 logger = logging.getLogger(__name__)
 
 # one random stream per part; "errors" (appended last, so the others keep their draws) feeds the
 # systematic error sources, each from its own child so switching one off changes nothing else.
 _STREAMS = ("scene", "trajectory", "imu", "dvl", "pressure", "camera", "reference", "frames", "errors")
-_ERROR_STREAMS = ("imu", "dvl")
+_ERROR_STREAMS = ("imu", "dvl", "current")  # appended: earlier children keep their draws (SeedSequence.spawn)
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,12 @@ class SimulationSummary:
     bytes_written: int
     wall_s: float  # [s] generation time
     stage_s: dict = field(default_factory=dict)  # [s] wall time per part
+
+
+def error_rngs(seed: int) -> dict[str, np.random.Generator]:
+    """One generator per systematic error source, children of the "errors" stream."""
+    errors = np.random.SeedSequence(int(seed)).spawn(len(_STREAMS))[-1]
+    return dict(zip(_ERROR_STREAMS, (np.random.default_rng(s) for s in errors.spawn(len(_ERROR_STREAMS)))))
 
 
 def _check_out_dir(out_dir: Path) -> None:
@@ -206,14 +212,13 @@ def simulate(cfg: SimulateConfig, out_dir: Path, seed: int,
                        tag_px_per_cell=_tag_px_per_cell(cfg, intr))
     stage_s["scene"] = time.perf_counter() - t
     t = time.perf_counter()
-    traj = Trajectory(cfg.trajectory, scene, rngs["trajectory"])
+    erngs = error_rngs(seed)
+    traj = Trajectory(cfg.trajectory, scene, rngs["trajectory"], WaterCurrent.from_config(cfg.water, erngs["current"]))
     frame_t, n_dropped = _frame_times(cfg, traj.duration_s, rngs["frames"])
     if len(frame_t) < 2:
         raise SimulationError(f"the survey yields {len(frame_t)} frame(s) (duration {traj.duration_s:.1f} s at "
                               f"{cfg.camera.rate_hz} Hz, max_frames={cfg.max_frames}); need at least 2")
     epoch = cfg.trajectory.start_epoch_s
-    erngs = dict(zip(_ERROR_STREAMS, (np.random.default_rng(s) for s in
-                                      np.random.SeedSequence(int(seed)).spawn(len(_STREAMS))[-1].spawn(len(_ERROR_STREAMS)))))
     imu = simulate_imu(traj, cfg.imu, epoch, rngs["imu"], erngs["imu"])
     dvl = simulate_dvl(traj, scene, cfg.dvl, epoch, rngs["dvl"], erngs["dvl"])
     prs = simulate_pressure(traj, cfg.pressure, cfg.scene.site_depth_m, epoch, rngs["pressure"])
@@ -380,9 +385,16 @@ def _write_all(cfg, seed, root: Path, intr, intr_true, rays_raw, scene, traj, fr
                                 "bg_x", "bg_y", "bg_z", "ba_x", "ba_y", "ba_z"],
                [imu.stamp_s, epoch + imu.t_true, *imu.gyro_true.T, *imu.acc_true.T, *imu.gyro_bias.T, *imu.acc_bias.T],
                [f6, f6] + ["%.7e"] * 12)
-    _write_csv(tr / "dvl.csv", ["stamp_s", "stamp_true_s", "vel_x", "vel_y", "vel_z", "altitude_m", "in_lock", "outlier"],
+    wt = [] if dvl.water_track is None else [dvl.water_track.astype(np.float64)]  # column only when the fallback is on
+    _write_csv(tr / "dvl.csv", ["stamp_s", "stamp_true_s", "vel_x", "vel_y", "vel_z", "altitude_m", "in_lock", "outlier"]
+               + ["water_track"] * len(wt),
                [dvl.stamp_s, epoch + dvl.t_true, *dvl.vel_true.T, dvl.altitude_true_m,
-                dvl.in_lock.astype(np.float64), dvl.outlier.astype(np.float64)], [f6, f6] + ["%.6f"] * 4 + ["%d", "%d"])
+                dvl.in_lock.astype(np.float64), dvl.outlier.astype(np.float64), *wt],
+               [f6, f6] + ["%.6f"] * 4 + ["%d", "%d"] + ["%d"] * len(wt))
+    if traj.current is not None:  # the water current at the IMU instants (world x, y; still water: no file)
+        c = traj.current.velocity(imu.t_true)
+        _write_csv(tr / "water_current.csv", ["stamp_s", "current_x", "current_y"], [epoch + imu.t_true, c[:, 0], c[:, 1]],
+                   [f6, "%.6f", "%.6f"])
     _write_csv(tr / "pressure.csv", ["stamp_s", "stamp_true_s", "depth_m"],
                [prs.stamp_s, epoch + prs.t_true, prs.depth_true_m], [f6, f6, "%.6f"])
     (tr / "tag_pose.json").write_text(json.dumps({

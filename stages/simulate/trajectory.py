@@ -9,7 +9,8 @@ Construction (all steps smooth, so the IMU derived from it is consistent):
    time t(s) = integral ds / v;
 4. positions sampled at 10 Hz in time, z = low-passed seafloor height + altitude, and
    interpolated by a quintic spline (C4: position, velocity, acceleration all smooth).
-Heading = direction of the horizontal velocity; roll and pitch are slow sinusoids.
+Heading = direction of the horizontal velocity through the water (= over ground in still water;
+with a current the vehicle crabs); roll and pitch are slow sinusoids.
 Body frame: x forward, y left, z up; R_world_body = Rz(yaw) Ry(pitch) Rx(roll).
 """
 from __future__ import annotations
@@ -26,6 +27,38 @@ from .scene import Scene, sample_height
 
 _DS = 0.01  # [m] arc-length resampling step
 _KNOT_HZ = 10.0  # [Hz] spline knot rate in time
+
+
+@dataclass(frozen=True)
+class WaterCurrent:
+    """Slowly varying horizontal current [m/s] in world x, y (config: WaterConfig.current_*):
+    c_i(t) = mean_i + A sin(2 pi t / P_i + phase_i), P_x = period, P_y = 1.31 period."""
+
+    mean_mps: np.ndarray  # [2] m/s
+    amplitude_mps: float  # A [m/s]
+    period_s: np.ndarray  # [2] s
+    phase: np.ndarray  # [2] rad
+
+    @classmethod
+    def from_config(cls, water, rng: np.random.Generator) -> "WaterCurrent | None":
+        """None for still water (every field 0): the survey is then exactly the no-current one."""
+        mean = np.asarray(water.current_mps, np.float64)
+        if not mean.any() and water.current_variation_mps == 0:
+            return None
+        return cls(mean, float(water.current_variation_mps), water.current_period_s * np.array([1.0, 1.31]),
+                   rng.uniform(0, 2 * np.pi, 2))
+
+    def velocity(self, t: np.ndarray) -> np.ndarray:
+        """[T, 3] m/s (z = 0)."""
+        w = 2 * np.pi / self.period_s
+        c = self.mean_mps + self.amplitude_mps * np.sin(np.multiply.outer(t, w) + self.phase)
+        return np.column_stack([c, np.zeros(len(t))])
+
+    def acceleration(self, t: np.ndarray) -> np.ndarray:
+        """[T, 3] m/s², d/dt of :meth:`velocity`."""
+        w = 2 * np.pi / self.period_s
+        a = self.amplitude_mps * w * np.cos(np.multiply.outer(t, w) + self.phase)
+        return np.column_stack([a, np.zeros(len(t))])
 
 
 @dataclass(frozen=True)
@@ -64,8 +97,10 @@ def _resample(poly: np.ndarray, ds: float) -> np.ndarray:
 class Trajectory:
     """A smooth rosette over [0, duration_s]; ``sample(t)`` gives the true body state."""
 
-    def __init__(self, cfg: TrajectoryConfig, scene: Scene, rng: np.random.Generator):
+    def __init__(self, cfg: TrajectoryConfig, scene: Scene, rng: np.random.Generator,
+                 current: WaterCurrent | None = None):
         self.cfg = cfg
+        self.current = current  # None = still water: heading = course over ground
         sig = cfg.corner_smoothing_m
         poly = rosette_polyline(cfg, cfg.radius_m + 0.6 * sig)  # tips lose ~0.6 sigma to smoothing
         dense = _resample(poly, _DS)
@@ -99,6 +134,16 @@ class Trajectory:
         self._acc = self._pos.derivative(2)
         self._ph = rng.uniform(0, 2 * np.pi, size=2)
         self._polyline = poly
+        if current is not None:  # heading from the velocity through the water: it must not vanish
+            tc = np.linspace(0.0, self.duration_s, int(self.duration_s * 20) + 2)
+            vw = np.linalg.norm((self._vel(tc) - current.velocity(tc))[:, :2], axis=1)
+            if vw.min() < 0.05:
+                from storage.errors import SimulationError
+
+                raise SimulationError(
+                    f"water current: the vehicle's speed through the water drops to {vw.min():.3f} m/s at "
+                    f"t = {tc[np.argmin(vw)]:.1f} s (heading undefined; need >= 0.05 m/s): lower "
+                    "water.current_mps / water.current_variation_mps or raise trajectory.min_speed_mps")
 
     def _euler(self, t: np.ndarray):
         """Roll, pitch [T] rad and their rates (slow sinusoids, Fossen-style hover motion)."""
@@ -111,6 +156,8 @@ class Trajectory:
 
     def _attitude(self, t: np.ndarray):
         v, a = self._vel(t), self._acc(t)
+        if self.current is not None:  # nose into the relative flow: crab angle against a cross-current
+            v, a = v - self.current.velocity(t), a - self.current.acceleration(t)
         yaw = np.arctan2(v[:, 1], v[:, 0])
         yaw_dot = (v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]) / (v[:, 0] ** 2 + v[:, 1] ** 2)  # d/dt atan2(vy, vx)
         roll, pitch, roll_dot, pitch_dot = self._euler(t)
