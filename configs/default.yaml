@@ -3,7 +3,10 @@
 # Override any value from the command line: reefmap run ... --set section.key=value
 
 run:                         # how the run executes; changes no result, keys no cache
-  task_runner: threads       # threads | dask (pip install 'reefmapgs[dask]'; needs a Prefect server for processes)
+  task_runner: threads       # threads | dask (pip install 'reefmapgs[dask]'; worker processes need a persistent Prefect server: prefect_api)
+  dask_address: null         # task_runner=dask: an existing scheduler (tcp://host:port; the workdir must be on a filesystem every worker sees) | null: a LocalCluster of max_workers worker processes
+  prefect_api: null          # a persistent Prefect server (`reefmap server start`), e.g. http://127.0.0.1:4200/api | null: $PREFECT_API_URL, else a temporary server per run
+  notify: null               # at the end of a run: an http(s):// URL (POST the summary JSON) or a shell command ($REEFMAP_SUMMARY = the summary's path) | null
   max_workers: null          # workers for per-frame stages (threads, or Dask workers); null: this machine's cores (affinity mask)
   on_bad_frame: skip         # skip: record an unreadable frame with its reason and go on | fail: stop the run
   progress: auto             # auto (bar on a terminal, log lines when piped) | bar | log | off

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import copy
 from pathlib import Path
-from typing import Any, Iterable, Literal
+from typing import Any, Iterable, Literal, Optional
 
 import yaml
 from pydantic import Field, ValidationError
@@ -62,10 +62,16 @@ def planned_stages(until: str | None, cfg: "ReefMapConfig | None" = None) -> tup
     return tuple(out)
 
 
+DASK_ADDRESS = r"^(tcp|tls|ucx)://[^\s/:]+(:\d{1,5})?$"   # a Dask scheduler address (distributed.Client's)
+
+
 class RunSection(Section):
     """How the run is executed (does not change any result, so no stage keys on it)."""
 
     task_runner: Literal["threads", "dask"] = "threads"   # Prefect task runner for per-frame stages
+    dask_address: Optional[str] = Field(None, pattern=DASK_ADDRESS)  # task_runner=dask: an existing scheduler, tcp://host:port; null: a LocalCluster of max_workers worker processes
+    prefect_api: Optional[str] = Field(None, pattern=r"^https?://\S+/api/?$")  # a persistent Prefect server (reefmap server start), e.g. http://127.0.0.1:4200/api; null: $PREFECT_API_URL, else a temporary server per run
+    notify: Optional[str] = None                          # at the end of a run: an http(s):// URL (the summary is POSTed as JSON) or a shell command (the summary's path in $REEFMAP_SUMMARY); null: none
     max_workers: Cores = Field(default_factory=machine_cores, ge=1, le=512)  # threads (or Dask workers) for mapped stages; null / default: the machine's cores
     on_bad_frame: Literal["skip", "fail"] = "skip"        # unreadable frame: record and go on, or stop
     progress: Literal["auto", "bar", "log", "off"] = "auto"  # auto: bar on a terminal, log lines when piped

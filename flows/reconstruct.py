@@ -77,15 +77,37 @@ assert not _unwired, f"STAGE_GROUPS groups without an entry in flows.reconstruct
 
 
 def task_runner(cfg: ReefMapConfig):
-    if cfg.run.task_runner == "dask":
-        try:
-            from prefect_dask import DaskTaskRunner
-        except ImportError as e:
-            from storage.errors import ConfigError
+    """The Prefect task runner of run.task_runner.
 
-            raise ConfigError("run.task_runner=dask needs the dask extra: pip install 'reefmapgs[dask]'") from e
-        return DaskTaskRunner(cluster_kwargs={"n_workers": cfg.run.max_workers, "processes": False})
-    return ThreadPoolTaskRunner(max_workers=cfg.run.max_workers)
+    ``threads``: a thread pool of run.max_workers. ``dask`` (prefect-dask): the per-frame
+    tasks run in Dask worker *processes*, on the scheduler at run.dask_address (workers on
+    other machines) or on a LocalCluster of run.max_workers processes (one thread each).
+    Worker processes report to Prefect's API, so they need a persistent server
+    (``reefmap server start``; run.prefect_api or $PREFECT_API_URL): without one each
+    worker starts its own temporary server and fails (DESIGN.md "Prefect, as measured
+    here"). The workdir must be a path every worker sees (a shared filesystem); a worker
+    that dies mid-stage leaves only its staging folder (ArtifactStore.staging: nothing is
+    published before the one rename), and Dask reruns the task on another worker."""
+    import os
+
+    from storage.errors import ConfigError
+
+    if cfg.run.task_runner != "dask":
+        return ThreadPoolTaskRunner(max_workers=cfg.run.max_workers)
+    try:
+        from prefect_dask import DaskTaskRunner
+    except ImportError as e:
+        raise ConfigError(f"run.task_runner=dask needs the dask extra, which is not installed ({e}): "
+                          "pip install 'reefmapgs[dask]', or set run.task_runner=threads") from e
+    if not (cfg.run.prefect_api or os.environ.get("PREFECT_API_URL")):
+        raise ConfigError("run.task_runner=dask runs stages in worker processes, which need a persistent "
+                          "Prefect server: start one with `reefmap server start --dir DIR` and set "
+                          "run.prefect_api=http://127.0.0.1:4200/api (or export PREFECT_API_URL)")
+    if cfg.run.dask_address:
+        return DaskTaskRunner(address=cfg.run.dask_address)
+    return DaskTaskRunner(cluster_class="distributed.LocalCluster",
+                          cluster_kwargs={"n_workers": cfg.run.max_workers, "processes": True,
+                                          "threads_per_worker": 1})
 
 
 class _Slots:
