@@ -1,0 +1,348 @@
+"""``reefmap``: the command line. Thin: parses, validates, calls flows, prints.
+
+    reefmap demo     [--workdir DIR]
+    reefmap simulate --preset NAME --out DIR [--seed N] [--set k=v ...]
+    reefmap run      --survey DIR --workdir DIR [--config FILE] [--set k=v ...]
+    reefmap status   --workdir DIR [--json] [--run ID]
+    reefmap export   --workdir DIR --format ply,colmap,nerfstudio,tum,parquet --out DIR
+    reefmap server   start|stop|status --dir DIR [--host H --port P]
+    reefmap serve    [--name NAME --cron CRON ...]    reefmap submit --survey DIR --workdir DIR
+    reefmap bench    render|pipeline [...]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+from storage.errors import ReefMapError
+
+logger = logging.getLogger("reefmap")
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+MAX_ITEM_LINES = 50   # status prints one line per item (frame, ring) up to this many items
+
+
+def _setup_logging(level: str = "INFO") -> None:
+    root = logging.getLogger()
+    if not any(getattr(h, "_reefmap", False) for h in root.handlers):
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s", "%H:%M:%S"))
+        h._reefmap = True  # type: ignore[attr-defined]
+        root.addHandler(h)
+    root.setLevel(logging.WARNING)
+    for name in ("reefmap", "flows", "stages", "storage"):
+        logging.getLogger(name).setLevel(level)
+
+
+def _configure_prefect(workdir: Path) -> None:
+    from flows import _prefect
+
+    _prefect.configure(os.environ.get("REEFMAP_PREFECT_HOME") or Path(workdir).resolve() / ".prefect")
+
+
+def cmd_run(args) -> int:
+    from flows.config import load_config
+
+    cfg = load_config(args.config, args.set or [])          # fails before anything is written
+    _setup_logging(cfg.run.log_level)
+    from storage.survey import read_survey
+
+    read_survey(args.survey)                                 # every survey problem at once
+    workdir = Path(args.workdir)
+    from flows.server import notify, use_prefect_api
+
+    use_prefect_api(cfg.run.prefect_api)                     # a persistent server, if named
+    _configure_prefect(workdir)
+    from flows import progress
+    from flows.reconstruct import run_reconstruction
+
+    progress.set_mode(cfg.run.progress)
+    summary = run_reconstruction(Path(args.survey).resolve(), workdir, cfg, sys.argv[1:])
+    print_summary(summary, sys.stdout)
+    notify(cfg.run.notify, summary, workdir.resolve() / "runs" / str(summary.get("run_id")) / "summary.json")
+    if summary.get("state") != "done":
+        tb = summary.get("traceback")
+        if tb and cfg.run.log_level == "DEBUG":
+            print(tb, file=sys.stderr)
+        print(f"reefmap: the run failed; each failed stage's traceback is in {summary.get('events')} "
+              f"(its \"failed\" events); rerun the same command to resume", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def cmd_status(args) -> int:
+    from flows.runs import run_status
+
+    st = run_status(args.workdir, args.run)
+    if args.json:
+        print(json.dumps(st, indent=1, default=str))
+    else:
+        print_status(st, sys.stdout)
+    return EXIT_OK
+
+
+def cmd_simulate(args) -> int:
+    _setup_logging()
+    try:
+        from stages.simulate import load_preset, simulate
+    except ImportError as e:
+        raise ReefMapError(f"the simulator is not available in this build ({e})") from e
+    from flows.config import apply_overrides
+    from flows.progress import Progress
+
+    overrides = _flatten(apply_overrides({}, args.set or []))
+    cfg = load_preset(args.preset, overrides)
+    with Progress(0, f"simulate {args.preset}") as p:
+        def cb(done, total):
+            p.total = total
+            if p._bar is not None:
+                p._bar.total = total
+            p.update(done - p.n)
+
+        summary = simulate(cfg, Path(args.out), seed=args.seed, progress=cb)
+    print(f"wrote survey {args.out}: {summary}")
+    return EXIT_OK
+
+
+def _flatten(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}.{k}" if prefix else k
+        if isinstance(v, dict):
+            out.update(_flatten(v, key))
+        else:
+            out[key] = v
+    return out
+
+
+def cmd_demo(args) -> int:
+    workdir = Path(args.workdir)
+    survey = workdir / "survey"
+    if not (survey / "survey.yaml").is_file():
+        ns = argparse.Namespace(preset="demo", out=str(survey), seed=args.seed, set=[])
+        rc = cmd_simulate(ns)
+        if rc:
+            return rc
+    else:
+        logging.getLogger("reefmap").info("demo survey already at %s (cached)", survey)
+    from flows.config import CONFIG_DIR
+
+    config = args.config or str(CONFIG_DIR / "demo.yaml")
+    ns = argparse.Namespace(survey=str(survey), workdir=str(workdir), config=config, set=args.set)
+    return cmd_run(ns)
+
+
+def cmd_export(args) -> int:
+    """reefmap export: the latest run's map and poses (flows/export.py)."""
+    from flows.export import export_run, parse_formats
+
+    fmts = parse_formats(args.format)
+    rep = export_run(args.workdir, fmts, args.out, run_id=args.run, copy_images=not args.no_images)
+    for f in fmts:
+        print(f"{f}: {len(rep.written.get(f, []))} file(s)")
+    for n in rep.notes:
+        print(f"  {n}")
+    for m in rep.missing:
+        print(f"missing: {m}", file=sys.stderr)
+    failed = rep.failed_formats(fmts)
+    if failed:
+        print(f"reefmap: nothing exported for {', '.join(failed)} (see the missing lines above)", file=sys.stderr)
+        return EXIT_FAILED
+    print(f"exported run {rep.run_id} to {rep.out}")
+    return EXIT_OK
+
+
+def cmd_server(args) -> int:
+    """reefmap server start|stop|status: the persistent Prefect server (flows/server.py)."""
+    from flows import server
+
+    if args.action == "start":
+        info = server.start(args.dir, args.host, args.port)
+        print(f"Prefect server at {info.url} (pid {info.pid}); runs use it with "
+              f"--set run.prefect_api={info.api_url} or PREFECT_API_URL={info.api_url}")
+    elif args.action == "stop":
+        print("stopped" if server.stop(args.dir) else f"no server running from {args.dir}")
+    else:
+        st = server.status(args.dir)
+        print(json.dumps(st, indent=1))
+        return EXIT_OK if st["state"] == "running" else EXIT_FAILED
+    return EXIT_OK
+
+
+def cmd_serve(args) -> int:
+    from flows import server
+
+    server.use_prefect_api(args.api)
+    params = {k: v for k, v in (("survey", args.survey), ("workdir", args.workdir), ("config", args.config)) if v}
+    server.serve(args.name, args.cron, params)
+    return EXIT_OK
+
+
+def cmd_submit(args) -> int:
+    from flows import server
+
+    server.use_prefect_api(args.api)
+    print(server.submit(args.deployment, args.survey, args.workdir, args.config, args.set or []))
+    return EXIT_OK
+
+
+def cmd_bench(args) -> int:
+    """Run benchmarks/bench_<what>.py as ``python benchmarks/bench_<what>.py REST`` would
+    (sys.argv, its folder first on sys.path), from the checkout or the wheel's copy."""
+    import runpy
+
+    from storage.paths import data_dir
+
+    script = data_dir("benchmarks") / f"bench_{args.what}.py"
+    saved = sys.argv, list(sys.path)
+    sys.argv = [str(script), *(args.rest or [])]
+    sys.path.insert(0, str(script.parent))
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_FAILED)
+    finally:
+        sys.argv, sys.path[:] = saved[0], saved[1]
+    return EXIT_OK
+
+
+def print_summary(summary: dict, out) -> None:
+    stages = summary.get("stages", {})
+    by = {}
+    for s in stages.values():
+        by[s["state"]] = by.get(s["state"], 0) + 1
+    counts = ", ".join(f"{n} {k}" for k, n in sorted(by.items()))
+    out.write(f"run {summary.get('run_id')}: {summary.get('state')} in {summary.get('wall_s', 0):.1f} s ({counts})\n")
+    width = max((len(n) for n in stages), default=12)
+    states = {name: stage_state(s) for name, s in stages.items()}
+    swidth = max((len(v) for v in states.values()), default=11)
+    for name, s in stages.items():
+        figs = " ".join(f"{k}={_fmt(v)}" for k, v in list(s.get("figures", {}).items())[:6])
+        err = f"  ERROR {s['error']}" if s.get("error") else ""
+        out.write(f"  {name:<{width}} {states[name]:<{swidth}} {s.get('wall_s', 0):8.2f} s  {figs}{err}\n")
+    if summary.get("error"):
+        out.write(f"error: {summary['error']}\n")
+    if any(s["state"] == "failed" for s in stages.values()) and summary.get("events"):
+        out.write(f"tracebacks: {summary['events']}\n")
+
+
+def stage_state(s: dict) -> str:
+    """A stage's state for the terminal: ``skipped (upstream graph failed)`` names the cause."""
+    return f"skipped ({s['reason']})" if s["state"] == "skipped" and s.get("reason") else s["state"]
+
+
+def _fmt(v) -> str:
+    """A figure for the terminal; a missing one reads n/a (the JSON keeps null)."""
+    if v is None:
+        return "n/a"
+    if isinstance(v, str) and len(v) > 40:
+        return repr(v[:37] + "...")
+    return str(v)
+
+
+def print_status(st: dict, out) -> None:
+    if st.get("run_id") is None:
+        out.write("no run in this workdir yet\n")
+        return
+    print_summary(st, out)
+    for name, s in st["stages"].items():
+        if "items" in s:
+            out.write(f"    {name} items: {s['items']}\n")
+        per = s.get("per_item") or []
+        if 0 < len(per) <= MAX_ITEM_LINES:
+            width = max(len(str(r["item"])) for r in per)
+            for r in per:
+                figs = " ".join(f"{k}={_fmt(v)}" for k, v in list(r.get("figures", {}).items())[:6])
+                out.write(f"      {r['item']:<{width}} {r['state']:<11} {figs}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="reefmap", description="ReefMapGS: reef survey -> metric trajectory + 3D Gaussian map")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    d = sub.add_parser("demo", help="simulate the built-in demo survey (cached) and run the pipeline on it")
+    d.add_argument("--workdir", default="work/demo")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--config", default=None, help="default: configs/demo.yaml")
+    d.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
+    d.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("simulate", help="write a synthetic rosette survey folder")
+    s.add_argument("--preset", required=True)
+    s.add_argument("--out", required=True)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--set", action="append", metavar="KEY=VALUE")
+    s.set_defaults(func=cmd_simulate)
+
+    r = sub.add_parser("run", help="run (or resume) the pipeline on a survey folder")
+    r.add_argument("--survey", required=True)
+    r.add_argument("--workdir", required=True)
+    r.add_argument("--config", default=None)
+    r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
+    r.set_defaults(func=cmd_run)
+
+    st = sub.add_parser("status", help="state, wall time and figures of every stage of the latest run")
+    st.add_argument("--workdir", required=True)
+    st.add_argument("--run", default=None, help="a run id (default: the latest)")
+    st.add_argument("--json", action="store_true")
+    st.set_defaults(func=cmd_status)
+
+    e = sub.add_parser("export", help="the latest run's map and poses as 3DGS PLY, COLMAP, nerfstudio, TUM, Parquet")
+    e.add_argument("--workdir", required=True)
+    e.add_argument("--format", required=True, help="ply,colmap,nerfstudio,tum,parquet (comma-separated)")
+    e.add_argument("--out", required=True)
+    e.add_argument("--run", default=None, help="a run id (default: the latest)")
+    e.add_argument("--no-images", action="store_true", help="colmap / nerfstudio: do not copy the rectified crops")
+    e.set_defaults(func=cmd_export)
+
+    sv = sub.add_parser("server", help="a persistent Prefect server whose database lives under --dir")
+    sv.add_argument("action", choices=["start", "stop", "status"])
+    sv.add_argument("--dir", required=True, help="folder of its database, home and log")
+    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument("--port", type=int, default=4200)
+    sv.set_defaults(func=cmd_server)
+
+    se = sub.add_parser("serve", help="serve the reefmap-survey deployment: execute the survey runs queued for it")
+    se.add_argument("--name", default="overnight", help="deployment name (reefmap-survey/NAME)")
+    se.add_argument("--cron", default=None, help="schedule, e.g. '0 20 * * *' (with --survey/--workdir defaults)")
+    se.add_argument("--survey", default=None)
+    se.add_argument("--workdir", default=None)
+    se.add_argument("--config", default=None)
+    se.add_argument("--api", default=None, help="the server's API URL (default: $PREFECT_API_URL)")
+    se.set_defaults(func=cmd_serve)
+
+    sq = sub.add_parser("submit", help="queue a survey run on a served deployment")
+    sq.add_argument("--deployment", default="reefmap-survey/overnight")
+    sq.add_argument("--survey", required=True)
+    sq.add_argument("--workdir", required=True)
+    sq.add_argument("--config", default=None)
+    sq.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
+    sq.add_argument("--api", default=None, help="the server's API URL (default: $PREFECT_API_URL)")
+    sq.set_defaults(func=cmd_submit)
+
+    b = sub.add_parser("bench", help="benchmarks that print figures")
+    b.add_argument("what", choices=["render", "pipeline", "simulate"])
+    b.add_argument("rest", nargs=argparse.REMAINDER)
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _setup_logging()
+    try:
+        return args.func(args)
+    except ReefMapError as e:
+        print(f"reefmap: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("reefmap: interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
