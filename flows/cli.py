@@ -4,6 +4,7 @@
     reefmap simulate --preset NAME --out DIR [--seed N] [--set k=v ...]
     reefmap run      --survey DIR --workdir DIR [--config FILE] [--set k=v ...]
     reefmap status   --workdir DIR [--json] [--run ID]
+    reefmap tables   --survey DIR --workdir DIR [--config configs/paper-tables.yaml] [--set k=v ...]
     reefmap export   --workdir DIR --format ply,colmap,nerfstudio,tum,parquet --out DIR
     reefmap server   start|stop|status --dir DIR [--host H --port P]
     reefmap serve    [--name NAME --cron CRON ...]    reefmap submit --survey DIR --workdir DIR
@@ -190,6 +191,32 @@ def cmd_submit(args) -> int:
     return EXIT_OK
 
 
+def cmd_tables(args) -> int:
+    """reefmap tables: the paper's Tables I-III from the runs of the tables matrix (flows/tables.py)."""
+    from flows.tables import make_tables, plan_runs
+
+    runs, _ = plan_runs(args.config, args.set or [])          # every config problem before anything runs
+    _setup_logging(runs[0].cfg.run.log_level)
+    from storage.survey import read_survey
+
+    read_survey(args.survey)
+    _configure_prefect(Path(args.workdir))
+    from flows import progress
+
+    progress.set_mode(runs[0].cfg.run.progress)
+    files, summaries = make_tables(Path(args.survey).resolve(), Path(args.workdir), args.config, args.set or [],
+                                   sys.argv[1:])
+    for label, s in summaries.items():
+        print(f"{label}: run {s.get('run_id')} {s.get('state')} in {s.get('wall_s', 0):.1f} s")
+    print(f"wrote {len(files)} files under {Path(args.workdir) / 'tables'}")
+    failed = [k for k, s in summaries.items() if s.get("state") != "done"]
+    if failed:
+        print(f"reefmap: run(s) {', '.join(failed)} failed; their numbers are n/a with the reason "
+              f"(see `reefmap status --workdir {args.workdir} --run ID`)", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
 def cmd_bench(args) -> int:
     """Run benchmarks/bench_<what>.py as ``python benchmarks/bench_<what>.py REST`` would
     (sys.argv, its folder first on sys.path), from the checkout or the wheel's copy."""
@@ -323,6 +350,13 @@ def build_parser() -> argparse.ArgumentParser:
     sq.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
     sq.add_argument("--api", default=None, help="the server's API URL (default: $PREFECT_API_URL)")
     sq.set_defaults(func=cmd_submit)
+
+    tb = sub.add_parser("tables", help="run the paper's table matrix (cached) and write Tables I-III under W/tables/")
+    tb.add_argument("--survey", required=True)
+    tb.add_argument("--workdir", required=True)
+    tb.add_argument("--config", default=None, help="e.g. configs/paper-tables.yaml (its `tables` section: the matrix)")
+    tb.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="applies to every run")
+    tb.set_defaults(func=cmd_tables)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
     b.add_argument("what", choices=["render", "pipeline", "simulate"])
