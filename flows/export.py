@@ -69,6 +69,11 @@ FIGURE_TABLES = (("landmark", "frames.parquet"), ("landmark", "detections.parque
                  ("evaluate_render", "frames.parquet"), ("rings", "rings.parquet"))
 
 
+# the stages whose artifacts an export reads
+EXPORT_READS = ("ingest", "rectify", "landmark", "ekf", "graph", "evaluate_trajectory", "rings", "splat",
+                "evaluate_render")
+
+
 class ExportError(ReefMapError):
     """An export cannot be made (no run in the workdir, an unknown format)."""
 
@@ -97,6 +102,7 @@ class RunArtifacts:
     run_id: str
     manifests: dict[str, Manifest]
     missing: dict[str, str]   # stage -> why it is not there (state in the run, or not in the store)
+    borrowed: dict[str, str] = field(default_factory=dict)   # stage -> the earlier run it was taken from
 
     def get(self, stage: str) -> Manifest | None:
         return self.manifests.get(stage)
@@ -127,9 +133,14 @@ def parse_formats(spec: str | Iterable[str]) -> list[str]:
     return list(dict.fromkeys(out))
 
 
-def run_artifacts(workdir: str | Path, run_id: str | None = None) -> RunArtifacts:
+def run_artifacts(workdir: str | Path, run_id: str | None = None, earlier_runs: bool = True) -> RunArtifacts:
     """The manifests of the stages the run finished (done or cached), checked in the store
-    (``fast`` verification: a damaged artifact is reported missing, never exported)."""
+    (``fast`` verification: a damaged artifact is reported missing, never exported).
+
+    With ``earlier_runs``, a stage the run did not finish (a run of one group, a run stopped
+    by run.until) is taken from the newest earlier run that finished it, provided it is the
+    artifact the run's own stages read (same content digest as their ``inputs`` record under
+    that stage's name); :attr:`RunArtifacts.borrowed` names each such stage and its run."""
     from flows.runs import run_status
 
     workdir = Path(workdir)
@@ -137,6 +148,62 @@ def run_artifacts(workdir: str | Path, run_id: str | None = None) -> RunArtifact
     if st.get("run_id") is None:
         raise ExportError(f"no run in workdir {workdir} (runs/latest is missing): run `reefmap run` first")
     store = ArtifactStore(workdir)
+    manifests, missing = _finished(store, st)
+    for name in EXPORT_READS:
+        if name not in manifests and name not in missing:
+            missing[name] = "not run"
+    borrowed: dict[str, str] = {}
+    if earlier_runs and missing:
+        runs = sorted((p.name for p in (workdir / "runs").iterdir() if p.is_dir() and p.name < st["run_id"]),
+                      reverse=True)
+        for rid in runs:
+            found, _ = _finished(store, run_status(workdir, rid))
+            for name, m in found.items():
+                if name in missing and _consistent(name, m, manifests):
+                    manifests[name] = m
+                    borrowed[name] = rid
+                    missing.pop(name)
+            if not missing:
+                break
+    if earlier_runs and missing:
+        _follow_inputs(store, manifests, missing, borrowed)
+    return RunArtifacts(st["run_id"], manifests, missing, borrowed)
+
+
+def _follow_inputs(store: ArtifactStore, manifests: dict[str, Manifest], missing: dict[str, str],
+                   borrowed: dict[str, str]) -> None:
+    """Stages no run journalled, found in the store by the digest the chosen artifacts read
+    them with (``inputs[stage]``), transitively (splat -> ingest, rings -> graph -> ekf ...)."""
+    grew = True
+    while grew and missing:
+        grew = False
+        for name in list(missing):
+            want = {c.inputs.get(name) for c in manifests.values() if isinstance(c.inputs.get(name), str)}
+            if len(want) != 1:
+                continue
+            m = _by_digest(store, name, want.pop())
+            if m is not None:
+                manifests[name] = m
+                borrowed[name] = "the store (an input of this run's artifacts)"
+                missing.pop(name)
+                grew = True
+
+
+def _by_digest(store: ArtifactStore, stage: str, digest: str) -> Manifest | None:
+    d = store.root / stage
+    if not d.is_dir():
+        return None
+    for a in sorted(d.iterdir()):
+        try:
+            body = json.loads((a / "manifest.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if body.get("digest") == digest and body.get("item") is None:
+            return store.lookup(stage, a.name, verify="fast")
+    return None
+
+
+def _finished(store: ArtifactStore, st: dict) -> tuple[dict[str, Manifest], dict[str, str]]:
     manifests, missing = {}, {}
     for name, s in st["stages"].items():
         if s["state"] not in ("done", "cached") or not s.get("key"):
@@ -147,12 +214,19 @@ def run_artifacts(workdir: str | Path, run_id: str | None = None) -> RunArtifact
             missing[name] = f"artifact {name}/{s['key']} is not in the store (deleted or damaged)"
         else:
             manifests[name] = m
-    return RunArtifacts(st["run_id"], manifests, missing)
+    return manifests, missing
+
+
+def _consistent(name: str, m: Manifest, chosen: dict[str, Manifest]) -> bool:
+    """``m`` is what every chosen artifact that names ``name`` among its inputs read."""
+    return all(c.inputs.get(name) in (None, m.digest) for c in chosen.values() if isinstance(c.inputs.get(name), str))
 
 
 def _why_missing(arts: RunArtifacts, stage: str) -> str:
     why = arts.missing.get(stage)
-    return f"stage {stage} is {why} in run {arts.run_id}" if why else f"run {arts.run_id} has no {stage} stage"
+    if why == "not run" or not why:
+        return f"run {arts.run_id} has no {stage} stage (nor an earlier run, nor an input of its artifacts)"
+    return f"stage {stage} is {why} in run {arts.run_id}"
 
 
 # -- trajectories -----------------------------------------------------------------------
@@ -454,6 +528,9 @@ def export_run(workdir: str | Path, fmts: str | Iterable[str], out: str | Path, 
     workdir, out = Path(workdir), Path(out)
     arts = run_artifacts(workdir, run_id)
     rep = ExportReport(arts.run_id, str(out))
+    for name, rid in arts.borrowed.items():
+        rep.notes.append(f"{name}: from {rid if rid.startswith('the store') else 'run ' + rid} "
+                         f"(run {arts.run_id} did not run it; the artifact its stages read)")
     out.mkdir(parents=True, exist_ok=True)
     trajs = trajectories(arts, rep) if {"tum", "parquet", "colmap", "nerfstudio"} & set(fmts) else {}
     splat = arts.get("splat")

@@ -294,3 +294,33 @@ def test_unknown_format_and_empty_workdir(tmp_path):
         parse_formats("tum,obj")
     with pytest.raises(ExportError, match="no run in workdir"):
         export_run(tmp_path, "tum", tmp_path / "out")
+
+
+def test_a_run_of_one_group_takes_the_others_from_earlier_runs_when_they_are_what_it_read(tmp_path):
+    """A later run that ran only the splat stage: ingest .. graph come from the earlier run,
+    unless the splat artifact records another graph digest among its inputs."""
+    from flows.export import export_run
+    from flows.runs import new_run
+
+    w = build_workdir(tmp_path, with_splat=True)
+    work, graph = w["work"], w["nav"]["graph"]
+    store = ArtifactStore(work)
+    splat = store.lookup("splat", "test-splat")
+    for label, graph_digest in (("same", graph.digest), ("other", "art:0123456789abcdef0123456789abcdef")):
+        key = f"test-splat-{label}"
+        with store.staging("splat", key) as tmpd:
+            for f in ("map.ply", "trajectory.parquet", "trajectory_resolved.parquet"):
+                (tmpd / f).write_bytes(splat.path(f).read_bytes())
+            store.publish(tmpd, stage="splat", key=key, inputs={"graph": graph_digest}, config={},
+                          code_version="test", figures={}, wall_s=0.0)
+        ctx = new_run(work, "{}", ["splat"], ["test"])
+        ctx.log_event(stage="splat", event="done", key=key, wall_s=0.0, figures={})
+        rep = export_run(work, "tum", tmp_path / f"out-{label}")
+        assert (tmp_path / f"out-{label}" / "splat.tum").is_file()
+        if label == "same":
+            assert (tmp_path / f"out-{label}" / "graph.tum").is_file()
+            assert any(n.startswith("graph: from run ") for n in rep.notes), rep.notes
+        else:   # the earlier run's graph is not the one this splat read: not exported as if it were
+            assert not (tmp_path / f"out-{label}" / "graph.tum").exists()
+            assert any(m.startswith("graph.tum: run ") for m in rep.missing), rep.missing
+            assert (tmp_path / f"out-{label}" / "ekf.tum").is_file()    # nothing says ekf differs
