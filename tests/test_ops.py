@@ -177,3 +177,80 @@ def test_server_start_status_stop(tmp_path):
     finally:
         assert server.stop(tmp_path / "srv") is True
     assert server.status(tmp_path / "srv")["state"] == "stopped"
+
+
+# -- Dask worker processes (needs the dask extra) --------------------------------------------------
+def _digests(work: Path, stages=("develop", "rectify", "landmark")) -> dict:
+    out = {}
+    for s in stages:
+        for mf in sorted((work / "artifacts" / s).glob("*/manifest.json")):
+            m = json.loads(mf.read_text())
+            out[(s, m.get("item"), mf.parent.name)] = m["digest"]
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAVE_PREFECT_DASK, reason=NO_DASK)
+def test_dask_local_cluster_of_processes_publishes_the_thread_runners_artifacts(tmp_path):
+    """A persistent server + a LocalCluster of 2 worker processes on loopback, through
+    develop / rectify / landmark: the same artifacts (keys and digests) as the thread runner.
+    (Issue 16 also asks for a worker killed mid-stage; not written: prefect-dask was not
+    installable where this was written.)"""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+    from flows import server
+    from survey_factory import make_survey
+
+    survey = make_survey(tmp_path / "survey", frames=6)
+    info = server.start(tmp_path / "srv", port=_free_port())
+    try:
+        runs = {}
+        for runner in ("threads", "dask"):
+            work = tmp_path / runner
+            r = subprocess.run([sys.executable, "-m", "flows.cli", "run", "--survey", str(survey), "--workdir",
+                                str(work), "--set", "run.until=landmark", "--set", f"run.task_runner={runner}",
+                                "--set", "run.max_workers=2", "--set", f"run.prefect_api={info.api_url}"],
+                               capture_output=True, text=True, cwd=ROOT, timeout=600,
+                               env=dict(os.environ, PREFECT_HOME=""))
+            assert r.returncode == 0, r.stdout + r.stderr
+            runs[runner] = _digests(work)
+        assert runs["dask"] == runs["threads"] and len(runs["threads"]) >= 3 * 6
+    finally:
+        server.stop(tmp_path / "srv")
+
+
+@pytest.mark.slow
+def test_run_against_the_persistent_server_shows_in_its_api(tmp_path):
+    """`reefmap run --set run.prefect_api=URL`: the flow run and its stage task runs are
+    recorded by the persistent server (what its UI shows), and the notify hook runs."""
+    import os
+    import subprocess
+    import sys
+
+    import httpx
+
+    from conftest import ROOT
+    from flows import server
+    from survey_factory import make_survey
+
+    survey = make_survey(tmp_path / "survey", frames=3)
+    info = server.start(tmp_path / "srv", port=_free_port())
+    hook = tmp_path / "hook.txt"
+    try:
+        r = subprocess.run([sys.executable, "-m", "flows.cli", "run", "--survey", str(survey), "--workdir",
+                            str(tmp_path / "work"), "--set", "run.until=landmark", "--set", "run.progress=log",
+                            "--set", f"run.prefect_api={info.api_url}",
+                            "--set", f"run.notify=echo $REEFMAP_STATE > {hook}"],
+                           capture_output=True, text=True, cwd=ROOT, timeout=600, env=dict(os.environ, PREFECT_HOME=""))
+        assert r.returncode == 0, r.stdout + r.stderr
+        flows_ = httpx.post(f"{info.api_url}/flow_runs/filter", json={}, timeout=30).json()
+        assert [f["state_type"] for f in flows_] == ["COMPLETED"]
+        tasks = httpx.post(f"{info.api_url}/task_runs/filter", json={}, timeout=30).json()
+        names = {t["name"].split("[")[0] for t in tasks}
+        assert {"ingest", "develop", "rectify", "landmark"} <= names, names
+        assert hook.read_text().strip() == "done"
+    finally:
+        server.stop(tmp_path / "srv")
