@@ -377,3 +377,25 @@ def test_dvl_truth_includes_lever_arm(survey):
     assert np.abs(got - want).max() < 2e-3
     omega_r = np.abs(np.cross(body[["wx", "wy", "wz"]].to_numpy(), r)).max()
     assert omega_r > 0.02  # the lever-arm term is really exercised (10x the tolerance)
+
+
+def test_defocus_blur_ladder_and_circle_of_confusion():
+    """Thin-lens CoC: A fx |1/z - 1/z_f| px (diameter; sigma = c / 4); the layered blur is the plain
+    Gaussian at a ladder sigma, the image itself in focus, and blends in between."""
+    from stages.simulate.render import defocus_blur, defocus_sigma_px
+
+    z = np.array([[2.0, 1.0, np.nan]])
+    np.testing.assert_allclose(defocus_sigma_px(z, 0.004, 500.0, 2.0), [[0.0, 0.004 * 500 * 0.5 / 4, 0.004 * 500 * 0.5 / 4]])
+    rng = np.random.default_rng(0)
+    img = rng.random((40, 50, 3)).astype(np.float32)
+    assert defocus_blur(img, np.zeros((40, 50), np.float32)) is img
+    np.testing.assert_allclose(defocus_blur(img, np.full((40, 50), 1.0, np.float32)),
+                               cv2.GaussianBlur(img, (0, 0), 1.0), atol=1e-6)
+    mid = defocus_blur(img, np.full((40, 50), 1.25, np.float32))        # halfway between the 1 and 1.5 layers
+    want = 0.5 * cv2.GaussianBlur(img, (0, 0), 1.0) + 0.5 * cv2.GaussianBlur(img, (0, 0), 1.5)
+    np.testing.assert_allclose(mid, want, atol=1e-6)
+    split = np.zeros((40, 50), np.float32)
+    split[:, 25:] = 2.0                                                  # left sharp, right blurred
+    out = defocus_blur(img, split)
+    np.testing.assert_array_equal(out[:, :25], img[:, :25])
+    np.testing.assert_allclose(out[:, 25:], cv2.GaussianBlur(img, (0, 0), 2.0)[:, 25:], atol=1e-6)

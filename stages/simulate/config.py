@@ -101,6 +101,13 @@ class CameraConfig(Section):
     read_noise_dn: float = Field(3.0, ge=0)  # [DN] Gaussian read noise std
     vignetting: float = Field(0.5, ge=0, le=1)  # blend 0 (none) .. 1 (full cos^4 falloff)
     psf_sigma_px: float = Field(0.0, ge=0, le=5)  # [px] Gaussian lens/dome-port blur (0 = sharp)
+    # ---- defocus (thin lens; 0 = pinhole, the default): circle of confusion c_px = A fx |1/z - 1/z_f|
+    # (Potmesil & Chakravarty 1981), rendered per pixel from the z-depth (stages/simulate/render.py
+    # defocus_blur). [m] effective entrance-pupil diameter A = focal length / f-number: e.g. a 4.4 mm
+    # f/2.8 action-camera lens 1.6 mm, a 16 mm f/5.6 lens behind a dome port ~3 mm (Shortis 2015: the
+    # dome's virtual image lies close, so near-focus and depth of field matter underwater).
+    aperture_m: float = Field(0.0, ge=0, le=0.05)
+    focus_distance_m: float = Field(2.0, gt=0.05)  # [m] z-depth in focus (in water, along the optical axis)
     extrinsic: Extrinsic = Extrinsic(
         translation=(0.113, 0.060, -0.192), rotation_wxyz=(0.0, 0.70710678, -0.70710678, 0.0)
     )  # T_body_camera: camera x = -body y (right), y = -body x (image top = forward), z = down

@@ -188,6 +188,37 @@ def motion_blur(img: np.ndarray, d: np.ndarray) -> np.ndarray:
     return acc / n
 
 
+def defocus_sigma_px(depth_m: np.ndarray, aperture_m: float, fx_px: float, focus_m: float) -> np.ndarray:
+    """[H, W] Gaussian sigma [px] of the thin-lens defocus blur at z-depth ``depth_m`` [H, W].
+
+    Circle of confusion (Potmesil & Chakravarty 1981, "A lens and aperture camera model for
+    synthetic image generation", SIGGRAPH): c = A f |z - z_f| / (z (z_f - f)) on the sensor; with
+    f << z_f and f / pixel pitch = fx, its diameter is c_px = A fx |1/z - 1/z_f|. A uniform disk of
+    diameter c has the second moment of a Gaussian of sigma = c / 4. NaN depth (no hit): the far limit."""
+    inv_z = np.where(np.isfinite(depth_m) & (depth_m > 0), 1.0 / np.maximum(depth_m, 1e-3), 0.0)
+    return (aperture_m * fx_px * np.abs(inv_z - 1.0 / focus_m) / 4.0).astype(np.float32)
+
+
+def defocus_blur(img: np.ndarray, sigma_px: np.ndarray) -> np.ndarray:
+    """Spatially varying Gaussian blur of ``img`` [H, W, C] by ``sigma_px`` [H, W]: layered
+    depth of field (the image blurred at a ladder of sigmas, each pixel blended linearly between
+    the two layers around its own sigma; cf. Kraus & Strengert 2007, "Depth-of-field rendering by
+    pyramidal image processing", Eurographics). Ladder: 0, 0.25, 0.5, 1, 1.5, 2, 3, 4, 6, 8 px."""
+    ladder = np.array([0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0], np.float32)
+    s = np.clip(sigma_px, 0, ladder[-1])
+    hi_k = int(np.searchsorted(ladder, float(s.max()), side="left"))
+    if hi_k == 0:
+        return img
+    layers = [img] + [cv2.GaussianBlur(img, (0, 0), float(sg)) for sg in ladder[1:hi_k + 1]]
+    k = np.clip(np.searchsorted(ladder, s, side="right") - 1, 0, hi_k - 1)   # [H, W] lower layer
+    w = ((s - ladder[k]) / (ladder[k + 1] - ladder[k]))[..., None]          # [H, W, 1] weight of the upper
+    out = np.zeros_like(img)
+    for j in range(hi_k):
+        m = (k == j)[..., None]
+        out += np.where(m, (1 - w) * layers[j] + w * layers[j + 1], 0)
+    return out.astype(img.dtype)
+
+
 def cast_reference(scene: Scene, origin: np.ndarray, dirs: np.ndarray, step_m: float = 0.002) -> np.ndarray:
     """Slow reference of :func:`cast`: fixed 2 mm steps from the top plane, then bisection.
 

@@ -26,7 +26,7 @@ from .config import SimulateConfig
 from .geometry import invert_T, make_T, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from .raw import DngWriter, colour_model, develop_linear, expose_raw, srgb_encode, white_level
 from .reference import SparseBuilder, noisy_poses
-from .render import Lighting, cast, motion_blur, shade, vignette
+from .render import Lighting, cast, defocus_blur, defocus_sigma_px, motion_blur, shade, vignette
 from .scene import TAG_PX_PER_CELL, Scene, make_scene
 from .sensors import rpy_deg_matrix, simulate_dvl, simulate_imu, simulate_pressure
 from .trajectory import Trajectory, WaterCurrent
@@ -323,6 +323,9 @@ def _write_all(cfg, seed, root: Path, intr, intr_true, rays_raw, scene, traj, fr
             Tb = make_T(sb.R_wb, sb.p) @ T_bc
             blur = (Tb[0], Tb[1])
         I_raw, depth_raw = _render_view(scene, cfg, intr_true, rays_raw, T_wc, light, blur)
+        if cfg.camera.aperture_m > 0:  # thin-lens defocus from the true z-depth (before the sensor)
+            I_raw = defocus_blur(I_raw, defocus_sigma_px(depth_raw, cfg.camera.aperture_m, float(intr_true.K[0, 0]),
+                                                         cfg.camera.focus_distance_m))
         if cfg.camera.psf_sigma_px > 0:  # optics (lens + dome port) before the sensor
             I_raw = cv2.GaussianBlur(I_raw, (0, 0), cfg.camera.psf_sigma_px)
         # the undistorted pinhole view (same K): resample the RAW view's rays, as rectify does
