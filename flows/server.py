@@ -234,28 +234,9 @@ def notify(hook: str | None, summary: dict[str, Any], summary_path: Path | None)
 
 # -- the deployment ----------------------------------------------------------------------
 def survey_flow():
-    """The ``reefmap-survey`` flow (built on first use: importing Prefect is slow)."""
-    from flows import _prefect
-
-    _prefect.configure()
-    from prefect import flow
-
-    @flow(name=FLOW_NAME, retries=1, retry_delay_seconds=30, validate_parameters=False)
-    def survey_run(survey: str, workdir: str, config: str | None = None, overrides: list[str] | None = None) -> dict:
-        """One survey through the pipeline; a failed run fails the flow run (retried: a resume)."""
-        from flows.config import load_config
-        from flows.reconstruct import run_reconstruction
-        from storage.errors import StageError
-        from storage.survey import read_survey
-
-        cfg = load_config(config, overrides or [])
-        read_survey(survey)
-        summary = run_reconstruction(Path(survey).resolve(), Path(workdir), cfg, ["deployment", survey])
-        run_dir = Path(workdir).resolve() / "runs" / str(summary.get("run_id"))
-        notify(cfg.run.notify, summary, run_dir / "summary.json")
-        if summary.get("state") != "done":
-            raise StageError(f"run {summary.get('run_id')} {summary.get('state')}: {summary.get('error')}")
-        return {"run_id": summary.get("run_id"), "state": summary.get("state"), "wall_s": summary.get("wall_s")}
+    """The ``reefmap-survey`` flow (flows/deployment.py: a module-level flow, so that the
+    runner that serves it can load it by entrypoint; imported here lazily, Prefect is slow)."""
+    from flows.deployment import survey_run
 
     return survey_run
 

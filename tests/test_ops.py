@@ -254,3 +254,51 @@ def test_run_against_the_persistent_server_shows_in_its_api(tmp_path):
         assert hook.read_text().strip() == "done"
     finally:
         server.stop(tmp_path / "srv")
+
+
+@pytest.mark.slow
+def test_deployment_run_from_the_queue(tmp_path):
+    """`reefmap serve` + `reefmap submit`: a queued survey run executes on the served
+    deployment and completes, visible in the server's API."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    import httpx
+
+    from conftest import ROOT
+    from flows import server
+    from survey_factory import make_survey
+
+    survey = make_survey(tmp_path / "survey", frames=3)
+    info = server.start(tmp_path / "srv", port=_free_port())
+    env = dict(os.environ, PREFECT_HOME="", PREFECT_API_URL=info.api_url)
+    env.pop("REEFMAP_PREFECT_HOME", None)
+    serve = subprocess.Popen([sys.executable, "-m", "flows.cli", "serve", "--name", "test"], cwd=ROOT, env=env,
+                             stdout=open(tmp_path / "serve.log", "w"), stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while not httpx.post(f"{info.api_url}/deployments/filter", json={}, timeout=30).json():
+            assert serve.poll() is None and time.monotonic() < deadline, (tmp_path / "serve.log").read_text()
+            time.sleep(1)
+        r = subprocess.run([sys.executable, "-m", "flows.cli", "submit", "--deployment", "reefmap-survey/test",
+                            "--survey", str(survey), "--workdir", str(tmp_path / "work"),
+                            "--set", "run.until=landmark", "--set", "run.progress=log"],
+                           capture_output=True, text=True, cwd=ROOT, env=env, timeout=120)
+        assert r.returncode == 0, r.stdout + r.stderr
+        run_id = r.stdout.strip().splitlines()[-1]
+        deadline = time.monotonic() + 400
+        while True:
+            fr = httpx.get(f"{info.api_url}/flow_runs/{run_id}", timeout=30).json()
+            if fr["state_type"] in ("COMPLETED", "FAILED", "CRASHED") or time.monotonic() > deadline:
+                break
+            time.sleep(2)
+        assert fr["state_type"] == "COMPLETED", (fr["state_type"], (tmp_path / "serve.log").read_text()[-3000:])
+        summary = json.loads((tmp_path / "work" / "runs" / (tmp_path / "work" / "runs" / "latest").read_text()
+                              / "summary.json").read_text())
+        assert summary["state"] == "done"
+    finally:
+        serve.terminate()
+        serve.wait(30)
+        server.stop(tmp_path / "srv")
