@@ -514,9 +514,13 @@ def figure_tables(workdir: Path, run_id: str) -> dict[str, pd.DataFrame]:
     for stage, s in st["stages"].items():
         per = s.get("per_item") or []
         if per:
-            out[f"frames_{stage.replace('.', '_')}"] = pd.DataFrame(
-                [{"item": r["item"], "state": r["state"], "key": r["key"],
-                  **{k: _json_cell(v) for k, v in (r.get("figures") or {}).items()}} for r in per])
+            df = pd.DataFrame([{"item": r["item"], "state": r["state"], "key": r["key"],
+                                **{k: _json_cell(v) for k, v in (r.get("figures") or {}).items()}} for r in per])
+            for c in df.columns:   # a figure that is a number in one frame and text in another: all text
+                kinds = {type(v) for v in df[c] if v is not None and not (isinstance(v, float) and np.isnan(v))}
+                if len(kinds - {int, float}) and len(kinds) > 1:
+                    df[c] = [None if v is None else json.dumps(v, default=str) for v in df[c]]
+            out[f"frames_{stage.replace('.', '_')}"] = df
     return out
 
 

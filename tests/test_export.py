@@ -324,3 +324,19 @@ def test_a_run_of_one_group_takes_the_others_from_earlier_runs_when_they_are_wha
             assert not (tmp_path / f"out-{label}" / "graph.tum").exists()
             assert any(m.startswith("graph.tum: run ") for m in rep.missing), rep.missing
             assert (tmp_path / f"out-{label}" / "ekf.tum").is_file()    # nothing says ekf differs
+
+
+def test_per_frame_figures_of_mixed_types_still_make_a_table(tmp_path):
+    from flows.export import figure_tables
+    from flows.runs import new_run
+
+    ctx = new_run(tmp_path, "{}", ["develop"], ["test"])
+    ctx.log_event(stage="develop", item="a.dng", event="done", key="k1", wall_s=0.0,
+                  figures={"ok": True, "matrix": "dng", "gain": 1})
+    ctx.log_event(stage="develop", item="b.dng", event="done", key="k2", wall_s=0.0,
+                  figures={"ok": False, "matrix": 3, "gain": 1.5, "failed": [{"name": "b"}]})
+    t = figure_tables(tmp_path, ctx.run_id)["frames_develop"]
+    formats.write_table(tmp_path / "t.parquet", t)          # pyarrow refuses a str/int column
+    back = formats.read_table(tmp_path / "t.parquet")
+    assert list(back["matrix"]) == ['"dng"', "3"] and list(back["gain"]) == [1.0, 1.5]
+    assert back["failed"].iloc[1] == '[{"name": "b"}]'
