@@ -142,7 +142,8 @@ def evaluate_detections(frames: pd.DataFrame,      # rectify frames: stamp_s (co
     dp, ang = pose_errors(T_ct_est, T_ct_true)
     figures.update(median_position_error_m=round(float(np.median(dp)), 4),
                    median_rotation_error_deg=round(float(np.median(ang)), 3),
-                   max_position_error_m=round(float(dp.max()), 4))
+                   max_position_error_m=round(float(dp.max()), 4),
+                   tag_range_median_m=round(float(np.median(np.linalg.norm(T_ct_true[:, :3, 3], axis=1))), 3))
     jit = tag_jitter(fi[m], T_ct_est[:, :3, 3] - T_ct_true[:, :3, 3])
     figures["tag_jitter_pairs"] = int(len(jit))
     figures["tag_jitter_median_m"] = (round(float(np.median(jit)), 4) if len(jit) else

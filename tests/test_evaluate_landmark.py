@@ -90,6 +90,7 @@ def test_image_column_matches_despite_a_residual_clock_error():
     assert ev.errors["name"].tolist() == NAMES[:3]
     # errors 1, 2, 3 cm along z in frames 0, 1, 2: two consecutive pairs, each 1 cm apart
     assert f["tag_jitter_pairs"] == 2 and f["tag_jitter_median_m"] == pytest.approx(0.01)
+    assert f["tag_range_median_m"] == pytest.approx(np.hypot(1.0, 0.1), abs=1e-3)   # true range, frames 0..2
 
 
 def test_tag_jitter_only_over_consecutive_frames():
