@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 
 from flows.config import STAGE_GROUPS, load_config, planned_stages
-from flows.nodes.baseline import baseline_colmap
+from flows.nodes.baseline import baseline_colmap, evaluation_trajectories
 from stages.baseline_colmap import BaselineSection, resolve_matching, retrieval_pairs, sequential_pairs
 from stages.geometry import matrix_to_quat_wxyz
 from storage import formats
@@ -92,11 +92,18 @@ def fake_survey(root: Path, n: int = 8) -> tuple[Manifest, Manifest, np.ndarray]
     return man("ingest", ing_dir), man("rectify", rect_dir), Ts
 
 
+def run_stage(out: Path, ingest: Manifest, rectify: Manifest) -> dict:
+    """The stage function as the wiring calls it (trajectories read from the ingest artifact)."""
+    trajectories, offset = evaluation_trajectories(ingest)
+    return baseline_colmap.fn(out, BaselineSection(threads=2), rectify=rectify, trajectories=trajectories,
+                              camera_offset_s=offset, max_time_diff_s=0.02)
+
+
 def test_colmap_on_a_handful_of_frames_recovers_the_trajectory(tmp_path):
     ingest, rectify, Ts = fake_survey(tmp_path / "in", n=8)
     out = tmp_path / "out"
     out.mkdir()
-    figs = baseline_colmap.fn(out, BaselineSection(threads=2), ingest=ingest, rectify=rectify, max_time_diff_s=0.02)
+    figs = run_stage(out, ingest, rectify)
     timings = figs.pop("timings")
     assert set(timings) == {"extract_s", "match_s", "map_s", "total_s"} and timings["total_s"] > 0
     assert figs["frames"] == 8 and figs["matching"] == "exhaustive" and figs["pairs"] == 28
@@ -119,7 +126,7 @@ def test_no_reference_makes_ate_na_with_reason(tmp_path):
     formats.write_json(ingest.path("survey.json"), {"root": str(tmp_path / "nowhere")})
     out = tmp_path / "out"
     out.mkdir()
-    figs = baseline_colmap.fn(out, BaselineSection(threads=2), ingest=ingest, rectify=rectify, max_time_diff_s=0.02)
+    figs = run_stage(out, ingest, rectify)
     assert figs["ate_m"].startswith("n/a (") and "reference" in figs["ate_m"]
     assert figs["path_length_m"].startswith("n/a (no metric scale")
 
@@ -144,6 +151,24 @@ def test_the_baseline_is_off_by_default_and_planned_when_on():
     from conftest import ROOT
 
     assert load_config(ROOT / "configs" / "paper-tables.yaml").baseline.colmap is True
+
+
+def test_only_the_crops_and_the_trajectory_files_key_the_sfm(tmp_path):
+    """A change elsewhere in the survey (a sensor file: a new ingest digest) keeps the SfM cached:
+    the stage reads no ingest artifact, only the crops and the trajectory files (by their bytes)."""
+    import inspect
+
+    assert "ingest" not in inspect.signature(baseline_colmap.fn).parameters
+    ingest, rectify, _ = fake_survey(tmp_path / "in", n=3)
+    trajectories, offset = evaluation_trajectories(ingest)
+    key = lambda: baseline_colmap.key(BaselineSection(), {"rectify": rectify, "trajectories": evaluation_trajectories(ingest)[0],
+                                                        "camera_offset_s": offset, "max_time_diff_s": 0.02})  # noqa: E731
+    k0 = key()
+    formats.write_json(ingest.path("sensors.json"), {"imu": "changed"})
+    assert key() == k0
+    ref = Path(trajectories["reference"])
+    ref.write_text(ref.read_text().replace("10.0", "10.001", 1))
+    assert key() != k0
 
 
 def test_colmap_switch_and_threads_do_not_key_the_stage():

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from flows.stage import stage, submit
+from flows.stage import resolve, stage, submit
 from stages import evaluate_trajectory as ev_alg
 from stages.baseline_colmap import BaselineSection, run_colmap
 from stages.ekf import pose_rows
@@ -58,9 +58,11 @@ def crop_inputs(rectify: Manifest) -> tuple[pd.DataFrame, np.ndarray, tuple[int,
 
 
 @stage("baseline.colmap", version="1", config_fields=KEYED, config_unkeyed=("threads",))
-def baseline_colmap(out: Path, cfg: BaselineSection, ingest: Manifest, rectify: Manifest,
-                    max_time_diff_s: float) -> dict:
-    from flows.nodes.navigation import _associate, reference_trajectories
+def baseline_colmap(out: Path, cfg: BaselineSection, rectify: Manifest, trajectories: dict,
+                    camera_offset_s: float, max_time_diff_s: float) -> dict:
+    """``trajectories``: against -> the reference / truth trajectory file (keyed by its bytes,
+    so a change elsewhere in the survey, e.g. a sensor file, never reruns the SfM)."""
+    from flows.nodes.navigation import _associate
 
     frames, K, size = crop_inputs(rectify)
     with tempfile.TemporaryDirectory(prefix="reefmap-colmap-") as work:
@@ -76,10 +78,11 @@ def baseline_colmap(out: Path, cfg: BaselineSection, ingest: Manifest, rectify: 
     figs: dict = {"frames": r.frames, "frames_registered": len(r.names), "models": r.models, "points3d": r.points3d,
                   "mean_reproj_error_px": round(r.mean_reproj_error_px, 4) if np.isfinite(r.mean_reproj_error_px)
                   else None, "pairs": r.pairs, "matching": r.matching}
-    survey = formats.read_json(ingest.path("survey.json"))
     rows = []
     reg = pd.DataFrame({"name": r.names, "stamp_s": st})
-    for against, (path, ref_df, offset_s) in reference_trajectories(survey).items():
+    for against, path in sorted(trajectories.items()):
+        ref_df = formats.read_trajectory_csv(path)
+        offset_s = camera_offset_s if against == "reference" else 0.0   # reference/: camera clock; truth/: common
         key = "ate_m" if against == "reference" else "ate_truth_m"
         try:
             a = _associate(against, path, ref_df, offset_s, reg, max_time_diff_s)
@@ -107,7 +110,7 @@ def baseline_colmap(out: Path, cfg: BaselineSection, ingest: Manifest, rectify: 
     formats.write_table(out / "ate.parquet", pd.DataFrame(rows, columns=[
         "method", "against", "align", "ate_m", "matched", "path_length_m", "ref_path_length_m", "scale"]))
     if not rows:
-        why = "no reference or truth trajectory matched" if reference_trajectories(survey) else \
+        why = "no reference or truth trajectory matched" if trajectories else \
             "the survey has no reference/trajectory.csv and no truth/trajectory.csv"
         figs.setdefault("ate_m", f"n/a ({why})")
         figs["path_length_m"] = f"n/a (no metric scale: {why})"
@@ -118,7 +121,19 @@ def baseline_colmap(out: Path, cfg: BaselineSection, ingest: Manifest, rectify: 
 
 
 # -- wiring ------------------------------------------------------------------------------------
+def evaluation_trajectories(ingest: Manifest) -> tuple[dict[str, Path], float]:
+    """(against -> trajectory file, clock_offsets_s.camera) of the survey (navigation's
+    reference_trajectories: reference/ on the camera clock, truth/ on the common clock)."""
+    from flows.nodes.navigation import reference_trajectories
+
+    survey = formats.read_json(ingest.path("survey.json"))
+    refs = reference_trajectories(survey)
+    offset = refs["reference"][2] if "reference" in refs else 0.0
+    return {k: v[0] for k, v in refs.items()}, float(offset)
+
+
 def baseline(ctx, cfg: BaselineSection, max_time_diff_s: float, ingest: Manifest, rectify: Manifest) -> dict:
     """baseline.colmap (flows.stage.submit: a future inside a Prefect flow, a Manifest outside)."""
-    return {"baseline.colmap": submit(baseline_colmap, ctx, cfg, ingest=ingest, rectify=rectify,
-                                      max_time_diff_s=max_time_diff_s)}
+    trajectories, offset = evaluation_trajectories(resolve(ingest))
+    return {"baseline.colmap": submit(baseline_colmap, ctx, cfg, rectify=rectify, trajectories=trajectories,
+                                      camera_offset_s=offset, max_time_diff_s=max_time_diff_s)}
