@@ -217,6 +217,17 @@ class Sources:
             return Cell(None, f"{stage}.{key}: {reason}", better, digits)
         return Cell(float(v), "", better, digits)
 
+    def trajectory_ate(self, label: str, method: str) -> tuple[Cell, Cell]:
+        """(ATE vs reference, ATE vs truth) of ``method`` (ekf | graph) from evaluate_trajectory,
+        whose ``<method>.ate_m`` is against truth when the survey has no reference."""
+        ev = "evaluate_trajectory"
+        st, _ = self.stage(label, ev)
+        figs = (st or {}).get("figures", {})
+        if st is not None and "reference.matched" not in figs and "truth.matched" in figs:
+            return (Cell(None, "the survey has no reference/trajectory.csv"),
+                    self.figure(label, ev, f"{method}.ate_m"))
+        return self.figure(label, ev, f"{method}.ate_m"), self.figure(label, ev, f"{method}.ate_truth_m")
+
     def path_length(self, label: str, stage: str, file: str) -> Cell:
         """Path length [m] of the trajectory table ``file`` of ``stage``'s artifact (x, y, z columns;
         evo's path_length: the sum of consecutive distances)."""
@@ -271,6 +282,10 @@ def _row(src: Sources, label: str, stages: list[str], cells: dict) -> Row:
     return Row(cells, run, digest, arts)
 
 
+def _ates(cells: tuple[Cell, Cell]) -> dict:
+    return {"ate_m": cells[0], "ate_truth_m": cells[1]}
+
+
 def table1(src: Sources, spec: TablesSpec) -> Table:
     """Method, path length, ATE against the reference and against truth (paper Table I)."""
     main = f"table2:{spec.reefmapgs}"
@@ -282,16 +297,13 @@ def table1(src: Sources, spec: TablesSpec) -> Table:
              "ate_truth_m": Cell(None, "the reference is not evaluated against truth by any stage")}),
         _row(src, "gtsam-ours", ["ekf", ev], {"method": "EKF dead reckoning",
              "path_length_m": src.figure("gtsam-ours", ev, "ekf.path_length_m", "", 2),
-             "ate_m": src.figure("gtsam-ours", ev, "ekf.ate_m"),
-             "ate_truth_m": src.figure("gtsam-ours", ev, "ekf.ate_truth_m")}),
+             **_ates(src.trajectory_ate("gtsam-ours", "ekf"))}),
         _row(src, "gtsam-paper", ["graph", ev], {"method": "GTSAM, the paper's factors only",
              "path_length_m": src.figure("gtsam-paper", ev, "graph.path_length_m", "", 2),
-             "ate_m": src.figure("gtsam-paper", ev, "graph.ate_m"),
-             "ate_truth_m": src.figure("gtsam-paper", ev, "graph.ate_truth_m")}),
+             **_ates(src.trajectory_ate("gtsam-paper", "graph"))}),
         _row(src, "gtsam-ours", ["graph", ev], {"method": "GTSAM with our additions",
              "path_length_m": src.figure("gtsam-ours", ev, "graph.path_length_m", "", 2),
-             "ate_m": src.figure("gtsam-ours", ev, "graph.ate_m"),
-             "ate_truth_m": src.figure("gtsam-ours", ev, "graph.ate_truth_m")}),
+             **_ates(src.trajectory_ate("gtsam-ours", "graph"))}),
         _row(src, main, ["baseline.colmap"], {"method": "COLMAP (Sim(3)-aligned)",
              "path_length_m": src.figure(main, "baseline.colmap", "path_length_m", "", 2),
              "ate_m": src.figure(main, "baseline.colmap", "ate_m"),

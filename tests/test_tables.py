@@ -51,7 +51,7 @@ def fake_runs(root: Path, splat_missing: bool = False) -> tuple[dict[str, dict],
 
     def ev(run, graph_ate):
         return w.artifact(run, "evaluate_trajectory", {
-            "reference.path_length_m": 40.123, "ekf.path_length_m": 41.5, "graph.path_length_m": 40.2,
+            "reference.path_length_m": 40.123, "reference.matched": 149, "truth.matched": 149, "ekf.path_length_m": 41.5, "graph.path_length_m": 40.2,
             "ekf.ate_m": 0.31, "ekf.ate_truth_m": 0.3, "graph.ate_m": graph_ate, "graph.ate_truth_m": graph_ate + 0.01},
             0.5)
 
@@ -170,6 +170,16 @@ def test_tables_values_na_reasons_ranks_and_provenance(tmp_path):
     assert "2 cores usable, CPU test, GPU none" in T.to_markdown(t3)
     csv_text = T.to_csv(t1)
     assert csv_text.splitlines()[0].endswith("rank,run_id,config_digest,artifacts,notes")
+
+
+def test_a_survey_with_truth_only_puts_the_graph_ate_under_truth(tmp_path):
+    summaries, _ = fake_runs(tmp_path)
+    st = summaries["gtsam-ours"]["stages"]["evaluate_trajectory"]
+    st["figures"] = {"truth.matched": 149, "graph.ate_m": 0.05, "graph.path_length_m": 40.0}
+    row = next(r for r in _table(T.collect(tmp_path, summaries, SPEC, "m"), "table1").rows
+               if r.cells["method"] == "GTSAM with our additions")
+    assert row.cells["ate_truth_m"].value == 0.05
+    assert row.cells["ate_m"].value is None and "no reference" in row.cells["ate_m"].why
 
 
 def test_a_failed_stage_is_na_with_its_error(tmp_path):
