@@ -399,3 +399,21 @@ def test_defocus_blur_ladder_and_circle_of_confusion():
     out = defocus_blur(img, split)
     np.testing.assert_array_equal(out[:, :25], img[:, :25])
     np.testing.assert_allclose(out[:, 25:], cv2.GaussianBlur(img, (0, 0), 2.0)[:, 25:], atol=1e-6)
+
+
+def test_defocus_changes_only_the_images(tmp_path):
+    """camera.aperture_m > 0 blurs the frames (less high-frequency energy), nothing else."""
+    tiny = {"max_frames": 2, "camera.width": 96, "camera.height": 54, "reference.points": 50,
+            "trajectory.radius_m": 2.0, "trajectory.lines": 2, "scene.margin_m": 1.5}
+    a, b = tmp_path / "sharp", tmp_path / "soft"
+    simulate(load_preset("demo", tiny), a, seed=1)
+    simulate(load_preset("demo", {**tiny, "camera.aperture_m": 0.03, "camera.focus_distance_m": 0.5}), b, seed=1)
+    da, db = _digest(a), _digest(b)
+    for f in ("sensors/imu.csv", "sensors/dvl.csv", "truth/trajectory.csv", "reference/trajectory.csv"):
+        assert da[f] == db[f], f
+    name = sorted((a / "truth" / "clean").glob("*.png"))[0].name
+    sharp, soft = (cv2.imread(str(r / "truth" / "clean" / name), cv2.IMREAD_GRAYSCALE).astype(float) for r in (a, b))
+    # CoC at ~1.8 m, focus 0.5 m: 0.03 * fx (~37 px) * 1.4 ~ 1.6 px diameter: the Laplacian energy drops
+    ratio = np.var(cv2.Laplacian(soft, cv2.CV_64F)) / np.var(cv2.Laplacian(sharp, cv2.CV_64F))
+    print(f"Laplacian energy soft / sharp: {ratio:.3f}")
+    assert ratio < 0.8
