@@ -163,13 +163,15 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   voxel_m:                0.02      # [m] voxel-downsampling of the back-projected points
   init_opacity:           0.1       # initial opacity (3DGS: 0.1)
   knn:                    3         # neighbours for the initial scale (3DGS distCUDA2: 3)
-  max_gaussians:          400000    # hard cap: densification stops adding beyond it
-  track_iterations:       100       # at most this many steps per frame (MonoGS: 100)
-  track_lr_rot:           0.003     # [rad] Adam lr of the rotation part (MonoGS: 0.003)
-  track_lr_trans:         0.001     # [m] Adam lr of the translation part (MonoGS: 0.001)
+  max_gaussians:          400000    # clone / split stop at this many (growth from depth into empty space does not)
+  track_optimizer:        gauss_newton # LM direct alignment | MonoGS' Adam
+  track_dof:              xyz_yaw   # refined directions (gauss_newton): x y z + yaw (roll/pitch from gravity) | all six
+  track_iterations:       100       # at most this many steps per frame and resolution level (MonoGS: 100)
+  track_lr_rot:           0.003     # [rad] adam: lr of the rotation part (MonoGS: 0.003)
+  track_lr_trans:         0.001     # [m] adam: lr of the translation part (MonoGS: 0.001)
   track_min_alpha:        0.95      # pixels whose rendered alpha is below this are ignored
   track_min_pixels:       500       # fewer opaque pixels than this: no refinement (rejected)
-  track_downscale:        2         # track on images downscaled by this factor (speed)
+  track_downscale:        2         # coarsest level (gauss_newton: then halved to full resolution; adam: the only one)
   track_converged:        0.0001    # stop when a step moves the pose by less than this [m, rad] (MonoGS)
   track_max_step_m:       0.5       # [m] a correction larger than this is implausible: rejected
   track_max_step_deg:     10.0      # [deg] a correction larger than this is implausible: rejected

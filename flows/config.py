@@ -41,6 +41,7 @@ STAGE_GROUPS = (
     ("attitude", "ekf", "graph", "evaluate_trajectory"),
     ("monodepth.pseudo_gt", "monodepth.train", "monodepth"),
     ("evaluate_depth",),
+    ("rings", "splat.seed", "splat.ring", "splat", "evaluate_render"),
     ("baseline.colmap",),
 )
 # Groups a config switch turns off (not planned, as if absent): the group's last stage -> the switch.

@@ -28,6 +28,7 @@ from flows.nodes.imaging import imaging  # noqa: E402
 from flows.nodes.ingest import ingest  # noqa: E402
 from flows.nodes.monodepth import monodepth_stages  # noqa: E402
 from flows.nodes.navigation import navigation  # noqa: E402
+from flows.ring_loop import NEEDS as SPLAT_NEEDS, splat_group  # noqa: E402
 from flows.runs import RunContext, finish_run, mark_pid, new_run, run_status  # noqa: E402
 from flows.stage import Failed, Skipped, UpstreamFailed, outcome, skip, submit  # noqa: E402
 from storage.errors import StageError  # noqa: E402
@@ -69,6 +70,7 @@ GROUPS: dict[str, Group] = {
         ctx, cfg.monodepth, ingest=a["ingest"], rectify=a["rectify"])),
     "evaluate_depth": Group(("ingest", "rectify", "monodepth.pseudo_gt", "monodepth.train", "monodepth"),
                             lambda ctx, cfg, survey, a: evaluation_depth(ctx, a["ingest"], a["rectify"], a)),
+    "evaluate_render": Group(SPLAT_NEEDS, splat_group),
     "baseline.colmap": Group(("ingest", "rectify"), lambda ctx, cfg, survey, a: baseline(
         ctx, cfg.baseline, cfg.evaluate_trajectory.max_time_diff_s, ingest=a["ingest"], rectify=a["rectify"])),
 }

@@ -20,7 +20,7 @@ def T_world_cam(x: float, y: float, z: float = 2.0) -> np.ndarray:
     return T
 
 
-def floor(seed: int = 0, spacing: float = 0.04, half: float = 2.0) -> dict[str, np.ndarray]:
+def floor(seed: int = 0, spacing: float = 0.04, half: float = 2.0, freq: float = 4.0) -> dict[str, np.ndarray]:
     """Map arrays of a floor at z = 0 with a smooth random texture (blobs of colour)."""
     rng = np.random.default_rng(seed)
     g = np.arange(-half, half + 1e-9, spacing)
@@ -30,7 +30,7 @@ def floor(seed: int = 0, spacing: float = 0.04, half: float = 2.0) -> dict[str, 
     col = np.zeros((len(pts), 3))
     for c in range(3):
         for _ in range(4):
-            k = rng.normal(0, 4.0, 2)
+            k = rng.normal(0, freq, 2)   # [rad/m] spatial frequency of the texture
             ph = rng.uniform(0, 2 * np.pi)
             col[:, c] += np.sin(pts[:, :2] @ k + ph)
     col = 0.5 + 0.12 * col

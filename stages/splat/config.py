@@ -44,15 +44,17 @@ class SplatSection(Section):
     voxel_m: float = Field(0.02, gt=0)             # [m] voxel-downsampling of the back-projected points
     init_opacity: float = Field(0.1, gt=0, lt=1)   # initial opacity (3DGS: 0.1)
     knn: int = Field(3, ge=1)                      # neighbours for the initial scale (3DGS distCUDA2: 3)
-    max_gaussians: int = Field(400_000, ge=1000)   # hard cap: densification stops adding beyond it
+    max_gaussians: int = Field(400_000, ge=1000)   # clone / split stop at this many (growth from depth into empty space does not)
 
-    # -- tracking (MonoGS-style: Adam on the se(3) increment, photometric L1 on opaque pixels)
-    track_iterations: int = Field(100, ge=1)       # at most this many steps per frame (MonoGS: 100)
-    track_lr_rot: float = Field(3e-3, gt=0)        # [rad] Adam lr of the rotation part (MonoGS: 0.003)
-    track_lr_trans: float = Field(1e-3, gt=0)      # [m] Adam lr of the translation part (MonoGS: 0.001)
+    # -- tracking: photometric alignment of each new frame against the map (stages/splat/track.py)
+    track_optimizer: Literal["gauss_newton", "adam"] = "gauss_newton"  # LM direct alignment | MonoGS' Adam
+    track_dof: Literal["xyz_yaw", "se3"] = "xyz_yaw"  # refined directions (gauss_newton): x y z + yaw (roll/pitch from gravity) | all six
+    track_iterations: int = Field(100, ge=1)       # at most this many steps per frame and resolution level (MonoGS: 100)
+    track_lr_rot: float = Field(3e-3, gt=0)        # [rad] adam: lr of the rotation part (MonoGS: 0.003)
+    track_lr_trans: float = Field(1e-3, gt=0)      # [m] adam: lr of the translation part (MonoGS: 0.001)
     track_min_alpha: float = Field(0.95, gt=0, lt=1)  # pixels whose rendered alpha is below this are ignored
     track_min_pixels: int = Field(500, ge=1)       # fewer opaque pixels than this: no refinement (rejected)
-    track_downscale: int = Field(2, ge=1, le=8)    # track on images downscaled by this factor (speed)
+    track_downscale: int = Field(2, ge=1, le=8)    # coarsest level (gauss_newton: then halved to full resolution; adam: the only one)
     track_converged: float = Field(1e-4, gt=0)     # stop when a step moves the pose by less than this [m, rad] (MonoGS)
     track_max_step_m: float = Field(0.5, gt=0)     # [m] a correction larger than this is implausible: rejected
     track_max_step_deg: float = Field(10.0, gt=0)  # [deg] a correction larger than this is implausible: rejected

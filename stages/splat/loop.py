@@ -36,7 +36,7 @@ def map_params(sp: SplatSection, extent: float, backend: str) -> MapParams:
 def track_params(sp: SplatSection, backend: str) -> TrackParams:
     return TrackParams(sp.track_iterations, sp.track_lr_rot, sp.track_lr_trans, sp.track_min_alpha,
                        sp.track_min_pixels, sp.track_downscale, sp.track_converged, sp.track_max_step_m,
-                       sp.track_max_step_deg, backend)
+                       sp.track_max_step_deg, backend, sp.track_optimizer, sp.track_dof)
 
 
 def learning_rates(sp: SplatSection, extent: float) -> LearningRates:
@@ -107,7 +107,7 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
         if f.heldout:
             continue
         out.added += grow_from_depth(gmap, f, out.T_world_cam[f.name], sp.densify_alpha, sp.densify_pixel_stride,
-                                     sp.voxel_m, sp.init_opacity, sp.knn, bg, backend, sp.max_gaussians)
+                                     sp.voxel_m, sp.init_opacity, sp.knn, bg, backend)
     train_new = [f for f in new_frames if not f.heldout]
     frames = list(mapped_frames) + train_new
     poses = {**{f.name: inv(T_world_cam_mapped[f.name]) for f in mapped_frames},

@@ -172,7 +172,7 @@ def densify_and_prune(gmap: GaussianMap, stats: GradStats, p: MapParams, cam) ->
 @torch.no_grad()
 def grow_from_depth(gmap: GaussianMap, frame: Frame, T_world_cam: np.ndarray, alpha_threshold: float,
                     stride: int, voxel_m: float, opacity: float, knn: int, background: torch.Tensor,
-                    backend: str, max_gaussians: int) -> int:
+                    backend: str) -> int:
     """Adds Gaussians from ``frame``'s metric depth at the pixels whose rendered alpha is
     below ``alpha_threshold``. Returns the number added."""
     T_cw = np.linalg.inv(np.asarray(T_world_cam, np.float64))
@@ -186,9 +186,5 @@ def grow_from_depth(gmap: GaussianMap, frame: Frame, T_world_cam: np.ndarray, al
     if len(pts) == 0:
         return 0
     pts, col = voxel_downsample(pts, col, voxel_m)
-    room = max(max_gaussians - gmap.num, 0)
-    if room == 0:
-        return 0
-    pts, col = pts[:room], col[:room]
     return gmap.append(init_arrays(pts, col, opacity, knn))
 

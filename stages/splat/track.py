@@ -1,6 +1,18 @@
 """Camera tracking against the map: refine one frame's pose by photometric alignment.
 
-MonoGS-style (Matsuki et al. 2024, "Gaussian Splatting SLAM", Sec. 3.3 and
+Two optimisers:
+
+- ``gauss_newton`` (default): Levenberg-Marquardt on the photometric residuals of the
+  covered pixels (direct image alignment, Baker & Matthews 2004 "Lucas-Kanade 20 Years On";
+  as LSD-SLAM / DSO track), Jacobians by forward differences of renders, Huber IRLS
+  weights. By default only x, y, z and yaw (about the vertical through the camera) are
+  refined: roll and pitch are observable from gravity (the attitude filter), x/y/z/yaw are
+  the directions navigation cannot observe (the 4-DoF pose graph of VINS-Mono, Qin et al.
+  2018) — and over a near-planar floor a small roll/pitch and a translation give almost
+  the same image, so refining them from photometry alone trades one for the other (a
+  3.7 cm translation error became 2.2 cm + 0.9° with the full se(3), measured on the test
+  floor).
+- ``adam``: MonoGS-style (Matsuki et al. 2024, "Gaussian Splatting SLAM", Sec. 3.3 and
 ``utils/slam_frontend.py`` ``tracking``): Adam on the se(3) increment of the pose with
 separate rotation / translation learning rates, L1 on the pixels the map covers
 (rendered alpha above a threshold), early stop when a step moves the pose by less than a
@@ -36,6 +48,8 @@ class TrackParams:
     max_step_m: float = 0.5
     max_step_deg: float = 10.0
     backend: str = "auto"
+    optimizer: str = "gauss_newton"   # gauss_newton | adam
+    dof: str = "xyz_yaw"              # xyz_yaw | se3 (gauss_newton only)
 
 
 @dataclass(frozen=True)
@@ -64,6 +78,140 @@ def track_frame(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: 
                 background: torch.Tensor, p: TrackParams) -> TrackResult:
     """Refine ``T_cam_world0`` [4, 4] of the frame ``target`` [H, W, 3] against the map ``g``
     (detached Gaussians)."""
+    if p.optimizer == "gauss_newton":
+        return _track_gn(g, camera, T_cam_world0, target, background, p)
+    return _track_adam(g, camera, T_cam_world0, target, background, p)
+
+
+def _pose(T_wc0: np.ndarray, x: np.ndarray, dof: str) -> np.ndarray:
+    """T_cam_world of the parameters x: world translation [3] m of the camera centre and a
+    world-frame rotation about the centre (yaw [1] or rotation vector [3] rad)."""
+    from stages.geometry import so3_exp
+
+    w = np.array([0.0, 0.0, x[3]]) if dof == "xyz_yaw" else np.asarray(x[3:6])
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(w) @ T_wc0[:3, :3]
+    T[:3, 3] = T_wc0[:3, 3] + x[:3]
+    return np.linalg.inv(T)
+
+
+@torch.no_grad()
+def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: torch.Tensor,
+              background: torch.Tensor, p: TrackParams) -> TrackResult:
+    """Coarse to fine: ``downscale``, then halved down to full resolution (a block-averaged
+    target and the render at low resolution differ by aliasing, which biases the pose at the
+    coarse level alone: 3.1 cm on the test floor at 2x; full resolution removes it)."""
+    T_wc0 = np.linalg.inv(np.asarray(T_cam_world0, np.float64))
+    n = 4 if p.dof == "xyz_yaw" else 6
+    x = np.zeros(n)
+    levels = []
+    s = max(1, p.downscale)
+    while s >= 1:
+        levels.append(s)
+        s //= 2
+    res = None
+    its = 0
+    for lvl in levels:
+        res = _gn_level(g, downscale_camera(camera, lvl), downscale_image(target, lvl), T_wc0, x, background, p, lvl)
+        if res[0] is None:        # too few covered pixels: nothing to refine
+            break
+        x = res[0]
+        its += res[3]
+    if res[0] is None:
+        _, loss0, _, _, pix0 = res
+        return TrackResult(np.asarray(T_cam_world0, np.float64), np.zeros(6), False,
+                           f"map covers {pix0} px < track_min_pixels {p.min_pixels} (full-resolution pixels)",
+                           loss0, loss0, 0, pix0, 0.0, 0.0)
+    # the initial and final loss at full resolution, on the pixels covered at each pose
+    _, loss0_full, loss1, _, pix0 = res
+    T1 = _pose(T_wc0, x, p.dof)
+    E = T1 @ T_wc0                      # Exp(delta) = T_cw1 T_cw0^-1
+    return _result(T_cam_world0, T1, E, loss0_full, loss1, its, pix0, p)
+
+
+@torch.no_grad()
+def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x0: np.ndarray,
+              background: torch.Tensor, p: TrackParams, level: int):
+    """Levenberg-Marquardt at one resolution from x0. Returns (x, loss at the level's start
+    (T_wc0 itself on the first level, else x0), loss at x, iterations, covered pixels at the start);
+    x is None when fewer than min_pixels (full-resolution pixels) are covered."""
+    n = len(x0)
+    eps = 1e-3  # [m, rad] forward-difference step (~0.3 px at 2 m for the demo's crop)
+
+    def render_at(x):
+        out = render(g, cam, torch.as_tensor(_pose(T_wc0, x, p.dof), dtype=torch.float32), background,
+                     backend=p.backend)
+        return out.color, out.alpha
+
+    x = np.array(x0, np.float64)
+    col0, alpha0 = render_at(np.zeros(n))
+    mask0 = alpha0 > p.min_alpha
+    pix0 = int(mask0.sum()) * level * level
+    loss0 = float(l1(col0, tgt, mask0.to(tgt.dtype)))
+    col, alpha = (col0, alpha0) if not x.any() else render_at(x)
+    if pix0 < p.min_pixels:
+        return None, loss0, loss0, 0, pix0
+    lam = 1e-3
+    it = 0
+    for it in range(1, p.iterations + 1):
+        m = alpha > p.min_alpha
+        if int(m.sum()) * level * level < p.min_pixels:
+            break
+        r = (col - tgt)[m].reshape(-1).double()                           # [3M]
+        J = torch.empty((r.numel(), n), dtype=torch.float64)
+        for k in range(n):
+            e = np.zeros(n)
+            e[k] = eps
+            ck, _ = render_at(x + e)
+            J[:, k] = ((ck - tgt)[m].reshape(-1).double() - r) / eps
+        # Huber IRLS weights, k = 1.345 robust sigmas (MAD)
+        sig = 1.4826 * float(r.abs().median()) + 1e-6
+        w = torch.clamp(1.345 * sig / r.abs().clamp_min(1e-12), max=1.0)
+        H = J.T @ (w[:, None] * J)
+        b = J.T @ (w * r)
+        cost = float((w * r * r).sum())
+        step = None
+        while lam < 1e6:
+            dx = -torch.linalg.solve(H + lam * torch.diag(torch.diag(H) + 1e-12), b).numpy()
+            cn, an = render_at(x + dx)
+            rn = (cn - tgt)[m].reshape(-1).double()
+            if float((w * rn * rn).sum()) < cost:
+                step, col, alpha = dx, cn, an
+                lam = max(lam / 10, 1e-7)
+                break
+            lam *= 10
+        if step is None:
+            break
+        x = x + step
+        if float(np.linalg.norm(step)) < p.converged:
+            break
+    loss1 = float(l1(col, tgt, (alpha > p.min_alpha).to(tgt.dtype)))
+    return x, loss0, loss1, it, pix0
+
+
+def _result(T_cam_world0, T1, E, loss0, loss1, it, pix0, p: TrackParams) -> TrackResult:
+    from stages.geometry import se3_log
+
+    c0 = -np.asarray(T_cam_world0)[:3, :3].T @ np.asarray(T_cam_world0)[:3, 3]
+    c1 = -T1[:3, :3].T @ T1[:3, 3]
+    dm = float(np.linalg.norm(c1 - c0))
+    cos = np.clip((np.trace(E[:3, :3]) - 1) / 2, -1.0, 1.0)
+    ddeg = float(math.degrees(math.acos(cos)))
+    rot_trans = se3_log(E)                      # [rot, trans] -> the renderer's [rho, phi]
+    delta = np.concatenate([rot_trans[3:], rot_trans[:3]])
+    reason = ""
+    if not math.isfinite(loss1) or loss1 >= loss0:
+        reason = f"final loss {loss1:.5f} not below initial {loss0:.5f}"
+    elif dm > p.max_step_m or ddeg > p.max_step_deg:
+        reason = (f"correction {dm:.3f} m / {ddeg:.2f} deg beyond track_max_step_m {p.max_step_m} / "
+                  f"track_max_step_deg {p.max_step_deg}")
+    ok = reason == ""
+    return TrackResult(T1 if ok else np.asarray(T_cam_world0, np.float64), delta, ok, reason, loss0, loss1, it,
+                       pix0, dm, ddeg)
+
+
+def _track_adam(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: torch.Tensor,
+                background: torch.Tensor, p: TrackParams) -> TrackResult:
     cam = downscale_camera(camera, p.downscale)
     tgt = downscale_image(target, p.downscale)
     T0 = torch.as_tensor(np.asarray(T_cam_world0, np.float32))
@@ -96,18 +244,4 @@ def track_frame(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: 
     loss1 = float(loss1)
     E = se3_exp(delta.double()).numpy()
     T1 = E @ np.asarray(T_cam_world0, np.float64)
-    # correction of the camera centre in the world: c = -R^T t for both poses
-    c0 = -np.asarray(T_cam_world0)[:3, :3].T @ np.asarray(T_cam_world0)[:3, 3]
-    c1 = -T1[:3, :3].T @ T1[:3, 3]
-    dm = float(np.linalg.norm(c1 - c0))
-    cos = np.clip((np.trace(E[:3, :3]) - 1) / 2, -1.0, 1.0)
-    ddeg = float(math.degrees(math.acos(cos)))
-    reason = ""
-    if not math.isfinite(loss1) or loss1 >= loss0:
-        reason = f"final loss {loss1:.5f} not below initial {loss0:.5f}"
-    elif dm > p.max_step_m or ddeg > p.max_step_deg:
-        reason = (f"correction {dm:.3f} m / {ddeg:.2f} deg beyond track_max_step_m {p.max_step_m} / "
-                  f"track_max_step_deg {p.max_step_deg}")
-    ok = reason == ""
-    return TrackResult(T1 if ok else np.asarray(T_cam_world0, np.float64), delta.double().numpy(), ok, reason,
-                       loss0, loss1, it, pix0, dm, ddeg)
+    return _result(T_cam_world0, T1, E, loss0, loss1, it, pix0, p)

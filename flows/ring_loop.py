@@ -1,0 +1,95 @@
+"""The ReefMapGS group of the DAG: rings -> splat.seed -> the ring loop -> splat -> evaluate_render.
+
+The ring loop is a dynamic Prefect subflow (``splat-rings``): the number of rings is known
+only once the rings stage has run on the graph's poses, and ring k+1 starts from ring k's
+artifact. Each ring is a cached stage run (``splat.ring[ring-00k]``) keyed on the previous
+ring's artifact, so a run killed in ring k resumes there: rings < k are cache hits (the log
+says ``cached``), ring k restarts from ring k-1's files.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+from flows import _prefect
+
+_prefect.configure()
+from prefect import flow  # noqa: E402
+
+from flows.nodes import splat as nodes  # noqa: E402
+from flows.runs import RunContext  # noqa: E402
+from flows.stage import Failed, UpstreamFailed, in_flow, outcome, resolve, skip, submit  # noqa: E402
+from storage.store import Manifest  # noqa: E402
+
+logger = logging.getLogger("reefmap.flow")
+
+STAGES = ("rings", "splat.seed", "splat.ring", "splat", "evaluate_render")
+NEEDS = ("ingest", "rectify", "monodepth", "graph", "ekf", "landmark", "attitude")
+
+
+def _ring_inputs(cfg, a: dict[str, Manifest], threads: int) -> dict[str, Any]:
+    return {"rectify": a["rectify"], "monodepth": a["monodepth"], "ingest": a["ingest"], "ekf": a["ekf"],
+            "landmark": a["landmark"], "attitude": a["attitude"], "graph_cfg": cfg.graph, "threads": threads}
+
+
+def rings_loop_body(ctx: RunContext, cfg, a: dict[str, Manifest], rings_m: Manifest, seed_m: Manifest,
+                    threads: int) -> list[Manifest]:
+    """Rings 1 .. R-1 in order (ring 0 is the seed); each waits for the one before."""
+    out: list[Manifest] = []
+    if cfg.splat.schedule != "incremental":
+        return out
+    prev = seed_m
+    n = int(rings_m.figures["rings"])
+    for k, item in enumerate(nodes.ring_items(n)[1:], start=1):
+        prev = resolve(submit(nodes.splat_ring, ctx, cfg.splat, item=item, prev=prev, rings=rings_m, ring=k,
+                              **_ring_inputs(cfg, a, threads)))
+        out.append(prev)
+    return out
+
+
+@flow(name="splat-rings", validate_parameters=False, log_prints=False)
+def rings_subflow(ctx: RunContext, cfg, a: dict[str, Manifest], rings_m: Manifest, seed_m: Manifest,
+                  threads: int) -> list[Manifest]:
+    return rings_loop_body(ctx, cfg, a, rings_m, seed_m, threads)
+
+
+def splat_group(ctx: RunContext, cfg, survey: Path, needs: dict[str, Any]) -> dict[str, Any]:
+    """The wiring of the group (flows.reconstruct.GROUPS). A failed stage fails itself and
+    skips the stages after it; the ones before keep their artifacts."""
+    results: dict[str, Any] = {}
+    try:
+        a = {k: resolve(needs[k]) for k in NEEDS}
+    except UpstreamFailed as e:
+        return {s: skip(ctx, s, e.upstream) for s in STAGES}
+    threads = nodes.resolve_threads(cfg.splat)
+    try:
+        results["rings"] = rings_m = resolve(submit(
+            nodes.rings, ctx, cfg.rings, ingest=a["ingest"], graph=a["graph"], rectify=a["rectify"],
+            monodepth=a["monodepth"], poses=cfg.splat.poses, max_time_diff_s=cfg.evaluate_trajectory.max_time_diff_s))
+        results["splat.seed"] = seed_m = resolve(submit(
+            nodes.splat_seed, ctx, cfg.splat, rings=rings_m, graph=a["graph"], rectify=a["rectify"],
+            monodepth=a["monodepth"], ingest=a["ingest"], threads=threads))
+        loop = rings_subflow if in_flow() else rings_subflow.fn
+        try:
+            ring_arts = loop(ctx, cfg, a, rings_m, seed_m, threads)
+        except UpstreamFailed:
+            raise
+        except Exception as e:  # noqa: BLE001 - a ring failed inside the subflow: journalled by the stage
+            raise UpstreamFailed(["splat.ring"]) from e
+        results["splat.ring"] = ring_arts[-1] if ring_arts else seed_m
+        results["splat"] = splat_m = resolve(submit(
+            nodes.splat_final, ctx, cfg.splat, last=results["splat.ring"], rings=rings_m, rectify=a["rectify"],
+            monodepth=a["monodepth"], ingest=a["ingest"], ring_artifacts=ring_arts, threads=threads,
+            max_time_diff_s=cfg.evaluate_trajectory.max_time_diff_s))
+        lp = Path(cfg.evaluate_render.lpips_weights) if cfg.evaluate_render.lpips_weights else None
+        results["evaluate_render"] = submit(
+            nodes.evaluate_render, ctx, cfg.evaluate_render, splat=splat_m, rings=rings_m, rectify=a["rectify"],
+            monodepth=a["monodepth"], background=list(cfg.splat.background), backend=cfg.splat.backend,
+            threads=threads, lpips_dir=lp)
+    except UpstreamFailed as e:
+        failed = next((s for s in STAGES if s not in results), STAGES[-1])
+        results[failed] = Failed(failed, str(e.__cause__ or e))
+        for s in STAGES:
+            results.setdefault(s, skip(ctx, s, [failed]))
+    return {s: outcome(v) if not in_flow() else v for s, v in results.items()}

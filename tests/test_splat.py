@@ -1,0 +1,255 @@
+"""The ReefMapGS loop's pure pieces: tracking, growth from depth, the pose bridge, the
+re-solve rule, rings, the map state and the 3DGS PLY."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import splat_synth as S
+from stages.render import render
+from stages.splat import bridge
+from stages.splat.frames import camera_from_K, downscale_camera, downscale_image
+from stages.splat.gaussians import GaussianMap, LearningRates, init_arrays, voxel_downsample
+from stages.splat.losses import depth_tv, l1, map_loss
+from stages.splat.mapping import MapParams, densify_and_prune, grow_from_depth, optimise, sample_frames
+from stages.splat.ply import PLY_PROPERTIES, from_ply_fields, to_ply_fields
+from stages.splat.rings import assign_rings, ring_table, should_resolve
+from stages.splat.track import TrackParams, _pose, track_frame
+from storage import formats
+from storage.errors import StageError
+
+LR = LearningRates(1e-3, 5e-3, 5e-2, 2.5e-3)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    torch.set_num_threads(2)
+    arr = S.floor(spacing=0.015, half=1.3, freq=20.0)
+    T = S.T_world_cam(0.1, 0.2, 1.5)
+    return arr, T, S.make_frame(arr, T, backend="cpu")
+
+
+def _errors(T_cam_world: np.ndarray, T_world_cam_true: np.ndarray) -> tuple[float, float]:
+    Tw = np.linalg.inv(T_cam_world)
+    R = Tw[:3, :3].T @ T_world_cam_true[:3, :3]
+    return (float(np.linalg.norm(Tw[:3, 3] - T_world_cam_true[:3, 3])),
+            float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))))
+
+
+@pytest.mark.parametrize("x0", [[0.03, -0.02, 0.01, 0.02], [0.15, -0.1, 0.0, 0.03]])
+def test_tracking_recovers_a_perturbed_pose_against_a_known_map(scene, x0):
+    arr, T, f = scene
+    T0 = _pose(T, np.array(x0), "xyz_yaw")            # the pose moved by x0 (m, rad of yaw)
+    assert _errors(T0, T)[0] > 0.03
+    r = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3),
+                    TrackParams(min_pixels=100, backend="cpu"))
+    pos, deg = _errors(r.T_cam_world, T)
+    assert r.accepted and r.reason == ""
+    assert pos < 2e-3 and deg < 0.05                   # measured: < 1e-4 m, 1e-4 deg
+    assert r.loss_final < 0.1 * r.loss_initial
+    assert r.correction_m == pytest.approx(np.linalg.norm(x0[:3]), rel=0.05)
+
+
+def test_tracking_rejects_a_frame_the_map_does_not_cover(scene):
+    arr, T, f = scene
+    far = S.T_world_cam(30.0, 0.0, 1.5)                # the floor is out of view
+    r = track_frame(S.gaussians_of(arr), f.camera, np.linalg.inv(far), f.rgb, torch.zeros(3),
+                    TrackParams(min_pixels=100, backend="cpu"))
+    assert not r.accepted and "track_min_pixels" in r.reason
+    np.testing.assert_array_equal(r.T_cam_world, np.linalg.inv(far))
+
+
+def test_tracking_rejects_an_implausibly_large_correction(scene):
+    arr, T, f = scene
+    T0 = _pose(T, np.array([0.06, 0.0, 0.0, 0.0]), "xyz_yaw")
+    r = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3),
+                    TrackParams(min_pixels=100, backend="cpu", max_step_m=0.02))
+    assert not r.accepted and "track_max_step_m" in r.reason
+    np.testing.assert_array_equal(r.T_cam_world, T0)   # the graph pose stands
+
+
+def test_adam_tracking_reduces_the_loss(scene):
+    arr, T, f = scene
+    T0 = _pose(T, np.array([0.02, -0.01, 0.0, 0.0]), "xyz_yaw")
+    r = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3),
+                    TrackParams(iterations=30, min_pixels=100, backend="cpu", optimizer="adam", downscale=1))
+    assert r.loss_final < r.loss_initial and r.iterations > 1
+
+
+def test_downscale_keeps_the_pixel_centre_convention():
+    cam = camera_from_K(S.K, S.W, S.H)
+    assert (cam.cx, cam.cy) == (S.K[0, 2] + 0.5, S.K[1, 2] + 0.5)
+    c2 = downscale_camera(cam, 2)
+    assert (c2.width, c2.height, c2.cx, c2.fx) == (S.W // 2, S.H // 2, cam.cx / 2, cam.fx / 2)
+    img = torch.arange(4 * 6 * 3, dtype=torch.float32).reshape(4, 6, 3)
+    lo = downscale_image(img, 2)
+    assert lo.shape == (2, 3, 3) and lo[0, 0, 0] == img[:2, :2, 0].mean()
+
+
+def test_grow_from_depth_adds_gaussians_only_where_alpha_is_low(scene):
+    arr, T, f = scene
+    half = {k: v[arr["means"][:, 0] < 0.1] for k, v in arr.items()}   # the map covers x < 0.1 m only
+    g = GaussianMap(half, LR)
+    n0 = g.num
+    added = grow_from_depth(g, f, T, 0.5, 2, 0.02, 0.1, 3, torch.zeros(3), "cpu")
+    assert added > 0
+    new = g.arrays()["means"][n0:]
+    assert (new[:, 0] > 0.05).all()                     # only in the empty half
+    assert np.abs(new[:, 2]).max() < 0.01               # on the floor, from the metric depth
+    full = GaussianMap(arr, LR)
+    assert grow_from_depth(full, f, T, 0.5, 2, 0.02, 0.1, 3, torch.zeros(3), "cpu") == 0
+
+
+def test_bridge_round_trips_and_matches_gtsam_retract():
+    import gtsam
+
+    from stages.render.se3 import se3_exp
+
+    rng = np.random.default_rng(3)
+    T_wc = S.T_world_cam(0.3, -0.2, 2.0)
+    for _ in range(5):
+        delta = rng.normal(0, 0.05, 6)
+        xi = bridge.render_delta_to_graph_tangent(delta)
+        np.testing.assert_allclose(bridge.graph_tangent_to_render_delta(xi), delta)
+        # T_cam_world' = Exp(delta) T_cam_world  <=>  X' = X.retract(xi) on T_world_cam
+        T_cw1 = se3_exp(torch.tensor(delta)).numpy() @ np.linalg.inv(T_wc)
+        X1 = gtsam.Pose3(T_wc).expmap(xi) if hasattr(gtsam.Pose3, "expmap") else gtsam.Pose3(T_wc).retract(xi)
+        np.testing.assert_allclose(X1.matrix(), np.linalg.inv(T_cw1), atol=1e-9)
+    C = np.diag(np.arange(1.0, 7.0))
+    Cg = bridge.render_cov_to_graph_cov(C)
+    np.testing.assert_allclose(np.diag(Cg), [4, 5, 6, 1, 2, 3])
+    np.testing.assert_allclose(bridge.sigma3dgs(0.01, 0.02), [0.01] * 3 + [0.02] * 3)
+
+
+def test_resolve_rule_fires_only_within_the_factor():
+    assert should_resolve(0.05, 0.03, 2.0)            # 0.05 <= 0.06
+    assert should_resolve(0.06, 0.03, 2.0)
+    assert not should_resolve(0.07, 0.03, 2.0)
+    assert not should_resolve(float("nan"), 0.03, 2.0)  # marginals off: never
+    assert should_resolve(0.07, 0.03, 3.0)
+
+
+def test_rings_by_distance_merge_small_rings_and_hold_out_frames():
+    d = np.array([0.1, 0.2, 0.3, 0.5, 1.2, 1.4, 2.5, 3.1, 3.3, 3.5, 3.6, 3.9])
+    T = np.stack([S.T_world_cam(x, 0.0) for x in d])
+    usable = np.ones(len(d), bool)
+    usable[1] = False
+    r = assign_rings(T, usable, 1.0, min_ring_frames=2, seed_min_frames=3, heldout_every=4)
+    assert r.ring[1] == -1
+    np.testing.assert_array_equal(r.ring[[0, 2, 3]], 0)       # seed: the three usable frames < 1 m
+    assert r.ring[4] == r.ring[5] == 1
+    assert r.ring[6] == 2 and r.ring[7] == 2                  # ring 2 (one frame) joined ring 3
+    assert r.count == 3
+    assert r.heldout.sum() == 2 and not r.heldout[~usable].any()
+    tab = ring_table(r, np.linspace(0.01, 0.05, len(d)))
+    assert [t["frames"] for t in tab] == [3, 2, 6]
+    assert tab[0]["d_min_m"] == 0.1 and tab[2]["d_max_m"] == 3.9
+
+
+def test_balanced_sampling_sees_every_ring_equally():
+    rings = np.array([0] * 90 + [1] * 10)
+    idx = sample_frames(rings, 4000, np.random.default_rng(0))
+    frac = (rings[idx] == 1).mean()
+    assert 0.45 < frac < 0.55
+
+
+def test_map_state_round_trips_with_adam_rows_in_step(tmp_path):
+    rng = np.random.default_rng(0)
+    g = GaussianMap(init_arrays(rng.normal(size=(50, 3)), rng.uniform(size=(50, 3)), 0.1, 3), LR)
+    cam = camera_from_K(S.K, S.W, S.H)
+    out = render(g.gaussians(), cam, torch.as_tensor(np.linalg.inv(S.T_world_cam(0, 0, 3.0)), dtype=torch.float32),
+                 torch.zeros(3), backend="reference")
+    out.color.sum().backward()
+    g.opt.step()
+    g.append(init_arrays(rng.normal(size=(5, 3)), rng.uniform(size=(5, 3)), 0.1, 3))
+    keep = torch.ones(55, dtype=torch.bool)
+    keep[[0, 7, 54]] = False
+    assert g.keep(keep) == 3
+    adam, step = g.adam_state()
+    assert step == 1 and all(v["exp_avg"].shape[0] == 52 for v in adam.values())
+    b1 = g.to_npz_bytes({"step": np.asarray(7)})
+    (tmp_path / "m.npz").write_bytes(b1)
+    g2, extra = GaussianMap.from_npz(tmp_path / "m.npz")
+    assert int(extra["step"]) == 7 and g2.to_npz_bytes({"step": np.asarray(7)}) == b1   # identical bytes
+
+
+def test_ply_has_the_standard_3dgs_names_and_round_trips(tmp_path):
+    from plyfile import PlyData
+
+    rng = np.random.default_rng(1)
+    arr = init_arrays(rng.normal(size=(20, 3)), rng.uniform(size=(20, 3)), 0.1, 3)
+    formats.write_ply(tmp_path / "map.ply", to_ply_fields(arr))
+    v = PlyData.read(str(tmp_path / "map.ply"))["vertex"]
+    assert tuple(p.name for p in v.properties) == PLY_PROPERTIES
+    np.testing.assert_allclose(v["scale_0"], v["scale_2"])
+    np.testing.assert_allclose(v["rot_0"], 1.0)
+    back = from_ply_fields(formats.read_ply(tmp_path / "map.ply"))
+    for k in arr:
+        np.testing.assert_allclose(back[k], np.asarray(arr[k], np.float32), rtol=1e-6)
+    with pytest.raises(StageError, match="f_dc_0"):
+        from_ply_fields({"x": np.zeros(2), "y": np.zeros(2), "z": np.zeros(2)})
+
+
+def test_losses():
+    a = torch.rand(20, 30, 3)
+    b = torch.rand(20, 30, 3)
+    assert float(l1(a, b, torch.ones(20, 30))) == pytest.approx(float(l1(a, b)))
+    w = torch.zeros(20, 30)
+    w[:, :15] = 1
+    assert float(l1(a, b, w)) == pytest.approx(float((a - b)[:, :15].abs().mean()))
+    flat = torch.full((20, 30), 2.0)
+    assert float(depth_tv(flat, torch.ones(20, 30), a)) == 0.0
+    ramp = torch.linspace(1, 3, 30).expand(20, 30).clone()
+    assert float(depth_tv(ramp, torch.ones(20, 30), a)) > 0
+    m = map_loss(a, flat, torch.ones(20, 30), a, 0.2, 0.1)
+    assert float(m.total) == pytest.approx(0.0, abs=1e-6) and m.ssim == pytest.approx(1.0)
+
+
+def test_mapping_lowers_the_loss_and_densify_keeps_rows_consistent(scene):
+    arr, T, f = scene
+    rng = np.random.default_rng(0)
+    noisy = {k: v.copy() for k, v in arr.items()}
+    noisy["sh_dc"] = noisy["sh_dc"] + rng.normal(0, 0.5, noisy["sh_dc"].shape)
+    sub = {k: v[::3] for k, v in noisy.items()}
+    g = GaussianMap(sub, LR)
+    p = MapParams(densify_every=20, extent=2.0, backend="cpu")
+    cam = f.camera
+    T_cw = np.linalg.inv(T)
+    before = float(l1(render(g.detached(), cam, torch.as_tensor(T_cw, dtype=torch.float32), torch.zeros(3),
+                             backend="cpu").color, f.rgb))
+    step, rep = optimise(g, [f], {f.name: T_cw}, 60, p, np.random.default_rng(0), 0, torch.zeros(3))
+    after = float(l1(render(g.detached(), cam, torch.as_tensor(T_cw, dtype=torch.float32), torch.zeros(3),
+                            backend="cpu").color, f.rgb))
+    assert step == 60 and rep.steps == 60 and after < 0.8 * before   # measured 0.72x
+    adam, _ = g.adam_state()
+    assert all(v["exp_avg"].shape[0] == g.num for v in adam.values())
+    assert rep.cloned + rep.split + rep.pruned > 0
+
+
+def test_voxel_downsample_is_the_mean_per_voxel():
+    p = np.array([[0.001, 0, 0], [0.009, 0, 0], [0.5, 0, 0]])
+    c = np.array([[1.0, 0, 0], [0.0, 0, 0], [0, 1, 0]])
+    q, cc = voxel_downsample(p, c, 0.01)
+    assert len(q) == 2
+    np.testing.assert_allclose(q[0], [0.005, 0, 0])
+    np.testing.assert_allclose(cc[0], [0.5, 0, 0])
+
+
+def test_lpips_loads_local_weights_and_is_zero_on_equal_images(tmp_path):
+    from stages.splat.lpips import LPIPS, load_lpips
+
+    torch.manual_seed(0)
+    net = LPIPS()
+    torch.save({f"features.{k}": v for k, v in net.features.state_dict().items()}, tmp_path / "vgg16.pth")
+    torch.save({f"lin{i}.model.1.weight": l.weight.detach().abs() for i, l in enumerate(net.lins)},
+               tmp_path / "vgg.pth")
+    m = load_lpips(tmp_path)
+    a = torch.rand(32, 32, 3)
+    assert float(m(a, a)) == pytest.approx(0.0, abs=1e-7)
+    assert float(m(a, torch.rand(32, 32, 3))) > 0
+    (tmp_path / "vgg.pth").unlink()
+    with pytest.raises(StageError, match="linear layers"):
+        load_lpips(tmp_path)
+    with pytest.raises(StageError, match="not a folder"):
+        load_lpips(tmp_path / "nope")

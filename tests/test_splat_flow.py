@@ -1,0 +1,128 @@
+"""The ReefMapGS group end to end through `reefmap run` on the tiny survey: every stage
+reports its figures, a second run recomputes nothing, and a kill -9 during ring k resumes
+at ring k with the same final result as an uninterrupted run."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from survey_factory import make_survey
+
+ROOT = Path(__file__).resolve().parents[1]
+# many thin rings on the tiny survey (its frames lie millimetres apart), few steps
+SETS = ["graph.on_no_tag=odometry", "run.progress=log", "monodepth.input_width=56", "monodepth.max_epochs=2",
+        "rings.ring_width_m=0.0005", "rings.min_ring_frames=1", "rings.seed_min_frames=2", "rings.heldout_every=4",
+        "splat.map_min_iterations=15", "splat.map_iterations_per_frame=2", "splat.final_iterations_per_frame=2",
+        "splat.track_min_pixels=50", "splat.threads=1"]
+
+
+def _cmd(survey: Path, wd: Path) -> list[str]:
+    args = [sys.executable, "-m", "flows.cli", "run", "--survey", str(survey), "--workdir", str(wd)]
+    for s in SETS:
+        args += ["--set", s]
+    return args
+
+
+def _env() -> dict:
+    return dict(os.environ, PREFECT_HOME="")
+
+
+def _events(wd: Path) -> list[dict]:
+    run = (wd / "runs" / "latest").read_text().strip()
+    out = []
+    for line in (wd / "runs" / run / "events.jsonl").read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            pass
+    return out
+
+
+def _status(wd: Path) -> dict:
+    r = subprocess.run([sys.executable, "-m", "flows.cli", "status", "--workdir", str(wd), "--json"],
+                       capture_output=True, text=True, cwd=ROOT, env=_env())
+    return json.loads(r.stdout)
+
+
+@pytest.fixture(scope="module")
+def survey(tmp_path_factory):
+    return make_survey(tmp_path_factory.mktemp("splat") / "survey", frames=8, seconds=4.0)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(survey, tmp_path_factory):
+    wd = tmp_path_factory.mktemp("splat-a") / "work"
+    r = subprocess.run(_cmd(survey, wd), capture_output=True, text=True, cwd=ROOT, env=_env(), timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return wd
+
+
+def test_the_loop_runs_end_to_end_and_reports_its_figures(uninterrupted):
+    st = _status(uninterrupted)
+    s = st["stages"]
+    for name in ("rings", "splat.seed", "splat.ring", "splat", "evaluate_render"):
+        assert s[name]["state"] == "done", (name, s[name])
+    assert s["rings"]["figures"]["rings"] >= 3
+    f = s["splat"]["figures"]
+    for k in ("rings_done", "reopt_count", "frames_refined", "frames_rejected", "mean_correction_m",
+              "mean_correction_deg", "gaussians", "ate_m", "ate_truth_m"):
+        assert k in f
+    assert f["rings_done"] == s["rings"]["figures"]["rings"]
+    assert f["frames_refined"] + f["frames_rejected"] > 0
+    assert "wall_s" in s["splat"]
+    per_ring = s["splat.ring"]["per_item"]
+    assert [p["item"] for p in per_ring] == [f"ring-{k:03d}" for k in range(1, f["rings_done"])]
+    assert all("refined" in p["figures"] for p in per_ring)
+    ev = s["evaluate_render"]["figures"]
+    assert isinstance(ev["psnr_db"], float) and ev["lpips"].startswith("n/a")
+    art = next((uninterrupted / "artifacts" / "splat").iterdir())
+    assert (art / "map.ply").is_file() and (art / "trajectory.tum").is_file()
+
+
+def test_a_second_run_recomputes_nothing(survey, uninterrupted):
+    r = subprocess.run(_cmd(survey, uninterrupted), capture_output=True, text=True, cwd=ROOT, env=_env(),
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    done = [e for e in _events(uninterrupted) if e["event"] == "done"]
+    assert done == [], [e["stage"] for e in done]
+
+
+def test_kill_during_a_ring_resumes_there_with_the_same_result(survey, uninterrupted, tmp_path):
+    wd = tmp_path / "work"
+    p = subprocess.Popen(_cmd(survey, wd), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT,
+                         env=_env(), start_new_session=True)
+    killed_at = None
+    t0 = time.monotonic()
+    try:
+        while time.monotonic() - t0 < 600 and p.poll() is None:
+            if (wd / "runs" / "latest").is_file():
+                starts = [e for e in _events(wd) if e["event"] == "start" and e["stage"] == "splat.ring"]
+                if any(e["item"] == "ring-002" for e in starts):
+                    os.killpg(p.pid, signal.SIGKILL)
+                    killed_at = "ring-002"
+                    break
+            time.sleep(0.05)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+    assert killed_at == "ring-002", "the run ended before ring 2 started"
+    r = subprocess.run(_cmd(survey, wd), capture_output=True, text=True, cwd=ROOT, env=_env(), timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ev = [e for e in _events(wd) if e["stage"] == "splat.ring" and e["event"] in ("cached", "done")]
+    state = {e["item"]: e["event"] for e in ev}
+    assert state["ring-001"] == "cached" and state["ring-002"] == "done"
+    assert "ring-002: cached" not in r.stderr
+    # the final result equals the uninterrupted run's (content digests of the artifacts)
+    a, b = _status(uninterrupted)["stages"], _status(wd)["stages"]
+    for name in ("splat", "evaluate_render"):
+        da = json.loads((uninterrupted / "artifacts" / name / a[name]["key"] / "manifest.json").read_text())["digest"]
+        db = json.loads((wd / "artifacts" / name / b[name]["key"] / "manifest.json").read_text())["digest"]
+        assert da == db, name
