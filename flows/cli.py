@@ -243,14 +243,16 @@ def print_summary(summary: dict, out) -> None:
     for s in stages.values():
         by[s["state"]] = by.get(s["state"], 0) + 1
     counts = ", ".join(f"{n} {k}" for k, n in sorted(by.items()))
-    out.write(f"run {summary.get('run_id')}: {summary.get('state')} in {summary.get('wall_s', 0):.1f} s ({counts})\n")
+    wall = summary.get("wall_s")
+    took = f" in {wall:.1f} s" if isinstance(wall, (int, float)) else ""   # none yet: running or interrupted
+    out.write(f"run {summary.get('run_id')}: {summary.get('state')}{took} ({counts})\n")
     width = max((len(n) for n in stages), default=12)
     states = {name: stage_state(s) for name, s in stages.items()}
     swidth = max((len(v) for v in states.values()), default=11)
     for name, s in stages.items():
         figs = " ".join(f"{k}={_fmt(v)}" for k, v in list(s.get("figures", {}).items())[:6])
         err = f"  ERROR {s['error']}" if s.get("error") else ""
-        out.write(f"  {name:<{width}} {states[name]:<{swidth}} {s.get('wall_s', 0):8.2f} s  {figs}{err}\n")
+        out.write(f"  {name:<{width}} {states[name]:<{swidth}} {s.get('wall_s') or 0:8.2f} s  {figs}{err}\n")
     if summary.get("error"):
         out.write(f"error: {summary['error']}\n")
     if any(s["state"] == "failed" for s in stages.values()) and summary.get("events"):
@@ -266,6 +268,8 @@ def _fmt(v) -> str:
     """A figure for the terminal; a missing one reads n/a (the JSON keeps null)."""
     if v is None:
         return "n/a"
+    if isinstance(v, (list, dict)) and len(str(v)) > 40:   # e.g. per-ring tables: in status --json
+        return f"[{len(v)} entries]"
     if isinstance(v, str) and len(v) > 40:
         return repr(v[:37] + "...")
     return str(v)
