@@ -9,7 +9,7 @@ keys its journal recorded, ``runs/<id>/events.jsonl``, looked up in the artifact
   with plyfile before it is copied.
 - ``tum``: ``DIR/<trajectory>.tum`` for each trajectory the run has: ``reference``,
   ``truth`` (the survey's reference/ and truth/ files), ``ekf`` (T_odom_body · T_body_cam),
-  ``graph``, ``splat`` and ``splat_resolved`` (T_world_cam each). Lines
+  ``graph``, ``splat`` (the loop's trajectory) and ``splat_map`` (the poses the map is built with; T_world_cam each). Lines
   ``stamp tx ty tz qx qy qz qw`` (Sturm et al. 2012, evo's ``tum`` format). One clock for
   all: the frames' stamps (the common clock, ``ingest/frames.parquet``). A reference or
   truth row is written at the stamp of the frame evaluate_trajectory associates it with
@@ -62,7 +62,7 @@ FORMATS = ("ply", "colmap", "nerfstudio", "tum", "parquet")
 POSE_COLS = ["x", "y", "z", "qw", "qx", "qy", "qz"]
 SH_C0 = 0.28209479177387814          # Y_0^0, the SH degree-0 constant (3DGS utils/sh_utils.py)
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])   # OpenCV camera axes -> OpenGL (flip y and z)
-TRAJECTORY_ORDER = ("reference", "truth", "ekf", "graph", "splat", "splat_resolved")
+TRAJECTORY_ORDER = ("reference", "truth", "ekf", "graph", "splat", "splat_map")
 # artifacts' own tables of per-frame (or per-method) figures, copied by the parquet export
 FIGURE_TABLES = (("landmark", "frames.parquet"), ("landmark", "detections.parquet"), ("graph", "tags.parquet"),
                  ("evaluate_trajectory", "ate.parquet"), ("splat", "ate.parquet"),
@@ -82,7 +82,7 @@ class ExportError(ReefMapError):
 class Trajectory:
     """One trajectory of a run, on the common clock (the frames' stamps)."""
 
-    name: str                 # reference | truth | ekf | graph | splat | splat_resolved
+    name: str                 # reference | truth | ekf | graph | splat | splat_map
     table: pd.DataFrame       # stamp_s [s], name (frame), x y z qw qx qy qz (T_world_cam), + extra columns
     tum_rows: np.ndarray      # [M] bool: the rows the TUM file carries (finite, matched to a frame)
     source: str               # the file it was read from
@@ -296,7 +296,7 @@ def trajectories(arts: RunArtifacts, report: ExportReport | None = None) -> dict
         miss(f"graph.tum: {_why_missing(arts, 'graph')}")
     splat = arts.get("splat")
     if splat is not None:
-        for name, file in (("splat", "trajectory.parquet"), ("splat_resolved", "trajectory_resolved.parquet")):
+        for name, file in (("splat", "trajectory.parquet"), ("splat_map", "trajectory_map.parquet")):
             if splat.path(file).is_file():
                 out[name] = _estimate(name, formats.read_table(splat.path(file)), splat.path(file))
     else:
@@ -418,8 +418,9 @@ class PosedFrames:
 
 
 def refined_poses(trajs: dict[str, Trajectory], crops: dict[str, Path]) -> PosedFrames | None:
-    """The refined poses (splat, else graph) of the frames that have a rectified crop."""
-    for src in ("splat", "graph"):
+    """The poses the map is built with (splat_map), else the loop's (splat), else the graph's, of the
+    frames that have a rectified crop."""
+    for src in ("splat_map", "splat", "graph"):
         t = trajs.get(src)
         if t is None:
             continue

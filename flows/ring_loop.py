@@ -80,7 +80,8 @@ def splat_group(ctx: RunContext, cfg, survey: Path, needs: dict[str, Any]) -> di
         results["splat.ring"] = ring_arts[-1] if ring_arts else seed_m
         results["splat"] = splat_m = resolve(submit(
             nodes.splat_final, ctx, cfg.splat, last=results["splat.ring"], rings=rings_m, rectify=a["rectify"],
-            monodepth=a["monodepth"], ingest=a["ingest"], ring_artifacts=ring_arts, threads=threads,
+            monodepth=a["monodepth"], ingest=a["ingest"], ekf=a["ekf"], landmark=a["landmark"],
+            attitude=a["attitude"], graph_cfg=cfg.graph, ring_artifacts=ring_arts, threads=threads,
             max_time_diff_s=cfg.evaluate_trajectory.max_time_diff_s))
         lp = Path(cfg.evaluate_render.lpips_weights) if cfg.evaluate_render.lpips_weights else None
         results["evaluate_render"] = submit(

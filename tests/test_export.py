@@ -126,8 +126,8 @@ def build_workdir(tmp: Path, with_splat: bool = True) -> dict:
         store = ArtifactStore(work)
         with store.staging("splat", "test-splat") as tmpd:
             formats.write_ply(tmpd / "map.ply", ply_fields)
-            formats.write_table(tmpd / "trajectory.parquet", traj)
-            formats.write_table(tmpd / "trajectory_resolved.parquet", res)
+            formats.write_table(tmpd / "trajectory.parquet", res)       # the loop's (re-solved graph)
+            formats.write_table(tmpd / "trajectory_map.parquet", traj)  # the map's poses
             store.publish(tmpd, stage="splat", key="test-splat", inputs={}, config={}, code_version="test",
                           figures={"gaussians": N}, wall_s=0.0)
         ctx.log_event(stage="splat", event="done", key="test-splat", wall_s=0.0, figures={"gaussians": N})
@@ -158,7 +158,7 @@ def _evo_ape(ref: Path, est: Path, tmp: Path) -> float:
 @pytest.mark.skipif(not EVO_APE.is_file(), reason=f"evo's CLI is not installed ({EVO_APE})")
 def test_evo_ape_on_tum_files_gives_evaluate_trajectory_ate(exported, tmp_path):
     out, ev = exported["out"], exported["nav"]["evaluate_trajectory"]
-    for name in ("reference", "truth", "ekf", "graph", "splat", "splat_resolved"):
+    for name in ("reference", "truth", "ekf", "graph", "splat", "splat_map"):
         assert (out / f"{name}.tum").is_file(), name
     ate = formats.read_table(ev.path("ate.parquet")).set_index(["method", "against"])["ate_m"]
     for method, against, figure in (("graph", "reference", "graph.ate_m"), ("ekf", "reference", "ekf.ate_m"),
@@ -247,7 +247,7 @@ def test_ply_is_a_standard_3dgs_ply(exported):
 
 def test_parquet_tables(exported):
     out, d = exported["out"], exported["data"]
-    for name in ("reference", "truth", "ekf", "graph", "splat", "splat_resolved"):
+    for name in ("reference", "truth", "ekf", "graph", "splat", "splat_map"):
         t = formats.read_table(out / "parquet" / f"trajectory_{name}.parquet")
         assert {"stamp_s", "name", "x", "y", "z", "qw", "qx", "qy", "qz"} <= set(t.columns), name
     ref = formats.read_table(out / "parquet" / "trajectory_reference.parquet")
@@ -309,7 +309,7 @@ def test_a_run_of_one_group_takes_the_others_from_earlier_runs_when_they_are_wha
     for label, graph_digest in (("same", graph.digest), ("other", "art:0123456789abcdef0123456789abcdef")):
         key = f"test-splat-{label}"
         with store.staging("splat", key) as tmpd:
-            for f in ("map.ply", "trajectory.parquet", "trajectory_resolved.parquet"):
+            for f in ("map.ply", "trajectory.parquet", "trajectory_map.parquet"):
                 (tmpd / f).write_bytes(splat.path(f).read_bytes())
             store.publish(tmpd, stage="splat", key=key, inputs={"graph": graph_digest}, config={},
                           code_version="test", figures={}, wall_s=0.0)

@@ -11,8 +11,10 @@ Artifacts:
   rejected | pending, the pose the map uses, the tracking figures), ``tracks.parquet``
   (this ring's tracking results).
 - splat: the final map after a pass over every frame: ``map.ply``, ``map.npz``,
-  ``trajectory.parquet`` + ``trajectory.tum`` (the poses the map is built with),
-  ``trajectory_resolved.parquet`` + ``.tum`` (the graph with the 3DGS priors), ``ate.parquet``.
+  ``trajectory.parquet`` + ``trajectory.tum`` (the loop's trajectory, whose ATE is ``ate_m``: the
+  graph re-solved with every 3DGS prior when ``reopt``, else the map's poses; with sigma_pos_m),
+  ``trajectory_map.parquet`` + ``.tum`` (the poses the map is built and rendered with: refined where
+  tracking was accepted, the graph's elsewhere), ``ate.parquet``.
 
 Each ring iteration is keyed on the previous ring's artifact, the rings artifact, the
 upstream artifacts and the config, and it rebuilds everything it needs (the map, the
@@ -412,8 +414,8 @@ def _resolve(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, landmark:
 # -- splat (final pass) -------------------------------------------------------------------------
 @stage("splat", version="1")
 def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, rectify: Manifest,
-                monodepth: Manifest, ingest: Manifest, ring_artifacts: list, threads: int,
-                max_time_diff_s: float) -> dict:
+                monodepth: Manifest, ingest: Manifest, ekf: Manifest, landmark: Manifest, attitude: Manifest,
+                graph_cfg: GraphSection, ring_artifacts: list, threads: int, max_time_diff_s: float) -> dict:
     torch.set_num_threads(threads)
     rdf = formats.read_table(rings.path("rings.parquet"))
     extent = float(formats.read_json(rings.path("rings.json"))["extent_m"])
@@ -437,17 +439,24 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
                              st.step, bg, progress=_progress_fn(prog))
     (out / "map.npz").write_bytes(st.gmap.to_npz_bytes({"step": np.asarray(step, np.int64)}))
     formats.write_ply(out / "map.ply", to_ply_fields(st.gmap.arrays()))
-    traj = pd.DataFrame({"stamp_s": poses["stamp_s"], "name": poses["name"], "status": poses["status"],
-                         "ring": poses["ring"], "heldout": poses["heldout"], **{c: poses[c] for c in POSE_COLS}})
-    formats.write_table(out / "trajectory.parquet", traj)
-    _write_tum(out / "trajectory.tum", poses["stamp_s"].to_numpy(float), T_final)
-    resolved = pd.DataFrame({"stamp_s": poses["stamp_s"], "name": poses["name"],
-                             **ekf_alg.pose_rows(st.estimate), "sigma_pos_m": st.sigma_pos})
-    formats.write_table(out / "trajectory_resolved.parquet", resolved)
-    _write_tum(out / "trajectory_resolved.tum", poses["stamp_s"].to_numpy(float), st.estimate)
+    # the loop's trajectory: with reopt, one last solve of the graph with every 3DGS prior (paper
+    # Eq. 1-2); without, the poses the map is built with
+    estimate, sigma = st.estimate, st.sigma_pos
+    if cfg.reopt and len(st.prior_index):
+        estimate, sigma, _ = _resolve(graph_cfg, ingest, ekf, landmark, attitude, st.estimate, st.prior_index,
+                                      st.prior_T, cfg)
+    T_loop = estimate if cfg.reopt else T_final
+    stamps = poses["stamp_s"].to_numpy(float)
+    base = {"stamp_s": poses["stamp_s"], "name": poses["name"], "status": poses["status"], "ring": poses["ring"],
+            "heldout": poses["heldout"]}
+    formats.write_table(out / "trajectory.parquet", pd.DataFrame({**base, **ekf_alg.pose_rows(T_loop),
+                                                                  "sigma_pos_m": sigma}))
+    _write_tum(out / "trajectory.tum", stamps, T_loop)
+    formats.write_table(out / "trajectory_map.parquet", pd.DataFrame({**base, **{c: poses[c] for c in POSE_COLS}}))
+    _write_tum(out / "trajectory_map.tum", stamps, T_final)
     survey = formats.read_json(ingest.path("survey.json"))
-    ate_rows = trajectory_ate(survey, poses["name"].astype(str).to_numpy(), poses["stamp_s"].to_numpy(float),
-                              {"splat": T_final, "splat_resolved": st.estimate}, max_time_diff_s)
+    ate_rows = trajectory_ate(survey, poses["name"].astype(str).to_numpy(), stamps,
+                              {"splat": T_loop, "splat_map": T_final}, max_time_diff_s)
     formats.write_table(out / "ate.parquet", pd.DataFrame(ate_rows, columns=["method", "against", "ate_m", "matched"]))
     acc = poses[poses["status"] == "refined"]
     figs = {"rings_done": (1 + len(ring_figures)) if cfg.schedule == "incremental" else 0, "reopt_count": st.resolves,
@@ -459,7 +468,7 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
             "init": cfg.init, "per_ring": ring_figures}
     for r in ate_rows:
         suffix = "" if r["against"] == "reference" else "_truth"
-        key = "ate" if r["method"] == "splat" else "ate_resolved"
+        key = "ate" if r["method"] == "splat" else "ate_map"
         figs[f"{key}{suffix}_m"] = round(r["ate_m"], 4)
     for k in ("ate_m", "ate_truth_m"):
         figs.setdefault(k, None)
@@ -514,7 +523,7 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
 
     torch.set_num_threads(threads)
     rdf = formats.read_table(rings.path("rings.parquet"))
-    traj = formats.read_table(splat.path("trajectory.parquet"))
+    traj = formats.read_table(splat.path("trajectory_map.parquet"))
     T = _poses_of(traj)
     gmap, _ = GaussianMap.from_npz(splat.path("map.npz"))
     g = gmap.detached()
