@@ -9,3 +9,11 @@ monodepth:
   # demo's training after about 35 of 100 epochs on 2 cores; one epoch took 2.5 to 38 s here
   # (shared machine), so 40 epochs stay within the 3600 s guard even at 90 s per epoch.
   max_epochs: 40
+
+# The ReefMapGS loop, kept small for a demo of a few minutes on 2 cores (the defaults in
+# configs/default.yaml are the full recipe).
+splat:
+  map_iterations_per_frame: 5
+  map_min_iterations: 60
+  final_iterations_per_frame: 2
+  max_gaussians: 150000

@@ -357,7 +357,7 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
     seed_sigma = float(np.nanmean(sigma[ring_of == 0])) if (ring_of == 0).any() else float("nan")
     frontier_sigma = float(np.nanmean(sigma[new_rows])) if len(new_rows) else float("nan")
     resolved = False
-    if cfg.reopt and len(acc):
+    if _reopt(cfg) and len(acc):
         prior_index = np.concatenate([prior_index, acc["index"].to_numpy(np.int64)])
         prior_T = np.concatenate([prior_T, np.stack([res.T_world_cam[n] for n in acc["name"]])])
         if should_resolve(frontier_sigma, seed_sigma, cfg.reopt_factor):
@@ -381,6 +381,12 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
                 ring, figs["frames"], figs["refined"], figs["rejected"], res.added, st.gmap.num, res.report.steps,
                 res.report.mean_l1, ", graph re-solved" if resolved else "")
     return figs
+
+
+def _reopt(cfg: SplatSection) -> bool:
+    """Re-optimisation feeds refined poses back into the pose graph: with reference poses
+    (an oracle, Table II's reference rows) there is no graph in the loop, so it is off."""
+    return cfg.reopt and cfg.poses == "graph" and cfg.schedule == "incremental"
 
 
 def _r(x: float, nd: int = 5):
@@ -442,10 +448,10 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
     # the loop's trajectory: with reopt, one last solve of the graph with every 3DGS prior (paper
     # Eq. 1-2); without, the poses the map is built with
     estimate, sigma = st.estimate, st.sigma_pos
-    if cfg.reopt and len(st.prior_index):
+    if _reopt(cfg) and len(st.prior_index):
         estimate, sigma, _ = _resolve(graph_cfg, ingest, ekf, landmark, attitude, st.estimate, st.prior_index,
                                       st.prior_T, cfg)
-    T_loop = estimate if cfg.reopt else T_final
+    T_loop = estimate if _reopt(cfg) else T_final
     stamps = poses["stamp_s"].to_numpy(float)
     base = {"stamp_s": poses["stamp_s"], "name": poses["name"], "status": poses["status"], "ring": poses["ring"],
             "heldout": poses["heldout"]}
@@ -464,7 +470,7 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
             "mean_correction_m": _r(acc["correction_m"].mean()) if len(acc) else None,
             "mean_correction_deg": _r(acc["correction_deg"].mean(), 4) if len(acc) else None,
             "gaussians": st.gmap.num, "final_steps": rep.steps, "final_mean_l1": _r(rep.mean_l1),
-            "priors": int(len(st.prior_index)), "schedule": cfg.schedule, "reopt": cfg.reopt, "poses": cfg.poses,
+            "priors": int(len(st.prior_index)), "schedule": cfg.schedule, "reopt": _reopt(cfg), "poses": cfg.poses,
             "init": cfg.init, "per_ring": ring_figures}
     for r in ate_rows:
         suffix = "" if r["against"] == "reference" else "_truth"
