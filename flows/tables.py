@@ -317,6 +317,11 @@ def table1(src: Sources, spec: TablesSpec) -> Table:
                  ["method", "path_length_m", "ate_m", "ate_truth_m"], rows)
 
 
+def _poses(src: Sources, label: str) -> str | None:
+    """splat.poses of run ``label`` as its summary recorded it."""
+    return ((src.summaries.get(label) or {}).get("config") or {}).get("splat", {}).get("poses")
+
+
 def table2(src: Sources, spec: TablesSpec) -> Table:
     """PSNR / SSIM / LPIPS and ATE per configuration, training and held-out views (paper Table II)."""
     rows = []
@@ -329,7 +334,9 @@ def table2(src: Sources, spec: TablesSpec) -> Table:
             "psnr_heldout_db": src.figure(lab, er, "psnr_heldout_db", "high", 2),
             "ssim_heldout": src.figure(lab, er, "ssim_heldout", "high"),
             "lpips_heldout": src.figure(lab, er, "lpips_heldout", "low"),
-            "ate_m": src.figure(lab, "splat", "ate_m"), "ate_truth_m": src.figure(lab, "splat", "ate_truth_m")}))
+            "ate_m": Cell(None, "the poses are the reference (an oracle row)") if _poses(src, lab) == "reference"
+            else src.figure(lab, "splat", "ate_m"),
+            "ate_truth_m": src.figure(lab, "splat", "ate_truth_m")}))
     return Table("table2", "Reconstruction quality per configuration (train views as the paper; held-out beside)",
                  ["configuration", "psnr_db", "ssim", "lpips", "psnr_heldout_db", "ssim_heldout", "lpips_heldout",
                   "ate_m", "ate_truth_m"], rows)
@@ -384,8 +391,8 @@ def table3(src: Sources, spec: TablesSpec, machine_text: str) -> Table:
     for s in order:
         w, timings, why = per_stage[s]
         rows.append(_row(src, main, [s], {"item": s, "wall_s": Cell(w, why, "", 1)}))
-        for k, v in sorted(timings.items()):
-            if isinstance(v, (int, float)) and not isinstance(v, bool):
+        for k, v in sorted(timings.items()):   # a stage's own phases: wall times [s] (not rates like frames_per_s)
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and k.endswith("_s") and "_per_" not in k:
                 rows.append(_row(src, main, [s], {"item": f"  {s}: {k}", "wall_s": Cell(float(v), "", "", 1)}))
     return Table("table3", "Wall time per method and per stage [s]", ["item", "wall_s"], rows,
                  [f"Machine: {machine_text}.",

@@ -79,7 +79,8 @@ def fake_runs(root: Path, splat_missing: bool = False) -> tuple[dict[str, dict],
                              for k in (1, 2)]
                     stages[s] = {"state": "done", "key": None, "figures": {}, "per_item": items}
                     continue
-                add(s, {}, 1.0, per_item=[("f1", 2.0), ("f2", 3.0)] if s == "develop" else ())
+                add(s, {}, 1.0, {"frames_per_s": 45.0} if s == "monodepth" else None,
+                    per_item=[("f1", 2.0), ("f2", 3.0)] if s == "develop" else ())
             add("baseline.colmap", {"ate_m": 0.09, "ate_truth_m": "n/a (COLMAP registered 2 of 149 frames)",
                                     "path_length_m": 39.0}, 100.0, {"extract_s": 20.0, "match_s": 60.0, "map_s": 20.0})
         xyz = np.c_[np.arange(5.0), np.zeros(5), np.zeros(5)]
@@ -90,7 +91,9 @@ def fake_runs(root: Path, splat_missing: bool = False) -> tuple[dict[str, dict],
             stages["splat"] = {"state": "failed", "error": "StageError: rings: none of the frames is usable"}
         add("evaluate_render", {"psnr_db": 20.0 + i, "ssim": 0.5 + 0.05 * (i % 3), "lpips": "n/a (no weights)",
                                 "psnr_heldout_db": 18.0 + i, "ssim_heldout": 0.4, "lpips_heldout": "n/a (no weights)"}, 5.0)
-        summaries[f"table2:{row.name}"] = {"run_id": run_id, "state": "done", "config": cfg, "stages": stages}
+        poses = next(o.split("=")[1] for o in row.set if o.startswith("splat.poses="))
+        summaries[f"table2:{row.name}"] = {"run_id": run_id, "state": "done", "stages": stages,
+                                           "config": {**cfg, "splat": {**cfg["splat"], "poses": poses}}}
     return summaries, w
 
 
@@ -160,11 +163,14 @@ def test_tables_values_na_reasons_ranks_and_provenance(tmp_path):
     assert [r.cells["psnr_db"].value for r in t2.rows] == [20.0 + i for i in range(len(SPEC.table2))]
     assert all(r.cells["lpips"].value is None and "no weights" in r.cells["lpips"].why for r in t2.rows)
     assert r"\textbf{25.00}" in T.to_latex(t2)                            # PSNR: higher is better
+    oracle = [r for r in t2.rows if "reference poses" in r.cells["configuration"]]
+    assert oracle and all(r.cells["ate_m"].value is None and "oracle" in r.cells["ate_m"].why for r in oracle)
+    assert all(r.cells["ate_truth_m"].value is not None for r in oracle)
     t3 = _table(tabs, "table3")
     w = {r.cells["item"]: r.cells["wall_s"].value for r in t3.rows}
     assert w["develop"] == 6.0                                             # aggregate 1 s + frames 2 s + 3 s
     assert w["COLMAP (total)"] == 1.0 + 6.0 + 1.0 + 100.0                  # ingest + develop + rectify + colmap
-    assert w["  baseline.colmap: match_s"] == 60.0
+    assert w["  baseline.colmap: match_s"] == 60.0 and "  monodepth: frames_per_s" not in w
     assert w["splat.ring"] == 8.0                                          # two rings of 4 s
     assert w["ReefMapGS (total)"] == 11 * 1.0 + 6.0 + 8.0 + 50.0
     assert "2 cores usable, CPU test, GPU none" in T.to_markdown(t3)
