@@ -258,9 +258,20 @@ def test_water_current_crab_angle_from_the_files(tmp_path):
     assert np.abs(dev).max() <= 0.03 + 1e-6 and np.abs(dev).max() > 0.01   # mean + amplitude 3 cm/s
     v = body[["vx", "vy"]].to_numpy()
     fast = np.linalg.norm(v, axis=1) > 0.15
-    yaw = _yaw(body[["qw", "qx", "qy", "qz"]].to_numpy())
-    through_water = np.arctan2(*(v - c)[:, ::-1].T)
-    assert np.abs(_wrap(yaw - through_water))[fast].max() < 1e-3           # nose into the relative flow
+    q = body[["qw", "qx", "qy", "qz"]].to_numpy()
+    yaw = _yaw(q)
+    # nose into the relative flow, u = v - w c; w = s^4 / (s^4 + s0^4), s0 = 0.7 |c|max (course when slow)
+    s2, s04 = (v ** 2).sum(1), (0.7 * np.hypot(0.12 + 0.03, 0.06 + 0.03)) ** 4
+    u = v - (s2 * s2 / (s2 * s2 + s04))[:, None] * c
+    assert np.abs(_wrap(yaw - np.arctan2(u[:, 1], u[:, 0]))).max() < 1e-3
+    cruise = np.linalg.norm(v, axis=1) > 0.24
+    assert np.abs(_wrap(yaw - np.arctan2(*(v - c)[:, ::-1].T)))[cruise].max() < np.radians(4)  # ~through the water
+    # the body rates (what the gyro integrates) are the derivative of that attitude: 100 Hz differences
+    R = Rotation.from_quat(q[:, [1, 2, 3, 0]])
+    w_fd = (R[:-1].inv() * R[1:]).as_rotvec() / np.diff(body.stamp_s.to_numpy())[:, None]
+    w_mid = 0.5 * (body[["wx", "wy", "wz"]].to_numpy()[1:] + body[["wx", "wy", "wz"]].to_numpy()[:-1])
+    print(f"body-rate error {np.abs(w_fd - w_mid).max():.2e} rad/s")
+    assert np.abs(w_fd - w_mid).max() < 2e-3
     crab = np.abs(_wrap(yaw - np.arctan2(v[:, 1], v[:, 0])))[fast]
     # |c| ~0.13 m/s against a ground speed of 0.15-0.25 m/s: crab angles of tens of degrees
     assert np.degrees(np.median(crab)) > 5

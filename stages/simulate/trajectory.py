@@ -54,6 +54,11 @@ class WaterCurrent:
         c = self.mean_mps + self.amplitude_mps * np.sin(np.multiply.outer(t, w) + self.phase)
         return np.column_stack([c, np.zeros(len(t))])
 
+    @property
+    def max_speed_mps(self) -> float:
+        """Upper bound of |c(t)| [m/s]."""
+        return float(np.linalg.norm(np.abs(self.mean_mps) + self.amplitude_mps))
+
     def acceleration(self, t: np.ndarray) -> np.ndarray:
         """[T, 3] m/s², d/dt of :meth:`velocity`."""
         w = 2 * np.pi / self.period_s
@@ -134,15 +139,19 @@ class Trajectory:
         self._acc = self._pos.derivative(2)
         self._ph = rng.uniform(0, 2 * np.pi, size=2)
         self._polyline = poly
+        # Below ~crab_speed the heading controller holds the course instead of crabbing (the start and end
+        # ramps are slower than a typical current). u = v - w c never vanishes with crab_speed > 0.57 |c|max:
+        # |v| = w |c| needs |v|^4 - |c||v|^3 + crab_speed^4 = 0, whose minimum over |v| is crab_speed^4 - (27/256)|c|^4.
+        self._crab_speed = 0.7 * current.max_speed_mps if current is not None else 0.0
         if current is not None:  # heading from the velocity through the water: it must not vanish
             tc = np.linspace(0.0, self.duration_s, int(self.duration_s * 20) + 2)
-            vw = np.linalg.norm((self._vel(tc) - current.velocity(tc))[:, :2], axis=1)
-            if vw.min() < 0.05:
+            vw = np.linalg.norm(self._through_water(tc, self._vel(tc), self._acc(tc))[0][:, :2], axis=1)
+            if vw.min() < 0.01:
                 from storage.errors import SimulationError
 
                 raise SimulationError(
                     f"water current: the vehicle's speed through the water drops to {vw.min():.3f} m/s at "
-                    f"t = {tc[np.argmin(vw)]:.1f} s (heading undefined; need >= 0.05 m/s): lower "
+                    f"t = {tc[np.argmin(vw)]:.1f} s (heading undefined; need >= 0.01 m/s): lower "
                     "water.current_mps / water.current_variation_mps or raise trajectory.min_speed_mps")
 
     def _euler(self, t: np.ndarray):
@@ -154,10 +163,21 @@ class Trajectory:
         pitch = 0.7 * A * np.sin(w2 * t + self._ph[1])
         return roll, pitch, A * w1 * np.cos(w1 * t + self._ph[0]), 0.7 * A * w2 * np.cos(w2 * t + self._ph[1])
 
+    def _through_water(self, t: np.ndarray, v: np.ndarray, a: np.ndarray):
+        """The velocity the nose points along, u = v - w c, and du/dt [T, 3]: the velocity through the
+        water (w = 1) at cruise, the course over ground (w -> 0) when slow: w = s^4 / (s^4 + s0^4) of the
+        horizontal ground speed s, s0 = ``_crab_speed``; dw/dt = 4 s0^4 s^2 (v . a) / (s^4 + s0^4)^2."""
+        c, dc = self.current.velocity(t), self.current.acceleration(t)
+        s2 = v[:, 0] ** 2 + v[:, 1] ** 2
+        s04 = self._crab_speed ** 4
+        w = s2 * s2 / (s2 * s2 + s04)
+        dw = 4 * s04 * s2 * (v[:, 0] * a[:, 0] + v[:, 1] * a[:, 1]) / (s2 * s2 + s04) ** 2
+        return v - w[:, None] * c, a - dw[:, None] * c - w[:, None] * dc
+
     def _attitude(self, t: np.ndarray):
         v, a = self._vel(t), self._acc(t)
         if self.current is not None:  # nose into the relative flow: crab angle against a cross-current
-            v, a = v - self.current.velocity(t), a - self.current.acceleration(t)
+            v, a = self._through_water(t, v, a)
         yaw = np.arctan2(v[:, 1], v[:, 0])
         yaw_dot = (v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]) / (v[:, 0] ** 2 + v[:, 1] ** 2)  # d/dt atan2(vy, vx)
         roll, pitch, roll_dot, pitch_dot = self._euler(t)
