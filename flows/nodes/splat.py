@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -361,10 +362,12 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
         prior_index = np.concatenate([prior_index, acc["index"].to_numpy(np.int64)])
         prior_T = np.concatenate([prior_T, np.stack([res.T_world_cam[n] for n in acc["name"]])])
         if should_resolve(frontier_sigma, seed_sigma, cfg.reopt_factor):
+            t_solve = time.perf_counter()
             estimate, sigma, cov = _resolve(graph_cfg, ingest, ekf, landmark, attitude, st.estimate, prior_index,
                                             prior_T, cfg)
             resolves += 1
             resolved = True
+            res.seconds["resolve_s"] = time.perf_counter() - t_solve
     state = LoopState(st.gmap, res.step, estimate, sigma, cov, prior_index, prior_T, resolves, poses)
     state.write(out)
     formats.write_table(out / "tracks.parquet", tdf)
@@ -376,7 +379,10 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
             "added": res.added, "gaussians": st.gmap.num, "steps": res.report.steps,
             "mean_l1": round(res.report.mean_l1, 5), "cloned": res.report.cloned, "split": res.report.split,
             "pruned": res.report.pruned, "resolved": resolved, "frontier_sigma_pos_m": _r(frontier_sigma),
-            "seed_sigma_pos_m": _r(seed_sigma), "priors": int(len(prior_index))}
+            "seed_sigma_pos_m": _r(seed_sigma), "priors": int(len(prior_index)),
+            "timings": {**{k: round(v, 3) for k, v in res.seconds.items()},
+                        "track_per_frame_s": round(res.seconds["track_s"] / max(len(new_frames), 1), 4),
+                        "map_per_step_s": round(res.seconds["map_s"] / max(res.report.steps, 1), 4)}}
     logger.info("splat ring %d: %d frames (%d refined, %d rejected), +%d Gaussians -> %d, %d steps, L1 %.4f%s",
                 ring, figs["frames"], figs["refined"], figs["rejected"], res.added, st.gmap.num, res.report.steps,
                 res.report.mean_l1, ", graph re-solved" if resolved else "")
@@ -478,6 +484,13 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
         figs[f"{key}{suffix}_m"] = round(r["ate_m"], 4)
     for k in ("ate_m", "ate_truth_m"):
         figs.setdefault(k, None)
+    # where the time went (timings: never keyed): the rings' phases and this final pass
+    tot: dict = {}
+    for m in ring_artifacts:
+        for k, v in (getattr(m, "timings", None) or {}).items():
+            if k in ("track_s", "grow_s", "map_s", "resolve_s"):
+                tot[k] = round(tot.get(k, 0.0) + float(v), 3)
+    figs["timings"] = {**tot, "rings_wall_s": round(sum(float(m.wall_s) for m in ring_artifacts), 3)}
     logger.info("splat: %d rings, %d refined / %d rejected, %d re-solves, %d Gaussians, ATE %s m (truth %s m)",
                 figs["rings_done"], figs["frames_refined"], figs["frames_rejected"], figs["reopt_count"],
                 figs["gaussians"], figs["ate_m"], figs["ate_truth_m"])

@@ -12,6 +12,7 @@ ring iteration k:
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
@@ -84,6 +85,7 @@ class RingOutcome:
     added: int = 0
     step: int = 0
     report: MapReport = field(default_factory=MapReport)
+    seconds: dict = field(default_factory=dict)   # wall time per phase (track, grow, map): a timing, never keyed
 
 
 def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence[Frame],
@@ -97,12 +99,14 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
     tp = track_params(sp, backend)
     out = RingOutcome()
     g = gmap.detached()
+    t0 = time.perf_counter()
     for f in new_frames:
         r = track_frame(g, f.camera, inv(T_world_cam_init[f.name]), f.rgb, bg, tp)
         out.tracks[f.name] = r
         out.T_world_cam[f.name] = inv(r.T_cam_world)
         if progress is not None:
             progress(0, stage="track")
+    t1 = time.perf_counter()
     for f in new_frames:
         if f.heldout:
             continue
@@ -114,6 +118,8 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
              **{f.name: inv(out.T_world_cam[f.name]) for f in train_new}}
     steps = max(sp.map_min_iterations, sp.map_iterations_per_frame * len(train_new))
     rng = np.random.default_rng([sp.seed, ring + 1])
+    t2 = time.perf_counter()
     out.step, out.report = optimise(gmap, frames, poses, steps, map_params(sp, extent, backend), rng, step, bg,
                                     progress=progress)
+    out.seconds = {"track_s": t1 - t0, "grow_s": t2 - t1, "map_s": time.perf_counter() - t2}
     return out
