@@ -232,7 +232,7 @@ def _why_missing(arts: RunArtifacts, stage: str) -> str:
 # -- trajectories -----------------------------------------------------------------------
 def trajectories(arts: RunArtifacts, report: ExportReport | None = None) -> dict[str, Trajectory]:
     """Every trajectory of the run, in TRAJECTORY_ORDER (what is missing goes to ``report``)."""
-    from flows.nodes.navigation import _associate, _extrinsic, _poses, reference_trajectories
+    from flows.nodes.navigation import associate_reference, _extrinsic, _poses, reference_trajectories
     from stages.ekf import pose_rows
     from stages.evaluate_trajectory import EvaluateTrajectorySection
 
@@ -263,7 +263,7 @@ def trajectories(arts: RunArtifacts, report: ExportReport | None = None) -> dict
                             **{c: df[c].to_numpy(float) for c in POSE_COLS}})
         tab["frame_stamp_s"] = np.nan
         try:
-            a = _associate(against, path, df, offset_s, frames, max_diff_s)
+            a = associate_reference(against, path, df, offset_s, frames, max_diff_s)
         except ReefMapError as e:
             miss(f"{against}.tum: {e}")
             continue

@@ -62,7 +62,7 @@ def baseline_colmap(out: Path, cfg: BaselineSection, rectify: Manifest, trajecto
                     camera_offset_s: float, max_time_diff_s: float) -> dict:
     """``trajectories``: against -> the reference / truth trajectory file (keyed by its bytes,
     so a change elsewhere in the survey, e.g. a sensor file, never reruns the SfM)."""
-    from flows.nodes.navigation import _associate
+    from flows.nodes.navigation import associate_reference
 
     frames, K, size = crop_inputs(rectify)
     with tempfile.TemporaryDirectory(prefix="reefmap-colmap-") as work:
@@ -85,7 +85,7 @@ def baseline_colmap(out: Path, cfg: BaselineSection, rectify: Manifest, trajecto
         offset_s = camera_offset_s if against == "reference" else 0.0   # reference/: camera clock; truth/: common
         key = "ate_m" if against == "reference" else "ate_truth_m"
         try:
-            a = _associate(against, path, ref_df, offset_s, reg, max_time_diff_s)
+            a = associate_reference(against, path, ref_df, offset_s, reg, max_time_diff_s)
         except StageError as e:
             figs[key] = f"n/a (COLMAP registered {len(r.names)} of {r.frames} frames; {e})"
             continue

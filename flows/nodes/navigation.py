@@ -197,7 +197,7 @@ def reference_trajectories(survey: dict) -> dict[str, tuple[Path, pd.DataFrame, 
     return out
 
 
-def _associate(against: str, path: Path, ref_df: pd.DataFrame, offset_s: float, frames: pd.DataFrame,
+def associate_reference(against: str, path: Path, ref_df: pd.DataFrame, offset_s: float, frames: pd.DataFrame,
                max_diff_s: float) -> ev_alg.Association:
     st = ref_df["stamp_s"].to_numpy(float) + offset_s
     fst = frames["stamp_s"].to_numpy(float)
@@ -237,7 +237,7 @@ def evaluate_trajectory(out: Path, cfg: ev_alg.EvaluateTrajectorySection, ingest
     aligned: dict = {}
     fst = frames["stamp_s"].to_numpy(float)
     for against, (path, ref_df, offset_s) in refs.items():
-        a = _associate(against, path, ref_df, offset_s, frames, cfg.max_time_diff_s)
+        a = associate_reference(against, path, ref_df, offset_s, frames, cfg.max_time_diff_s)
         suffix = "" if against == "reference" or "reference" not in refs else "_truth"
         figures[f"{against}.path_length_m"] = round(ev_alg.path_length_m(ref_df[["x", "y", "z"]].to_numpy()), 3)
         figures[f"{against}.matched"] = len(a.frame_index)

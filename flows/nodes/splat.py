@@ -87,7 +87,7 @@ def _reference_T_world_cam(survey: dict, names: np.ndarray, stamps: np.ndarray,
     reference camera centres to the graph's (the reference may be in any world frame)."""
     from evo.core.geometry import umeyama_alignment
 
-    from flows.nodes.navigation import _associate, reference_trajectories
+    from flows.nodes.navigation import associate_reference, reference_trajectories
 
     refs = reference_trajectories(survey)
     if "reference" not in refs:
@@ -95,7 +95,7 @@ def _reference_T_world_cam(survey: dict, names: np.ndarray, stamps: np.ndarray,
                          "use splat.poses=graph or add the reference trajectory")
     path, df, offset = refs["reference"]
     frames = pd.DataFrame({"name": names, "stamp_s": stamps})
-    a = _associate("reference", path, df, offset, frames, max_diff_s)
+    a = associate_reference("reference", path, df, offset, frames, max_diff_s)
     T_ref = _poses_of(df.iloc[a.ref_index])
     R, t, _ = umeyama_alignment(T_ref[:, :3, 3].T, T_graph[a.frame_index, :3, 3].T, False)
     A = np.eye(4)
@@ -509,12 +509,12 @@ def trajectory_ate(survey: dict, names: np.ndarray, stamps: np.ndarray, estimate
                    max_diff_s: float) -> list[dict]:
     """ATE RMSE (SE(3) Umeyama, evo; as graph.ate_m) of each estimate [N, 4, 4] against the
     survey's reference and truth trajectories (the evaluate_trajectory association)."""
-    from flows.nodes.navigation import _associate, reference_trajectories
+    from flows.nodes.navigation import associate_reference, reference_trajectories
 
     frames = pd.DataFrame({"name": names, "stamp_s": stamps})
     rows = []
     for against, (path, df, offset) in reference_trajectories(survey).items():
-        a = _associate(against, path, df, offset, frames, max_diff_s)
+        a = associate_reference(against, path, df, offset, frames, max_diff_s)
         ref = ev_alg.Traj(stamps[a.frame_index], df[["x", "y", "z"]].to_numpy(float)[a.ref_index],
                           df[["qw", "qx", "qy", "qz"]].to_numpy(float)[a.ref_index])
         for method, T in estimates.items():
