@@ -12,7 +12,7 @@ run:                         # how the run executes; changes no result, keys no 
   progress: auto             # auto (bar on a terminal, log lines when piped) | bar | log | off
   log_level: INFO            # DEBUG | INFO | WARNING | ERROR
   verify_artifacts: true     # check cached artifacts before reuse: full (re-hash every file) | fast (size + mtime_ns; re-hash only what changed) | off; true = fast, false = off
-  until: null                # stop after: ingest | landmark (imaging) | evaluate_landmark | evaluate_trajectory (navigation) | monodepth | evaluate_depth; null: all
+  until: null                # stop after: ingest | landmark (imaging) | evaluate_landmark | evaluate_trajectory (navigation) | monodepth | evaluate_depth | evaluate_render (the ReefMapGS loop) | baseline.colmap; null: all
 
 ingest:                      # survey folder -> sensor tables on the common clock
   max_gap_warn_s: 1.0        # [s] warn about gaps longer than this in a sensor stream
