@@ -51,6 +51,16 @@ def test_tracking_recovers_a_perturbed_pose_against_a_known_map(scene, x0):
     assert r.correction_m == pytest.approx(np.linalg.norm(x0[:3]), rel=0.05)
 
 
+def test_xy_yaw_tracking_keeps_z_and_recovers_x_y_yaw(scene):
+    arr, T, f = scene
+    T0 = _pose(T, np.array([0.05, -0.04, 0.03]), "xy_yaw")
+    r = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3),
+                    TrackParams(min_pixels=100, backend="cpu", dof="xy_yaw"))
+    pos, deg = _errors(r.T_cam_world, T)
+    assert r.accepted and pos < 2e-3 and deg < 0.05
+    assert np.linalg.inv(r.T_cam_world)[2, 3] == pytest.approx(T[2, 3], abs=1e-9)   # z is never touched
+
+
 def test_tracking_rejects_a_frame_the_map_does_not_cover(scene):
     arr, T, f = scene
     far = S.T_world_cam(30.0, 0.0, 1.5)                # the floor is out of view

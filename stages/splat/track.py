@@ -88,10 +88,15 @@ def _pose(T_wc0: np.ndarray, x: np.ndarray, dof: str) -> np.ndarray:
     world-frame rotation about the centre (yaw [1] or rotation vector [3] rad)."""
     from stages.geometry import so3_exp
 
-    w = np.array([0.0, 0.0, x[3]]) if dof == "xyz_yaw" else np.asarray(x[3:6])
+    if dof == "xy_yaw":                    # x = [dx, dy, yaw]
+        t, w = np.array([x[0], x[1], 0.0]), np.array([0.0, 0.0, x[2]])
+    elif dof == "xyz_yaw":                 # x = [dx, dy, dz, yaw]
+        t, w = np.asarray(x[:3]), np.array([0.0, 0.0, x[3]])
+    else:                                  # x = [dx, dy, dz, rotation vector]
+        t, w = np.asarray(x[:3]), np.asarray(x[3:6])
     T = np.eye(4)
     T[:3, :3] = so3_exp(w) @ T_wc0[:3, :3]
-    T[:3, 3] = T_wc0[:3, 3] + x[:3]
+    T[:3, 3] = T_wc0[:3, 3] + t
     return np.linalg.inv(T)
 
 
@@ -102,7 +107,7 @@ def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: to
     target and the render at low resolution differ by aliasing, which biases the pose at the
     coarse level alone: 3.1 cm on the test floor at 2x; full resolution removes it)."""
     T_wc0 = np.linalg.inv(np.asarray(T_cam_world0, np.float64))
-    n = 4 if p.dof == "xyz_yaw" else 6
+    n = {"xy_yaw": 3, "xyz_yaw": 4}.get(p.dof, 6)
     x = np.zeros(n)
     levels = []
     s = max(1, p.downscale)
