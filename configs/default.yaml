@@ -165,7 +165,7 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   knn:                    3         # neighbours for the initial scale (3DGS distCUDA2: 3)
   max_gaussians:          400000    # clone / split stop at this many (growth from depth into empty space does not)
   track_optimizer:        gauss_newton # LM direct alignment | MonoGS' Adam
-  track_dof:              xyz_yaw   # refined directions (gauss_newton): xy_yaw (z from the pressure sensor too) | xyz_yaw (roll/pitch from gravity) | se3 (all six)
+  track_dof:              xy_yaw    # refined directions (gauss_newton): xy_yaw (z from the pressure sensor too) | xyz_yaw (roll/pitch from gravity) | se3 (all six)
   track_iterations:       100       # at most this many steps per frame and resolution level (MonoGS: 100)
   track_lr_rot:           0.003     # [rad] adam: lr of the rotation part (MonoGS: 0.003)
   track_lr_trans:         0.001     # [m] adam: lr of the translation part (MonoGS: 0.001)

@@ -43,7 +43,7 @@ def test_tracking_recovers_a_perturbed_pose_against_a_known_map(scene, x0):
     T0 = _pose(T, np.array(x0), "xyz_yaw")            # the pose moved by x0 (m, rad of yaw)
     assert _errors(T0, T)[0] > 0.03
     r = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3),
-                    TrackParams(min_pixels=100, backend="cpu"))
+                    TrackParams(min_pixels=100, backend="cpu", dof="xyz_yaw"))
     pos, deg = _errors(r.T_cam_world, T)
     assert r.accepted and r.reason == ""
     assert pos < 2e-3 and deg < 0.05                   # measured: < 1e-4 m, 1e-4 deg

@@ -48,7 +48,7 @@ class SplatSection(Section):
 
     # -- tracking: photometric alignment of each new frame against the map (stages/splat/track.py)
     track_optimizer: Literal["gauss_newton", "adam"] = "gauss_newton"  # LM direct alignment | MonoGS' Adam
-    track_dof: Literal["xy_yaw", "xyz_yaw", "se3"] = "xyz_yaw"  # refined directions (gauss_newton): x y + yaw (z from the pressure sensor too) | x y z + yaw (roll/pitch from gravity) | all six
+    track_dof: Literal["xy_yaw", "xyz_yaw", "se3"] = "xy_yaw"  # refined directions (gauss_newton): x y + yaw (z from the pressure sensor too) | x y z + yaw (roll/pitch from gravity) | all six
     track_iterations: int = Field(100, ge=1)       # at most this many steps per frame and resolution level (MonoGS: 100)
     track_lr_rot: float = Field(3e-3, gt=0)        # [rad] adam: lr of the rotation part (MonoGS: 0.003)
     track_lr_trans: float = Field(1e-3, gt=0)      # [m] adam: lr of the translation part (MonoGS: 0.001)

@@ -5,13 +5,15 @@ Two optimisers:
 - ``gauss_newton`` (default): Levenberg-Marquardt on the photometric residuals of the
   covered pixels (direct image alignment, Baker & Matthews 2004 "Lucas-Kanade 20 Years On";
   as LSD-SLAM / DSO track), Jacobians by forward differences of renders, Huber IRLS
-  weights. By default only x, y, z and yaw (about the vertical through the camera) are
-  refined: roll and pitch are observable from gravity (the attitude filter), x/y/z/yaw are
-  the directions navigation cannot observe (the 4-DoF pose graph of VINS-Mono, Qin et al.
-  2018) — and over a near-planar floor a small roll/pitch and a translation give almost
-  the same image, so refining them from photometry alone trades one for the other (a
-  3.7 cm translation error became 2.2 cm + 0.9° with the full se(3), measured on the test
-  floor).
+  weights. By default only x, y and yaw (about the vertical through the camera) are
+  refined: roll and pitch are observable from gravity (the attitude filter) and z from the
+  pressure sensor, so x/y/yaw are what navigation cannot observe (cf. the 4-DoF pose graph
+  of VINS-Mono, Qin et al. 2018, which has no depth sensor). Over a near-planar floor a
+  small roll/pitch and a translation give almost the same image, so refining them from
+  photometry trades one for the other (a 3.7 cm translation error became 2.2 cm + 0.9°
+  with the full se(3) on the test floor); z, refined against a map whose height comes from
+  monocular depth, took the depth model's scale error (xy_yaw against xyz_yaw: map-pose
+  ATE vs truth 0.0565 / 0.0705 m on the demo, 0.1507 / 0.1662 m on demo-hard).
 - ``adam``: MonoGS-style (Matsuki et al. 2024, "Gaussian Splatting SLAM", Sec. 3.3 and
 ``utils/slam_frontend.py`` ``tracking``): Adam on the se(3) increment of the pose with
 separate rotation / translation learning rates, L1 on the pixels the map covers
@@ -49,7 +51,7 @@ class TrackParams:
     max_step_deg: float = 10.0
     backend: str = "auto"
     optimizer: str = "gauss_newton"   # gauss_newton | adam
-    dof: str = "xyz_yaw"              # xyz_yaw | se3 (gauss_newton only)
+    dof: str = "xy_yaw"               # xy_yaw | xyz_yaw | se3 (gauss_newton only)
 
 
 @dataclass(frozen=True)
