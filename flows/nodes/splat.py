@@ -321,9 +321,6 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
     mapped_frames = _load_frames(rdf, mapped.index.to_numpy(), rectify, monodepth)
     T_init = {f.name: st.estimate[f.index] for f in new_frames}
     with Progress(len(new_frames), f"splat ring {ring}: track", unit="frames") as pt:
-        def prog(k, **post):
-            if post.get("stage") == "track":
-                pt.update(1)
         steps = max(cfg.map_min_iterations, cfg.map_iterations_per_frame * sum(not f.heldout for f in new_frames))
         with Progress(steps, f"splat ring {ring}: map", unit="steps") as pm:
             def both(k, **post):
