@@ -161,25 +161,13 @@ def test_a_recomputed_graph_solve_leaves_evaluate_trajectory_cached(tmp_path):
     import shutil
 
     from flows.nodes.navigation import attitude, ekf, evaluate_trajectory, graph
-    from nav_synth import SynthConfig, make_nav_data, survey_json
     from stages.attitude import AttitudeSection
     from stages.ekf import EkfSection
     from stages.evaluate_trajectory import EvaluateTrajectorySection
     from stages.graph import GraphSection
-    from test_navigation_nodes import publish
+    from test_navigation_nodes import synthetic_nav_artifacts
 
-    d = make_nav_data(SynthConfig(petals=3, seed=4))
-    root = tmp_path / "survey"
-    (root / "reference").mkdir(parents=True)
-    d.truth_table().to_csv(root / "reference" / "trajectory.csv", index=False)
-    sj = survey_json()
-    sj.update(root=str(root), reference_trajectory=str(root / "reference" / "trajectory.csv"))
-    work = tmp_path / "work"
-    ctx = new_run(work, "{}", ["attitude", "ekf", "graph", "evaluate_trajectory"], ["test"])
-    ing = publish(work, "ingest", {"sensors/imu.parquet": d.imu, "sensors/dvl.parquet": d.dvl,
-                                   "sensors/pressure.parquet": d.pressure, "frames.parquet": d.frames,
-                                   "survey.json": sj})
-    lm = publish(work, "landmark", {"detections.parquet": d.detections})
+    ctx, _work, ing, lm = synthetic_nav_artifacts(tmp_path)
     a = attitude.run(ctx, AttitudeSection(), ingest=ing)
     e = ekf.run(ctx, EkfSection(), ingest=ing, attitude=a)
     g = graph.run(ctx, GraphSection(), ingest=ing, ekf=e, landmark=lm, attitude=a)

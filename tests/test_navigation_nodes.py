@@ -45,8 +45,10 @@ def _nav(ctx, ingest, landmark, **graph_kw):
                       ingest, landmark)
 
 
-def test_navigation_nodes_on_synthetic_artifacts(tmp_path):
-    from flows.runs import new_run, run_status
+def synthetic_nav_artifacts(tmp_path: Path):
+    """(ctx, work, ingest, landmark): hand-made ingest / landmark artifacts of a synthetic
+    3-petal survey with its truth as reference/trajectory.csv, and a run to journal into."""
+    from flows.runs import new_run
 
     d = make_nav_data(SynthConfig(petals=3, seed=4))
     root = tmp_path / "survey"
@@ -60,6 +62,13 @@ def test_navigation_nodes_on_synthetic_artifacts(tmp_path):
                                       "sensors/pressure.parquet": d.pressure, "frames.parquet": d.frames,
                                       "survey.json": sj})
     landmark = publish(work, "landmark", {"detections.parquet": d.detections})
+    return ctx, work, ingest, landmark
+
+
+def test_navigation_nodes_on_synthetic_artifacts(tmp_path):
+    from flows.runs import run_status
+
+    ctx, work, ingest, landmark = synthetic_nav_artifacts(tmp_path)
     m = _nav(ctx, ingest, landmark)
     fig = m["evaluate_trajectory"].figures
     for k in STATUS_FIGURES:
@@ -71,7 +80,7 @@ def test_navigation_nodes_on_synthetic_artifacts(tmp_path):
     traj = formats.read_table(m["graph"].path("trajectory.parquet"))
     assert {"stamp_s", "x", "y", "z", "qw", "qx", "qy", "qz", "cov_6x6", "sigma_pos_m"} <= set(traj.columns)
     odo = formats.read_table(m["ekf"].path("odometry_T_odom_body.parquet"))
-    assert len(odo) == len(d.frames) and len(odo["cov_6x6"].iloc[0]) == 36
+    assert len(odo) == len(formats.read_table(ingest.path("frames.parquet"))) and len(odo["cov_6x6"].iloc[0]) == 36
     st = run_status(work, ctx.run_id)["stages"]
     assert st["evaluate_trajectory"]["figures"]["graph.ate_m"] == fig["graph.ate_m"]
     # a second run is served from the cache
