@@ -43,7 +43,7 @@ from stages.splat import bridge
 from stages.splat.config import EvaluateRenderSection, RingsSection, SplatSection
 from stages.splat.frames import Frame
 from stages.splat.gaussians import GaussianMap, scene_extent
-from stages.splat.loop import inv, ring_iteration, seed_map
+from stages.splat.loop import inv, map_params, ring_iteration, seed_map
 from stages.splat.mapping import optimise
 from stages.splat.ply import to_ply_fields
 from stages.splat.rings import assign_rings, ring_table, should_resolve
@@ -67,10 +67,6 @@ def resolve_threads(cfg: SplatSection) -> int:
     if cfg.threads:
         return int(cfg.threads)
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
-def _backend(cfg: SplatSection) -> str:
-    return cfg.backend
 
 
 def _rectified(rectify: Manifest) -> pd.DataFrame:
@@ -257,7 +253,7 @@ def splat_seed(out: Path, cfg: SplatSection, rings: Manifest, graph: Manifest, r
     else:
         steps = max(cfg.map_min_iterations, cfg.map_iterations_per_frame * len(frames))
     with Progress(steps, "splat.seed", unit="steps") as prog:
-        gmap, step, rep, n0 = seed_map(frames, T_by_name, cfg, extent, steps, _backend(cfg), points,
+        gmap, step, rep, n0 = seed_map(frames, T_by_name, cfg, extent, steps, cfg.backend, points,
                                        progress=_progress_fn(prog))
     poses = _initial_poses_table(rdf)
     done = rows if cfg.schedule == "incremental" else np.flatnonzero(ring >= 0)
@@ -317,8 +313,8 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
     ring_of = rdf["ring"].to_numpy()
     new_rows = np.flatnonzero(ring_of == ring)
     mapped = st.poses[(st.poses["status"] != "pending") & ~st.poses["heldout"].to_numpy(bool)]
-    new_frames = _load_frames(rdf, new_rows, rectify, monodepth)
-    mapped_frames = _load_frames(rdf, mapped.index.to_numpy(), rectify, monodepth)
+    loaded = _load_frames(rdf, np.concatenate([new_rows, mapped.index.to_numpy()]), rectify, monodepth)
+    new_frames, mapped_frames = loaded[:len(new_rows)], loaded[len(new_rows):]
     T_init = {f.name: st.estimate[f.index] for f in new_frames}
     with Progress(len(new_frames), f"splat ring {ring}: track", unit="frames") as pt:
         steps = max(cfg.map_min_iterations, cfg.map_iterations_per_frame * sum(not f.heldout for f in new_frames))
@@ -329,7 +325,7 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
                 elif k:
                     pm.update(k, **post)
             res = ring_iteration(st.gmap, st.step, ring, new_frames, mapped_frames, T_init, st.mapped_T(), cfg,
-                                 extent, _backend(cfg), progress=both)
+                                 extent, cfg.backend, progress=both)
     poses = st.poses.copy()
     rows = np.array([f.index for f in new_frames], np.int64)
     T_new = np.stack([res.T_world_cam[f.name] for f in new_frames]) if new_frames else np.zeros((0, 4, 4))
@@ -439,12 +435,10 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
     mapped = poses[(poses["status"] != "pending") & ~poses["heldout"].to_numpy(bool)]
     frames = _load_frames(rdf, mapped.index.to_numpy(), rectify, monodepth)
     steps = cfg.final_iterations_per_frame * len(frames)
-    from stages.splat.loop import map_params
-
     bg = torch.tensor(cfg.background, dtype=torch.float32)
     with Progress(max(steps, 1), "splat final pass", unit="steps") as prog:
         step, rep = optimise(st.gmap, frames, {f.name: inv(T_final[f.index]) for f in frames}, steps,
-                             map_params(cfg, extent, _backend(cfg)), np.random.default_rng([cfg.seed, 10**6]),
+                             map_params(cfg, extent, cfg.backend), np.random.default_rng([cfg.seed, 10**6]),
                              st.step, bg, progress=_progress_fn(prog))
     (out / "map.npz").write_bytes(st.gmap.to_npz_bytes({"step": np.asarray(step, np.int64)}))
     formats.write_ply(out / "map.ply", to_ply_fields(st.gmap.arrays()))
