@@ -38,9 +38,20 @@ class GradStats:
         return int(self.grad2d.shape[0])
 
     @torch.no_grad()
-    def update(self, out: Render, camera: Camera) -> None:
-        """Adds one render (after ``loss.backward()``)."""
+    def update(self, out: Render, camera: Camera, index: torch.Tensor | None = None) -> None:
+        """Adds one render (after ``loss.backward()``). ``index`` [M]: the rows of the Gaussians
+        the render was given, when it was given a subset of them (a culled view)."""
         g = out.grad2d().to(self.grad2d.device)  # [N, 2] px
+        if index is not None:
+            if g.shape[0] != int(index.numel()):
+                raise RenderError(f"render has {g.shape[0]} Gaussians, index {int(index.numel())}")
+            sub = GradStats(int(index.numel()), self.grad2d.device)
+            for name in ("grad2d", "count", "max_radius"):
+                setattr(sub, name, getattr(self, name)[index])
+            sub.update(out, camera)
+            for name in ("grad2d", "count", "max_radius"):
+                getattr(self, name)[index] = getattr(sub, name)
+            return
         if g.shape[0] != self.num:
             raise RenderError(f"render has {g.shape[0]} Gaussians, GradStats tracks "
                               f"{self.num}: select()/extend() it with the parameters")

@@ -54,6 +54,7 @@ class SplatSection(Section):
     track_lr_trans: float = Field(1e-3, gt=0)      # [m] adam: lr of the translation part (MonoGS: 0.001)
     track_min_alpha: float = Field(0.95, gt=0, lt=1)  # pixels whose rendered alpha is below this are ignored
     track_min_pixels: int = Field(500, ge=1)       # fewer opaque pixels than this: no refinement (rejected)
+    track_min_coverage: float = Field(0.5, ge=0, le=1)  # the map covers less of the frame than this fraction: rejected (tektite: 7-60 deg wrong corrections below ~0.35)
     track_downscale: int = Field(2, ge=1, le=8)    # coarsest level (gauss_newton: then halved to full resolution; adam: the only one)
     track_converged: float = Field(1e-4, gt=0)     # stop when a step moves the pose by less than this [m, rad] (MonoGS)
     track_max_step_m: float = Field(0.5, gt=0)     # [m] a correction larger than this is implausible: rejected
@@ -79,6 +80,7 @@ class SplatSection(Section):
     prune_opacity: float = Field(0.005, gt=0)     # prune below this opacity (3DGS min_opacity 0.005)
     prune_screen_frac: float = Field(0.15, gt=0)  # prune Gaussians larger than this fraction of the image (gsplat prune_scale2d)
     opacity_reset_every: int = Field(3000, ge=1)  # reset opacities to 0.01 every k mapping steps (3DGS opacity_reset_interval)
+    opacity_reset_min_visits: float = Field(10.0, ge=0)  # ...but only if each mapped frame is still sampled this often after it (3DGS: 10-30; stages/splat/mapping.py)
 
     # -- 3DGS pose factors and the re-solve rule (paper Eq. 1-2, Sec. III-C)
     sigma_3dgs_rot_rad: float = Field(0.01, gt=0)  # [rad] Σ_3DGS rotation std of a refined-pose prior

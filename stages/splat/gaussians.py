@@ -64,11 +64,16 @@ class GaussianMap:
     def num(self) -> int:
         return int(self.params["means"].shape[0])
 
-    def gaussians(self) -> Gaussians:
-        """The renderer's view (differentiable in every parameter)."""
-        p = self.params
+    def gaussians(self, index: torch.Tensor | None = None) -> Gaussians:
+        """The renderer's view (differentiable in every parameter); ``index`` [M]: only those rows
+        (their gradients flow back into the full parameters)."""
+        p = self.params if index is None else {k: v[index] for k, v in self.params.items()}
         colors = torch.clamp(0.5 + SH_C0 * p["sh_dc"], 0.0, 1.0)
         return Gaussians(p["means"], p["log_scales"], p["opacity_logits"], colors)
+
+    def geometry(self) -> Gaussians:
+        """Means and scales only (detached; no opacity or colour): what view culling needs."""
+        return Gaussians(self.params["means"].detach(), self.params["log_scales"].detach(), None, None)
 
     def detached(self) -> Gaussians:
         with torch.no_grad():

@@ -29,15 +29,17 @@ logger = logging.getLogger(__name__)
 
 
 def map_params(sp: SplatSection, extent: float, backend: str) -> MapParams:
-    return MapParams(sp.lambda_ssim, sp.lambda_depth_tv, sp.densify_every, sp.densify_grad, sp.percent_dense,
-                     sp.prune_opacity, sp.prune_screen_frac, sp.opacity_reset_every, sp.max_gaussians, extent,
-                     backend)
+    return MapParams(lambda_ssim=sp.lambda_ssim, lambda_depth_tv=sp.lambda_depth_tv, densify_every=sp.densify_every,
+                     densify_grad=sp.densify_grad, percent_dense=sp.percent_dense, prune_opacity=sp.prune_opacity,
+                     prune_screen_frac=sp.prune_screen_frac, opacity_reset_every=sp.opacity_reset_every,
+                     opacity_reset_min_visits=sp.opacity_reset_min_visits, max_gaussians=sp.max_gaussians,
+                     extent=extent, backend=backend)
 
 
 def track_params(sp: SplatSection, backend: str) -> TrackParams:
     return TrackParams(sp.track_iterations, sp.track_lr_rot, sp.track_lr_trans, sp.track_min_alpha,
                        sp.track_min_pixels, sp.track_downscale, sp.track_converged, sp.track_max_step_m,
-                       sp.track_max_step_deg, backend, sp.track_optimizer, sp.track_dof)
+                       sp.track_max_step_deg, backend, sp.track_optimizer, sp.track_dof, sp.track_min_coverage)
 
 
 def learning_rates(sp: SplatSection, extent: float) -> LearningRates:

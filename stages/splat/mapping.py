@@ -10,7 +10,15 @@ and add Gaussians from metric depth where the map is still empty.
   Gaussian with scale / 1.6 (large); Gaussians with opacity < ``prune_opacity``, a screen
   radius above ``prune_screen_frac`` of the image (gsplat ``prune_scale2d``) or a world
   scale above 0.1 × extent are pruned; opacities are reset to 0.01 every
-  ``opacity_reset_every`` steps.
+  ``opacity_reset_every`` steps, but only when every frame being mapped will still be sampled
+  ``opacity_reset_min_visits`` times on average before the call ends. 3DGS resets every 3,000 of
+  30,000 steps over 100-300 views, so each view is seen 10-30 times after a reset; an incremental
+  map over thousands of frames gets far fewer steps per frame, and a reset there handed the next
+  ring a transparent map (tektite, 4,794 frames: from ring 2 on, 60-99 % of a ring's frames found
+  the map covering under 500 px, and the final pass ended at L1 0.40, PSNR 9.5 dB).
+- Each step renders only the Gaussians that can reach the frame's view cone
+  (:func:`stages.splat.track.local_map` with no margin); the others get no gradient either way, so
+  the step is the same up to float rounding, and its cost no longer grows with the site.
 - Densification from depth (the paper's growth step, as SplaTAM's silhouette-guided
   densification, Keetha et al. 2024): back-project the metric depth of a frame's pixels
   whose rendered alpha is below ``densify_alpha``.
@@ -29,6 +37,7 @@ from stages.render import GradStats, render
 from .frames import Frame
 from .gaussians import GaussianMap, init_arrays, voxel_downsample
 from .losses import map_loss
+from .track import local_map
 
 logger = logging.getLogger(__name__)
 
@@ -43,6 +52,7 @@ class MapParams:
     prune_opacity: float = 0.005
     prune_screen_frac: float = 0.15
     opacity_reset_every: int = 3000
+    opacity_reset_min_visits: float = 10.0   # a reset needs this many steps per mapped frame still to come
     max_gaussians: int = 400_000
     extent: float = 1.0           # [m] scene extent (3DGS cameras_extent)
     backend: str = "auto"
@@ -107,7 +117,7 @@ def sample_frames(rings: Sequence[int], n: int, rng: np.random.Generator) -> np.
 def optimise(gmap: GaussianMap, frames: Sequence[Frame], poses_cam_world: dict[str, np.ndarray],
              steps: int, p: MapParams, rng: np.random.Generator, step0: int,
              background: torch.Tensor, weights: Weights = None,
-             progress=None) -> tuple[int, MapReport]:
+             progress=None, cull: bool = True) -> tuple[int, MapReport]:
     """``steps`` mapping steps over ``frames`` (balanced across rings) at the poses
     ``poses_cam_world`` (name -> [4, 4] T_cam_world). ``step0`` is the global step count
     (densification and opacity reset follow it). ``weights``: per-pixel L1 weights, either
@@ -124,7 +134,8 @@ def optimise(gmap: GaussianMap, frames: Sequence[Frame], poses_cam_world: dict[s
     for k, fi in enumerate(order):
         f = frames[int(fi)]
         cam = f.camera
-        out = render(gmap.gaussians(), cam, T[f.name], background, backend=p.backend)
+        idx = local_map(gmap.geometry(), cam, T[f.name].numpy(), 0.0, 0.0) if cull else None
+        out = render(gmap.gaussians(idx), cam, T[f.name], background, backend=p.backend)
         if weights is None:
             w = None
         elif isinstance(weights, dict):
@@ -134,7 +145,7 @@ def optimise(gmap: GaussianMap, frames: Sequence[Frame], poses_cam_world: dict[s
         loss = map_loss(out.color, out.depth, out.alpha, f.rgb, p.lambda_ssim, p.lambda_depth_tv, w)
         gmap.opt.zero_grad(set_to_none=True)
         loss.total.backward()
-        stats.update(out, cam)
+        stats.update(out, cam, idx)
         gmap.opt.step()
         if weights is not None and not isinstance(weights, dict):
             weights.update(f, out, step)
@@ -150,7 +161,9 @@ def optimise(gmap: GaussianMap, frames: Sequence[Frame], poses_cam_world: dict[s
             rep.pruned += pr
             stats = GradStats(gmap.num)
         # an opacity reset right before the end would hand a transparent map to tracking
-        if step % p.opacity_reset_every == 0 and remaining >= p.densify_every * 5:
+        # (and one that the frames cannot recover from before the call ends makes the map transparent)
+        if (step % p.opacity_reset_every == 0 and remaining >= p.densify_every * 5
+                and remaining >= p.opacity_reset_min_visits * len(frames)):
             gmap.set_opacity(0.01)
             rep.opacity_resets += 1
         if progress is not None:

@@ -63,6 +63,7 @@ class TrackParams:
     backend: str = "auto"
     optimizer: str = "gauss_newton"   # gauss_newton | adam
     dof: str = "xy_yaw"               # xy_yaw | xyz_yaw | se3 (gauss_newton only)
+    min_coverage: float = 0.0         # fraction of the frame the map must cover at the initial pose
 
 
 @dataclass(frozen=True)
@@ -195,9 +196,10 @@ def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: to
         its += res[3]
     if res[0] is None:
         _, loss0, _, _, pix0 = res
+        frac = pix0 / float(target.shape[0] * target.shape[1])
         return TrackResult(np.asarray(T_cam_world0, np.float64), np.zeros(6), False,
-                           f"map covers {pix0} px < track_min_pixels {p.min_pixels} (full-resolution pixels)",
-                           loss0, loss0, 0, pix0, 0.0, 0.0)
+                           f"map covers {pix0} px ({100 * frac:.0f} % of the frame) < track_min_pixels {p.min_pixels}"
+                           f" or track_min_coverage {p.min_coverage:g}", loss0, loss0, 0, pix0, 0.0, 0.0)
     # the initial and final loss at full resolution, on the pixels covered at each pose
     _, loss0_full, loss1, _, pix0 = res
     T1 = _pose(T_wc0, x, p.dof)
@@ -232,7 +234,7 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     pix0 = int(mask0.sum()) * level * level
     loss0 = float(l1(col0, tgt, mask0.to(tgt.dtype)))
     col, alpha = (col0, alpha0) if not x.any() else render_at(x)
-    if pix0 < p.min_pixels:
+    if pix0 < p.min_pixels or pix0 < p.min_coverage * tgt.shape[0] * tgt.shape[1] * level * level:
         return None, loss0, loss0, 0, pix0
     lam = 1e-3
     it = 0
@@ -271,8 +273,13 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
         x = x + step
         if float(np.linalg.norm(step)) < p.converged:
             break
-    loss1 = float(l1(col, tgt, (alpha > p.min_alpha).to(tgt.dtype)))
-    return x, loss0, loss1, it, pix0
+    # the accept test compares the initial and the final pose on the same pixels (covered at both): on
+    # each pose's own pixels, a pose that slides the frame off the map onto its best-rendered part
+    # "improved" (tektite: 7-11 deg corrections accepted at 20-30 % coverage)
+    both = (mask0 & (alpha > p.min_alpha)).to(tgt.dtype)
+    if float(both.sum()) * level * level < p.min_pixels:
+        return x, loss0, float("inf"), it, pix0
+    return x, float(l1(col0, tgt, both)), float(l1(col, tgt, both)), it, pix0
 
 
 def _result(T_cam_world0, T1, E, loss0, loss1, it, pix0, p: TrackParams) -> TrackResult:
