@@ -316,3 +316,91 @@ def test_reference_poses_without_a_reference_trajectory_say_what_to_do(tmp_path)
 def test_rings_need_a_usable_frame():
     r = assign_rings(np.stack([S.T_world_cam(0.5, 0.0)] * 3), np.zeros(3, bool), 1.0, 1, 1)
     assert r.count == 0 and (r.ring == -1).all()
+
+
+def test_mapping_on_the_view_cone_matches_mapping_on_the_whole_map():
+    """A site-sized map, two frames that each see ~1 m of it: each step renders only the frame's view
+    cone; the parameters after 30 steps (with a densification in between) equal the unculled run's to
+    float rounding, and the Gaussians out of every view are untouched."""
+    torch.set_num_threads(2)
+    arr = S.floor(spacing=0.04, half=4.0, freq=6.0)
+    rng = np.random.default_rng(3)
+    noisy = {k: v.copy() for k, v in arr.items()}
+    noisy["sh_dc"] = noisy["sh_dc"] + rng.normal(0, 0.3, noisy["sh_dc"].shape)
+    frames = [S.make_frame(arr, S.T_world_cam(1.2, -0.7, 1.5), index=0, ring=0),
+              S.make_frame(arr, S.T_world_cam(1.5, -0.5, 1.5), index=1, ring=1)]
+    poses = {f.name: np.linalg.inv(S.T_world_cam(*xy, 1.5)) for f, xy in zip(frames, [(1.2, -0.7), (1.5, -0.5)])}
+    p = MapParams(densify_every=15, extent=2.0, backend="cpu")
+    runs = []
+    for cull in (True, False):
+        g = GaussianMap(noisy, LR)
+        step, rep = optimise(g, frames, poses, 30, p, np.random.default_rng(0), 0, torch.zeros(3), cull=cull)
+        runs.append((g, rep))
+    (a, ra), (b, rb) = runs
+    assert a.num == b.num and (ra.cloned, ra.split, ra.pruned) == (rb.cloned, rb.split, rb.pruned)
+    for k in a.params:
+        np.testing.assert_allclose(a.params[k].detach().numpy(), b.params[k].detach().numpy(), atol=2e-5)
+    assert ra.mean_l1 == pytest.approx(rb.mean_l1, rel=1e-5)
+    seen = torch.zeros(a.num, dtype=torch.bool)
+    for f in frames:
+        idx = local_map(a.geometry(), f.camera, poses[f.name], 0.0, 0.0)
+        assert idx is not None and len(idx) < 0.3 * a.num
+        seen[idx] = True
+    if ra.cloned + ra.split + ra.pruned == 0:          # same rows as the start: the unseen ones never moved
+        np.testing.assert_array_equal(a.params["means"].detach().numpy()[~seen.numpy()],
+                                      noisy["means"].astype(np.float32)[~seen.numpy()])
+
+
+def test_grad_stats_of_a_culled_render_land_on_its_rows(scene):
+    from stages.render import GradStats
+
+    arr, T, f = scene
+    g = GaussianMap(arr, LR)
+    idx = torch.arange(0, g.num, 2)
+    out = render(g.gaussians(idx), f.camera, torch.as_tensor(np.linalg.inv(T), dtype=torch.float32), torch.zeros(3),
+                 backend="cpu")
+    l1(out.color, f.rgb).backward()
+    s = GradStats(g.num)
+    s.update(out, f.camera, idx)
+    ref = GradStats(len(idx))
+    ref.update(out, f.camera)
+    np.testing.assert_array_equal(s.grad2d[idx].numpy(), ref.grad2d.numpy())
+    assert float(s.count[1::2].sum()) == 0 and float(s.count[idx].sum()) > 0
+    assert g.params["sh_dc"].grad[1::2].abs().sum() == 0 and g.params["sh_dc"].grad[idx].abs().sum() > 0
+
+
+@pytest.mark.parametrize("frames_n,expect_reset", [(2, True), (40, False)])
+def test_opacity_reset_only_when_every_frame_can_recover(scene, frames_n, expect_reset):
+    """60 steps with a reset due at step 20: over 2 frames each is still seen ~20 times after it (reset);
+    over 40 frames about once (no reset: it would leave the next ring a transparent map)."""
+    import dataclasses
+
+    arr, T, f = scene
+    fr = [dataclasses.replace(f, index=i, name=f"f{i}", ring=i % 3) for i in range(frames_n)]  # one image, many names
+    g = GaussianMap({k: v[::4] for k, v in arr.items()}, LR)
+    p = MapParams(densify_every=5, opacity_reset_every=20, opacity_reset_min_visits=10.0, extent=2.0,
+                  backend="cpu")
+    T_cw = np.linalg.inv(T)
+    _, rep = optimise(g, fr, {x.name: T_cw for x in fr}, 60, p, np.random.default_rng(0), 0, torch.zeros(3))
+    assert (rep.opacity_resets > 0) == expect_reset
+
+
+def test_tracking_rejects_a_frame_the_map_covers_only_in_part(scene):
+    """The map is a strip of the floor covering 20-50 % of this view: below track_min_coverage 0.5
+    the refinement is not tried (the reason says how much was covered); at 0.1 it is."""
+    arr, T, f = scene
+    T0 = _pose(T, np.array([0.02, -0.01, 0.0]), "xy_yaw")
+    part = {k: v[arr["means"][:, 0] > 0.45] for k, v in arr.items()}
+    g = S.gaussians_of(part)
+    cover = float((render(g, f.camera, torch.as_tensor(T0, dtype=torch.float32), torch.zeros(3),
+                          backend="cpu").alpha > 0.95).float().mean())
+    assert 0.2 < cover < 0.5
+    r = track_frame(g, f.camera, T0, f.rgb, torch.zeros(3), TrackParams(min_pixels=100, backend="cpu",
+                                                                        min_coverage=0.5))
+    assert not r.accepted and "track_min_coverage 0.5" in r.reason
+    import re
+    assert abs(int(re.search(r"\((\d+) % of the frame\)", r.reason).group(1)) - 100 * cover) < 3   # (counted at 2x)
+    np.testing.assert_array_equal(r.T_cam_world, T0)
+    r2 = track_frame(g, f.camera, T0, f.rgb, torch.zeros(3), TrackParams(min_pixels=100, backend="cpu",
+                                                                         min_coverage=0.1))
+    assert r2.iterations > 0 and "track_min_coverage" not in r2.reason
