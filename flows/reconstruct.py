@@ -31,7 +31,8 @@ from flows.nodes.monodepth import monodepth_stages  # noqa: E402
 from flows.nodes.navigation import navigation  # noqa: E402
 from flows.ring_loop import NEEDS as SPLAT_NEEDS, splat_group  # noqa: E402
 from flows.runs import RunContext, finish_run, mark_pid, new_run, run_status  # noqa: E402
-from flows.stage import Failed, Skipped, UpstreamFailed, outcome, skip, submit  # noqa: E402
+from flows.stage import (Failed, Skipped, UpstreamFailed, changed_sources, freeze_code_versions, outcome,  # noqa: E402
+                         skip, submit)
 from storage.errors import StageError  # noqa: E402
 from storage.hashing import use_digest_cache  # noqa: E402
 from storage.store import ArtifactStore, Manifest  # noqa: E402
@@ -252,9 +253,11 @@ def run_reconstruction(survey: Path, workdir: Path, cfg: ReefMapConfig, command:
     t0 = time.perf_counter()
     flow_fn = reconstruct_flow.with_options(task_runner=task_runner(cfg))
     digests = use_digest_cache(workdir / "cache" / "file-digests.json")
+    sources = freeze_code_versions()
     try:
         flow_fn(ctx, cfg, str(survey))
     except BaseException as e:
+        _warn_changed_sources(ctx, sources)
         digests.save()
         summary = finish_run(ctx, "failed", time.perf_counter() - t0, error=f"{type(e).__name__}: {e}")
         if not isinstance(e, Exception):
@@ -262,5 +265,19 @@ def run_reconstruction(survey: Path, workdir: Path, cfg: ReefMapConfig, command:
         summary["exception"] = e
         summary["traceback"] = traceback.format_exc()
         return summary
+    _warn_changed_sources(ctx, sources)
     digests.save()
     return finish_run(ctx, "done", time.perf_counter() - t0)
+
+
+def _warn_changed_sources(ctx: RunContext, snapshot: dict[str, str]) -> None:
+    """Source files edited while the run ran: its artifacts are keyed by the code it started with
+    (the fingerprints were taken at its start), but a module imported lazily after the edit ran the
+    new code under the old key. Logged and journalled (the report's warnings list it)."""
+    changed = changed_sources(snapshot)
+    if changed:
+        msg = (f"{len(changed)} source file(s) changed while this run ran ({', '.join(changed[:5])}"
+               f"{', ...' if len(changed) > 5 else ''}): its artifacts are keyed by the code at its start; "
+               "a module first imported after the edit may have run the new code. Rerun to be sure")
+        logger.warning("run %s: %s", ctx.run_id, msg)
+        ctx.log_event(stage="run", event="warning", message=msg)

@@ -580,6 +580,8 @@ def _warnings(ctx: ReportContext) -> Section:
          for n, s in st.items() if s["state"] in ("failed", "skipped", "interrupted", "pending")])
     from flows.runs import read_events
 
+    add("run warnings", [{"stage": e.get("stage"), "warning": e.get("message")}
+                         for e in read_events(ctx.workdir / "runs" / ctx.run_id) if e.get("event") == "warning"])
     add("failed items (frames, rings)",
         [{"stage": e.get("stage"), "item": e.get("item"), "error": e.get("error")}
          for e in read_events(ctx.workdir / "runs" / ctx.run_id) if e.get("event") == "failed" and e.get("item")])

@@ -142,6 +142,7 @@ class StageSpec:
         self.config_unkeyed = tuple(config_unkeyed)
         functools.update_wrapper(self, fn)
         spec = self
+        _SPECS.append(self)
 
         def run_stage(ctx: RunContext, cfg: Any = None, item: str | None = None, **inputs: Any) -> Manifest:
             # a long list input travels wrapped (_untracked): unwrap it here, where the stage runs
@@ -155,6 +156,8 @@ class StageSpec:
 
     @functools.cached_property
     def code_version(self) -> str:
+        # taken once per process, at the latest when the stage is first keyed; freeze_code_versions()
+        # takes every stage's at the start of a run, so that an edit during a run keys nothing
         return f"{self.version}+{code_fingerprint(self.fn, self.extra_roots)}"
 
     def keyed_config(self, cfg: Any) -> Any:
@@ -416,6 +419,40 @@ def _resolve_inputs(inputs: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
         except UpstreamFailed as e:
             failed.extend(e.upstream)
     return out, failed
+
+
+_SPECS: list["StageSpec"] = []   # every stage defined in this process
+
+
+def freeze_code_versions() -> dict[str, str]:
+    """Takes every defined stage's code fingerprint now and returns {source file: sha256} of the
+    files they cover. A run calls it before its first stage: a fingerprint taken lazily, when a
+    stage is first keyed, would read source files edited after the process imported them, and
+    key an artifact made by the old code under the new code's fingerprint (a later run of the
+    new code would then take it from the cache)."""
+    contents: dict[str, bytes] = {}
+    stale = []
+    for spec in list(_SPECS):
+        now = f"{spec.version}+{code_fingerprint(spec.fn, spec.extra_roots, contents)}"
+        if "code_version" not in spec.__dict__:     # the cached property, filled from the same reads
+            spec.__dict__["code_version"] = now
+        elif spec.__dict__["code_version"] != now:  # a long-lived process (a worker) runs older code
+            stale.append(spec.name)
+    if stale:
+        logger.warning("the source of %s changed since this process first keyed them: it keeps running and keying "
+                       "the code it loaded; restart it to run the new code", ", ".join(stale))
+    return {f: sha256_bytes(b) for f, b in contents.items()}
+
+
+def changed_sources(snapshot: dict[str, str]) -> list[str]:
+    """The files of a :func:`freeze_code_versions` snapshot whose content differs now."""
+    out = []
+    for f, h in snapshot.items():
+        p = Path(f)
+        now = sha256_bytes(p.read_bytes()) if p.is_file() else "missing"
+        if now != h:
+            out.append(f)
+    return sorted(out)
 
 
 def submit(spec: StageSpec, ctx: RunContext, cfg: Any = None, **inputs: Any) -> Any:

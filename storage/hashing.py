@@ -245,6 +245,9 @@ def _locate(name: str) -> _ModuleSource | None:
     return _ModuleSource(origin, search)
 
 
+_TREES: dict[tuple[str, bytes], ast.Module] = {}   # (file, sha256 of its bytes) -> tree
+
+
 def _parse(file: str, attempts: int = 5) -> ast.Module | None:
     """``file``'s syntax tree, or None when it cannot be read or parsed.
 
@@ -255,10 +258,19 @@ def _parse(file: str, attempts: int = 5) -> ast.Module | None:
     it, so parse again, after a pause that outlasts the other thread's burst of parses."""
     import time
 
+    try:
+        data = Path(file).read_bytes()
+    except OSError:
+        return None
+    key = (file, hashlib.sha256(data).digest())     # by content: an edited file is parsed again
+    if key in _TREES:
+        return _TREES[key]
     for attempt in range(attempts):
         try:
-            return ast.parse(Path(file).read_bytes(), filename=file)
-        except (OSError, SyntaxError, ValueError):
+            tree = ast.parse(data, filename=file)
+            _TREES[key] = tree
+            return tree
+        except (SyntaxError, ValueError):
             return None
         except SystemError as e:
             if "recursion depth mismatch" not in str(e) or attempt == attempts - 1:
@@ -372,14 +384,22 @@ def fingerprint_sources(fn: Callable, extra_roots: Iterable[str] = ()) -> list[t
     return out
 
 
-def code_fingerprint(fn: Callable, extra_roots: Iterable[str] = ()) -> str:
+def code_fingerprint(fn: Callable, extra_roots: Iterable[str] = (),
+                     contents: dict[str, bytes] | None = None) -> str:
     """sha256 over the source files of ``fn``'s module, of every project module it
     transitively imports (lazily or not) and of the non-Python files they declare.
-    ``extra_roots`` adds top-level packages counted as "project" (a user's own stage package)."""
+    ``extra_roots`` adds top-level packages counted as "project" (a user's own stage package).
+    ``contents``: file -> bytes already read (filled in with what this reads)."""
     h = hashlib.sha256()
     for label, path in fingerprint_sources(fn, extra_roots):
+        if contents is None:
+            data = path.read_bytes()
+        else:
+            data = contents.get(str(path))
+            if data is None:
+                data = contents[str(path)] = path.read_bytes()
         h.update(label.encode())
         h.update(b"\0")
-        h.update(path.read_bytes())
+        h.update(data)
         h.update(b"\0")
     return h.hexdigest()[:16]

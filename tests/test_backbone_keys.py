@@ -246,3 +246,31 @@ def test_the_demo_and_default_configs_leave_training_room_within_the_budget():
         assert cfg.train_budget_s >= 3600.0, name
     demo = load_config(CONFIG_DIR / "demo.yaml").monodepth
     assert demo.max_epochs * 40.0 <= demo.train_budget_s   # 40 s: the slowest demo epoch measured under load
+
+
+FREEZE = textwrap.dedent("""\
+    import sys
+    from pathlib import Path
+    from flows.stage import stage, freeze_code_versions, changed_sources
+    import userpkg.pipeline as p
+    spec = stage("user.run_me", extra_roots=("userpkg",))(p.run_me)
+    snap = freeze_code_versions()                    # what a run does before its first stage
+    before = spec.code_version
+    backend = Path(sys.argv[1])
+    backend.write_text(backend.read_text() + "# edited during the run\\n")
+    print(before == spec.code_version)               # the key of this run's artifacts: unchanged
+    print(" ".join(Path(f).name for f in changed_sources(snap)))
+    spec.__dict__.pop("code_version")                # a fresh process would key the edit
+    print(before != spec.code_version)
+""")
+
+
+def test_a_run_keys_the_code_it_started_with_and_names_files_edited_during_it(tmp_path):
+    """The fingerprints are taken when the run starts: a stage first keyed after a source edit
+    (the ring loop's rings, an hour into a run) keeps the fingerprint of the code the process
+    loaded, and the run names the edited file."""
+    pkg = _user_package(tmp_path)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(ROOT)]))
+    out = subprocess.run([sys.executable, "-c", FREEZE, str(pkg / "backend.py")], env=env, capture_output=True,
+                         text=True, check=True).stdout.split("\n")
+    assert out[0] == "True" and out[1] == "backend.py" and out[2] == "True"

@@ -294,6 +294,7 @@ def test_code_fingerprint_survives_a_concurrent_parse(monkeypatch):
         return real(*a, **k)
 
     monkeypatch.setattr(hashing.ast, "parse", flaky)
+    monkeypatch.setattr(hashing, "_TREES", {})     # parse again, not from the trees kept by content
     assert hashing.code_fingerprint(ingest.fn) == expected and len(calls) > 2
 
 

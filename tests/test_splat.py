@@ -404,3 +404,18 @@ def test_tracking_rejects_a_frame_the_map_covers_only_in_part(scene):
     r2 = track_frame(g, f.camera, T0, f.rgb, torch.zeros(3), TrackParams(min_pixels=100, backend="cpu",
                                                                          min_coverage=0.1))
     assert r2.iterations > 0 and "track_min_coverage" not in r2.reason
+
+
+def test_the_gate_rejects_corrections_beyond_k_graph_sigmas():
+    from stages.splat.track import TrackResult, gate
+
+    T0 = np.linalg.inv(S.T_world_cam(0.0, 0.0, 1.5))
+    T1 = np.linalg.inv(S.T_world_cam(0.12, 0.0, 1.5))
+    r = TrackResult(T1, np.zeros(6), True, "", 0.05, 0.04, 10, 5000, 0.12, 0.0)
+    g = gate(r, T0, 0.05, 3.0)                     # 0.12 m <= 3 x 0.05 m: kept
+    assert g is r
+    g = gate(r, T0, 0.03, 3.0)                     # 0.12 m > 0.09 m: the graph pose stands
+    assert not g.accepted and "track_gate_sigmas 3 x the graph's sigma_pos 0.030 m" in g.reason
+    np.testing.assert_array_equal(g.T_cam_world, T0)
+    assert g.correction_m == 0.12 and g.loss_final == 0.04   # the figures of the attempt are kept
+    assert gate(r, T0, 0.03, 0.0) is r and gate(r, T0, float("nan"), 3.0) is r   # off / no σ

@@ -387,7 +387,8 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
                 elif k:
                     pm.update(k, **post)
             res = ring_iteration(st.gmap, st.step, ring, new_frames, mapped_frames, T_init, st.mapped_T(), cfg,
-                                 extent, cfg.backend, progress=both, weights=weighting)
+                                 extent, cfg.backend, progress=both, weights=weighting,
+                                 sigma_pos={f.name: float(st.sigma_pos[f.index]) for f in new_frames})
     poses = st.poses.copy()
     rows = np.array([f.index for f in new_frames], np.int64)
     T_new = np.stack([res.T_world_cam[f.name] for f in new_frames]) if new_frames else np.zeros((0, 4, 4))

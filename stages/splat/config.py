@@ -59,6 +59,7 @@ class SplatSection(Section):
     track_converged: float = Field(1e-4, gt=0)     # stop when a step moves the pose by less than this [m, rad] (MonoGS)
     track_max_step_m: float = Field(0.5, gt=0)     # [m] a correction larger than this is implausible: rejected
     track_max_step_deg: float = Field(10.0, gt=0)  # [deg] a correction larger than this is implausible: rejected
+    track_gate_sigmas: float = Field(3.0, ge=0)    # a correction beyond this many graph σ_pos of the frame is rejected (innovation gate); 0 = off
 
     # -- densification from depth where the map is empty
     densify_alpha: float = Field(0.5, gt=0, lt=1)  # add Gaussians at pixels whose rendered alpha is below this

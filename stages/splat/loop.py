@@ -23,7 +23,7 @@ from .config import SplatSection
 from .frames import Frame
 from .gaussians import GaussianMap, LearningRates, init_arrays, voxel_downsample
 from .mapping import MapParams, MapReport, Weights, grow_from_depth, optimise
-from .track import TrackParams, TrackResult, track_frame
+from .track import TrackParams, TrackResult, gate, track_frame
 
 logger = logging.getLogger(__name__)
 
@@ -93,10 +93,12 @@ class RingOutcome:
 def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence[Frame],
                    mapped_frames: Sequence[Frame], T_world_cam_init: dict[str, np.ndarray],
                    T_world_cam_mapped: dict[str, np.ndarray], sp: SplatSection, extent: float, backend: str,
-                   progress: Optional[Callable] = None, weights: Weights = None) -> RingOutcome:
+                   progress: Optional[Callable] = None, weights: Weights = None,
+                   sigma_pos: Optional[dict[str, float]] = None) -> RingOutcome:
     """Track, grow and map for one ring. ``new_frames``: the ring's frames (held-out ones
     are tracked only); ``mapped_frames``: the frames of earlier rings, mapped at
-    ``T_world_cam_mapped``; ``T_world_cam_init``: the current graph pose of each new frame."""
+    ``T_world_cam_mapped``; ``T_world_cam_init``: the current graph pose of each new frame;
+    ``sigma_pos``: its graph position σ [m], for the gate (``track_gate_sigmas``)."""
     bg = torch.tensor(sp.background, dtype=torch.float32)
     tp = track_params(sp, backend)
     out = RingOutcome()
@@ -105,6 +107,9 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
     for f in new_frames:
         w = weights.weight(f) if weights is not None and not isinstance(weights, dict) else None
         r = track_frame(g, f.camera, inv(T_world_cam_init[f.name]), f.rgb, bg, tp, weight=w)
+        if sigma_pos is not None:
+            r = gate(r, inv(T_world_cam_init[f.name]), float(sigma_pos.get(f.name, float("nan"))),
+                     sp.track_gate_sigmas)
         out.tracks[f.name] = r
         out.T_world_cam[f.name] = inv(r.T_cam_world)
         if progress is not None:

@@ -303,6 +303,22 @@ def _result(T_cam_world0, T1, E, loss0, loss1, it, pix0, p: TrackParams) -> Trac
                        pix0, dm, ddeg)
 
 
+def gate(r: TrackResult, T_cam_world0: np.ndarray, sigma_pos_m: float, k: float) -> TrackResult:
+    """Rejects an accepted correction larger than ``k`` × the pose graph's position σ of the frame
+    (its marginal, sqrt of the trace of the position covariance): the innovation gate of a Kalman
+    filter or of loop-closure verification (Bar-Shalom et al. 2001, "Estimation with Applications to
+    Tracking and Navigation", Sec. 5.4). The photometric optimum of a frame whose view is ambiguous
+    (texture-poor, half off the map) can lie far from the truth and still lower the loss; the graph
+    pose ``T_cam_world0`` then stands. ``k`` <= 0 or a σ that is not finite: no gate."""
+    if not r.accepted or k <= 0 or not math.isfinite(sigma_pos_m) or r.correction_m <= k * sigma_pos_m:
+        return r
+    from dataclasses import replace
+
+    return replace(r, T_cam_world=np.asarray(T_cam_world0, np.float64), accepted=False,
+                   reason=f"correction {r.correction_m:.3f} m beyond track_gate_sigmas {k:g} x the graph's "
+                          f"sigma_pos {sigma_pos_m:.3f} m")
+
+
 def _track_adam(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: torch.Tensor,
                 background: torch.Tensor, p: TrackParams) -> TrackResult:
     cam = downscale_camera(camera, p.downscale)
