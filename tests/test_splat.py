@@ -205,6 +205,15 @@ def test_balanced_sampling_sees_every_ring_equally():
     assert 0.45 < frac < 0.55
 
 
+def test_the_new_ring_gets_its_share_and_the_rest_stays_balanced():
+    rings = np.array([0] * 50 + [1] * 30 + [2] * 20)
+    idx = sample_frames(rings, 8000, np.random.default_rng(0), new_ring=2, new_share=0.5)
+    frac = np.array([(rings[idx] == r).mean() for r in (0, 1, 2)])
+    np.testing.assert_allclose(frac, [0.5 / 3, 0.5 / 3, 0.5 + 0.5 / 3], atol=0.02)
+    same = sample_frames(rings, 100, np.random.default_rng(0), new_ring=2, new_share=0.0)
+    np.testing.assert_array_equal(same, sample_frames(rings, 100, np.random.default_rng(0)))
+
+
 def test_map_state_round_trips_with_adam_rows_in_step(tmp_path):
     rng = np.random.default_rng(0)
     g = GaussianMap(init_arrays(rng.normal(size=(50, 3)), rng.uniform(size=(50, 3)), 0.1, 3), LR)

@@ -386,14 +386,44 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
                     pt.update(1)
                 elif k:
                     pm.update(k, **post)
+            # -- factors: accepted refined poses become Σ_3DGS priors; the re-solve rule (paper Sec. III-C).
+            # Run between tracking and mapping, so that with map_poses: graph the ring is mapped at the
+            # re-solved poses.
+            seed_sigma = float(np.nanmean(st.sigma_pos[ring_of == 0])) if (ring_of == 0).any() else float("nan")
+            frontier_sigma = float(np.nanmean(st.sigma_pos[new_rows])) if len(new_rows) else float("nan")
+            solved = {"prior_index": st.prior_index, "prior_T": st.prior_T, "estimate": st.estimate,
+                      "sigma": st.sigma_pos, "cov": st.cov, "resolves": st.resolves, "resolved": False}
+
+            def resolve(tracks: dict) -> Optional[dict]:
+                acc = [f for f in new_frames if tracks[f.name].accepted]
+                if not (_reopt(cfg) and acc):
+                    return None
+                solved["prior_index"] = np.concatenate([st.prior_index, np.array([f.index for f in acc], np.int64)])
+                solved["prior_T"] = np.concatenate([st.prior_T, np.stack([inv(tracks[f.name].T_cam_world)
+                                                                          for f in acc])])
+                if not should_resolve(frontier_sigma, seed_sigma, cfg.reopt_factor):
+                    return None
+                solved["estimate"], solved["sigma"], solved["cov"] = _resolve(
+                    graph_cfg, ingest, ekf, landmark, attitude, st.estimate, solved["prior_index"], solved["prior_T"],
+                    cfg)
+                solved["resolves"] += 1
+                solved["resolved"] = True
+                if cfg.map_poses != "graph":
+                    return None
+                return {f.name: solved["estimate"][f.index] for f in loaded}
+
             res = ring_iteration(st.gmap, st.step, ring, new_frames, mapped_frames, T_init, st.mapped_T(), cfg,
                                  extent, cfg.backend, progress=both, weights=weighting,
-                                 sigma_pos={f.name: float(st.sigma_pos[f.index]) for f in new_frames})
+                                 sigma_pos={f.name: float(st.sigma_pos[f.index]) for f in new_frames},
+                                 resolve=resolve)
     poses = st.poses.copy()
     rows = np.array([f.index for f in new_frames], np.int64)
     T_new = np.stack([res.T_world_cam[f.name] for f in new_frames]) if new_frames else np.zeros((0, 4, 4))
     if len(rows):
         _set_pose(poses, rows, T_new)
+    if mapped_frames:      # the earlier rings' frames, moved with the re-solve when map_poses is graph
+        _set_pose(poses, np.array([f.index for f in mapped_frames], np.int64),
+                  np.stack([res.T_world_cam_mapped[f.name] for f in mapped_frames]))
     tracks = []
     for f in new_frames:
         r = res.tracks[f.name]
@@ -407,23 +437,12 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
                        "correction_deg": r.correction_deg})
     tdf = pd.DataFrame(tracks, columns=["name", "index", "heldout", "accepted", "reason", "loss_initial",
                                         "loss_final", "iterations", "pixels", "correction_m", "correction_deg"])
-    # -- factors: accepted refined poses become Σ_3DGS priors; the re-solve rule (paper Sec. III-C)
     acc = tdf[tdf["accepted"]] if len(tdf) else tdf
-    prior_index, prior_T = st.prior_index, st.prior_T
-    estimate, sigma, cov, resolves = st.estimate, st.sigma_pos, st.cov, st.resolves
-    seed_sigma = float(np.nanmean(sigma[ring_of == 0])) if (ring_of == 0).any() else float("nan")
-    frontier_sigma = float(np.nanmean(sigma[new_rows])) if len(new_rows) else float("nan")
-    resolved = False
-    if _reopt(cfg) and len(acc):
-        prior_index = np.concatenate([prior_index, acc["index"].to_numpy(np.int64)])
-        prior_T = np.concatenate([prior_T, np.stack([res.T_world_cam[n] for n in acc["name"]])])
-        if should_resolve(frontier_sigma, seed_sigma, cfg.reopt_factor):
-            t_solve = time.perf_counter()
-            estimate, sigma, cov = _resolve(graph_cfg, ingest, ekf, landmark, attitude, st.estimate, prior_index,
-                                            prior_T, cfg)
-            resolves += 1
-            resolved = True
-            res.seconds["resolve_s"] = time.perf_counter() - t_solve
+    prior_index, prior_T = solved["prior_index"], solved["prior_T"]
+    estimate, sigma, cov, resolves, resolved = (solved[k] for k in ("estimate", "sigma", "cov", "resolves",
+                                                                    "resolved"))
+    if not resolved:
+        res.seconds.pop("resolve_s", None)
     state = LoopState(st.gmap, res.step, estimate, sigma, cov, prior_index, prior_T, resolves, poses, st.beta)
     state.write(out)
     formats.write_table(out / "tracks.parquet", tdf)

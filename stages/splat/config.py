@@ -68,6 +68,7 @@ class SplatSection(Section):
     # -- mapping (3DGS learning rates and adaptive density control)
     map_iterations_per_frame: int = Field(10, ge=1)   # mapping steps per new frame of a ring
     map_min_iterations: int = Field(100, ge=1)        # at least this many mapping steps per ring
+    map_new_ring_share: float = Field(0.5, ge=0, le=1)  # share of a ring's mapping steps on that ring's own frames; the rest sample every ring evenly
     final_iterations_per_frame: int = Field(3, ge=0)  # splat.final: steps per mapped frame over all frames
     lr_means: float = Field(1.6e-4, gt=0)         # × scene extent [m] (3DGS position_lr_init × spatial_lr_scale)
     lr_log_scales: float = Field(5e-3, gt=0)      # 3DGS scaling_lr
@@ -87,6 +88,7 @@ class SplatSection(Section):
     sigma_3dgs_rot_rad: float = Field(0.01, gt=0)  # [rad] Σ_3DGS rotation std of a refined-pose prior
     sigma_3dgs_m: float = Field(0.02, gt=0)        # [m] Σ_3DGS translation std of a refined-pose prior
     reopt_factor: float = Field(2.0, gt=0)         # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
+    map_poses: Literal["refined", "graph"] = "refined"  # after a re-solve, map a ring at: refined = its tracked poses (earlier rings stay where they were mapped) | graph = the re-solved graph's poses, every ring's frames moved with them
 
 
 class EvaluateRenderSection(Section):

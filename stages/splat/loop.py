@@ -32,7 +32,8 @@ def map_params(sp: SplatSection, extent: float, backend: str) -> MapParams:
     return MapParams(lambda_ssim=sp.lambda_ssim, lambda_depth_tv=sp.lambda_depth_tv, densify_every=sp.densify_every,
                      densify_grad=sp.densify_grad, percent_dense=sp.percent_dense, prune_opacity=sp.prune_opacity,
                      prune_screen_frac=sp.prune_screen_frac, opacity_reset_every=sp.opacity_reset_every,
-                     opacity_reset_min_visits=sp.opacity_reset_min_visits, max_gaussians=sp.max_gaussians,
+                     opacity_reset_min_visits=sp.opacity_reset_min_visits, new_ring_share=sp.map_new_ring_share,
+                     max_gaussians=sp.max_gaussians,
                      extent=extent, backend=backend)
 
 
@@ -84,6 +85,7 @@ def seed_map(frames: Sequence[Frame], T_world_cam: dict[str, np.ndarray], sp: Sp
 class RingOutcome:
     tracks: dict[str, TrackResult] = field(default_factory=dict)   # frame name -> result
     T_world_cam: dict[str, np.ndarray] = field(default_factory=dict)  # the poses the ring's frames are mapped at
+    T_world_cam_mapped: dict[str, np.ndarray] = field(default_factory=dict)  # ...and the earlier rings' frames
     added: int = 0
     step: int = 0
     report: MapReport = field(default_factory=MapReport)
@@ -94,11 +96,18 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
                    mapped_frames: Sequence[Frame], T_world_cam_init: dict[str, np.ndarray],
                    T_world_cam_mapped: dict[str, np.ndarray], sp: SplatSection, extent: float, backend: str,
                    progress: Optional[Callable] = None, weights: Weights = None,
-                   sigma_pos: Optional[dict[str, float]] = None) -> RingOutcome:
+                   sigma_pos: Optional[dict[str, float]] = None,
+                   resolve: Optional[Callable[[dict[str, TrackResult]], Optional[dict[str, np.ndarray]]]] = None
+                   ) -> RingOutcome:
     """Track, grow and map for one ring. ``new_frames``: the ring's frames (held-out ones
     are tracked only); ``mapped_frames``: the frames of earlier rings, mapped at
     ``T_world_cam_mapped``; ``T_world_cam_init``: the current graph pose of each new frame;
-    ``sigma_pos``: its graph position σ [m], for the gate (``track_gate_sigmas``)."""
+    ``sigma_pos``: its graph position σ [m], for the gate (``track_gate_sigmas``).
+
+    ``resolve``: called with the tracking results before the map grows; when it returns poses
+    (name -> T_world_cam, the pose graph re-solved with the ring's 3DGS priors), the ring's and
+    the earlier rings' frames are grown and mapped at those poses (``splat.map_poses: graph``),
+    else at the refined ones."""
     bg = torch.tensor(sp.background, dtype=torch.float32)
     tp = track_params(sp, backend)
     out = RingOutcome()
@@ -114,6 +123,12 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
         out.T_world_cam[f.name] = inv(r.T_cam_world)
         if progress is not None:
             progress(0, stage="track")
+    t_track = time.perf_counter()
+    moved = resolve(out.tracks) if resolve is not None else None
+    if moved is not None:
+        out.T_world_cam = {f.name: np.asarray(moved[f.name], np.float64) for f in new_frames}
+        T_world_cam_mapped = {f.name: np.asarray(moved[f.name], np.float64) for f in mapped_frames}
+    out.T_world_cam_mapped = {f.name: np.asarray(T_world_cam_mapped[f.name], np.float64) for f in mapped_frames}
     t1 = time.perf_counter()
     for f in new_frames:
         if f.heldout:
@@ -128,6 +143,7 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
     rng = np.random.default_rng([sp.seed, ring + 1])
     t2 = time.perf_counter()
     out.step, out.report = optimise(gmap, frames, poses, steps, map_params(sp, extent, backend), rng, step, bg,
-                                    weights=weights, progress=progress)
-    out.seconds = {"track_s": t1 - t0, "grow_s": t2 - t1, "map_s": time.perf_counter() - t2}
+                                    weights=weights, progress=progress, new_ring=ring)
+    out.seconds = {"track_s": t_track - t0, "resolve_s": t1 - t_track, "grow_s": t2 - t1,
+                   "map_s": time.perf_counter() - t2}
     return out

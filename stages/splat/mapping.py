@@ -53,6 +53,7 @@ class MapParams:
     prune_screen_frac: float = 0.15
     opacity_reset_every: int = 3000
     opacity_reset_min_visits: float = 10.0   # a reset needs this many steps per mapped frame still to come
+    new_ring_share: float = 0.0   # share of a ring's steps on its own frames (the rest balanced over all rings)
     max_gaussians: int = 400_000
     extent: float = 1.0           # [m] scene extent (3DGS cameras_extent)
     backend: str = "auto"
@@ -100,13 +101,22 @@ class BetaWeighting:
 Weights = Union[dict, PixelWeighting, None]
 
 
-def sample_frames(rings: Sequence[int], n: int, rng: np.random.Generator) -> np.ndarray:
+def sample_frames(rings: Sequence[int], n: int, rng: np.random.Generator, new_ring: Optional[int] = None,
+                  new_share: float = 0.0) -> np.ndarray:
     """[n] indices into ``rings`` (one ring label per frame): a ring uniformly, then a frame
-    of that ring uniformly, so every ring is seen as often whatever its size."""
+    of that ring uniformly, so every ring is seen as often whatever its size. With ``new_ring``,
+    a share ``new_share`` of the steps goes to that ring first (the one just added: its Gaussians
+    start transparent, at the initial opacity), the rest is balanced over every ring as above —
+    MonoGS maps its current keyframe window and adds random past keyframes (Matsuki et al. 2024,
+    Sec. 3.4); spread evenly over k rings alone, a new ring got 1/k of the steps and stayed
+    transparent (tektite: from ring 3 on, no frame of the next ring found half its view covered)."""
     rings = np.asarray(rings)
     labels = np.unique(rings)
     members = [np.flatnonzero(rings == r) for r in labels]
     pick_ring = rng.integers(0, len(labels), size=n)
+    if new_ring is not None and new_share > 0 and new_ring in labels:
+        j = int(np.flatnonzero(labels == new_ring)[0])
+        pick_ring = np.where(rng.random(n) < new_share, j, pick_ring)
     out = np.empty(n, np.int64)
     for i, r in enumerate(pick_ring):
         m = members[r]
@@ -117,7 +127,7 @@ def sample_frames(rings: Sequence[int], n: int, rng: np.random.Generator) -> np.
 def optimise(gmap: GaussianMap, frames: Sequence[Frame], poses_cam_world: dict[str, np.ndarray],
              steps: int, p: MapParams, rng: np.random.Generator, step0: int,
              background: torch.Tensor, weights: Weights = None,
-             progress=None, cull: bool = True) -> tuple[int, MapReport]:
+             progress=None, cull: bool = True, new_ring: Optional[int] = None) -> tuple[int, MapReport]:
     """``steps`` mapping steps over ``frames`` (balanced across rings) at the poses
     ``poses_cam_world`` (name -> [4, 4] T_cam_world). ``step0`` is the global step count
     (densification and opacity reset follow it). ``weights``: per-pixel L1 weights, either
@@ -126,7 +136,8 @@ def optimise(gmap: GaussianMap, frames: Sequence[Frame], poses_cam_world: dict[s
     rep = MapReport()
     if not frames or steps <= 0 or gmap.num == 0:
         return step0, rep
-    order = sample_frames([f.ring for f in frames], steps, rng)
+    order = sample_frames([f.ring for f in frames], steps, rng, new_ring, p.new_ring_share if new_ring is not None
+                          else 0.0)
     stats = GradStats(gmap.num)
     T = {f.name: torch.as_tensor(np.asarray(poses_cam_world[f.name], np.float32)) for f in frames}
     l1_sum = 0.0
