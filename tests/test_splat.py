@@ -428,3 +428,39 @@ def test_the_gate_rejects_corrections_beyond_k_graph_sigmas():
     np.testing.assert_array_equal(g.T_cam_world, T0)
     assert g.correction_m == 0.12 and g.loss_final == 0.04   # the figures of the attempt are kept
     assert gate(r, T0, 0.03, 0.0) is r and gate(r, T0, float("nan"), 3.0) is r   # off / no σ
+
+
+def test_a_ring_is_mapped_at_the_poses_its_resolve_returns(scene):
+    """ring_iteration calls ``resolve`` with the tracking results before growing the map; poses it
+    returns are the ones the ring's and the earlier rings' frames are grown and mapped at."""
+    import dataclasses
+
+    from stages.splat.config import SplatSection
+    from stages.splat.loop import ring_iteration
+
+    arr, T, f = scene
+    old = dataclasses.replace(f, index=0, name="old", ring=0)
+    new = dataclasses.replace(f, index=1, name="new", ring=1)
+    sp = SplatSection(map_min_iterations=5, map_iterations_per_frame=1, track_min_pixels=100, backend="cpu",
+                      track_iterations=3)
+    T0 = _pose(T, np.array([0.01, 0.0, 0.0]), "xy_yaw")
+    shifted = {n: np.linalg.inv(_pose(T, np.array([0.002 * (k + 1), 0.0, 0.0]), "xy_yaw"))
+               for k, n in enumerate(("old", "new"))}
+    seen = {}
+
+    def resolve(tracks):
+        seen.update(tracks)
+        return shifted
+
+    for hook, expect in ((resolve, shifted), (None, None)):
+        g = GaussianMap({k: v[::3] for k, v in arr.items()}, LR)
+        out = ring_iteration(g, 0, 1, [new], [old], {"new": np.linalg.inv(T0)}, {"old": np.linalg.inv(T)}, sp, 2.0,
+                             "cpu", resolve=hook)
+        if expect is None:     # no hook: the refined pose, and the old frame where it was
+            np.testing.assert_allclose(out.T_world_cam["new"], np.linalg.inv(out.tracks["new"].T_cam_world))
+            np.testing.assert_array_equal(out.T_world_cam_mapped["old"], np.linalg.inv(T))
+        else:
+            assert set(seen) == {"new"}
+            np.testing.assert_array_equal(out.T_world_cam["new"], shifted["new"])
+            np.testing.assert_array_equal(out.T_world_cam_mapped["old"], shifted["old"])
+        assert out.report.steps == 5 and "resolve_s" in out.seconds

@@ -207,3 +207,4 @@ def test_the_site_benchmark_reads_the_loop_and_says_why_colmap_is_missing(uninte
     assert f["loop_wall_s"] == pytest.approx(sum(f["loop"][n]["wall_s"] for n in bench_site.LOOP), abs=0.1)
     assert "no baseline.colmap stage" in f["colmap"]["why"] and f["colmap_over_loop"] is None
     assert f["loop"]["splat"]["figures"]["frames_refined"] >= 0
+

@@ -293,7 +293,9 @@ def _result(T_cam_world0, T1, E, loss0, loss1, it, pix0, p: TrackParams) -> Trac
     rot_trans = se3_log(E)                      # [rot, trans] -> the renderer's [rho, phi]
     delta = np.concatenate([rot_trans[3:], rot_trans[:3]])
     reason = ""
-    if not math.isfinite(loss1) or loss1 >= loss0:
+    if loss1 == float("inf"):
+        reason = f"fewer than track_min_pixels {p.min_pixels} pixels covered at both the initial and the final pose"
+    elif not math.isfinite(loss1) or loss1 >= loss0:
         reason = f"final loss {loss1:.5f} not below initial {loss0:.5f}"
     elif dm > p.max_step_m or ddeg > p.max_step_deg:
         reason = (f"correction {dm:.3f} m / {ddeg:.2f} deg beyond track_max_step_m {p.max_step_m} / "
