@@ -171,14 +171,17 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   track_lr_trans:         0.001     # [m] adam: lr of the translation part (MonoGS: 0.001)
   track_min_alpha:        0.95      # pixels whose rendered alpha is below this are ignored
   track_min_pixels:       500       # fewer opaque pixels than this: no refinement (rejected)
+  track_min_coverage:     0.5       # the map covers less of the frame than this fraction at the graph pose: rejected
   track_downscale:        2         # coarsest level (gauss_newton: then halved to full resolution; adam: the only one)
   track_converged:        0.0001    # stop when a step moves the pose by less than this [m, rad] (MonoGS)
   track_max_step_m:       0.5       # [m] a correction larger than this is implausible: rejected
   track_max_step_deg:     10.0      # [deg] a correction larger than this is implausible: rejected
+  track_gate_sigmas:      3.0       # a correction beyond this many graph σ_pos of the frame is rejected (innovation gate); 0 = off
   densify_alpha:          0.5       # add Gaussians at pixels whose rendered alpha is below this
   densify_pixel_stride:   4         # [px] candidate pixel grid
   map_iterations_per_frame: 10       # mapping steps per new frame of a ring
   map_min_iterations:     100       # at least this many mapping steps per ring
+  map_new_ring_share:     0.5       # share of a ring's mapping steps on that ring's own frames; the rest sample every ring evenly
   final_iterations_per_frame: 3      # splat.final: steps per mapped frame over all frames
   lr_means:               0.00016   # × scene extent [m] (3DGS position_lr_init × spatial_lr_scale)
   lr_log_scales:          0.005     # 3DGS scaling_lr
@@ -192,9 +195,11 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   prune_opacity:          0.005     # prune below this opacity (3DGS min_opacity 0.005)
   prune_screen_frac:      0.15      # prune Gaussians larger than this fraction of the image (gsplat prune_scale2d)
   opacity_reset_every:    3000      # reset opacities to 0.01 every k mapping steps (3DGS opacity_reset_interval)
+  opacity_reset_min_visits: 10.0    # ...only while each mapped frame is still sampled this often after it (3DGS: 10-30)
   sigma_3dgs_rot_rad:     0.01      # [rad] Σ_3DGS rotation std of a refined-pose prior
   sigma_3dgs_m:           0.02      # [m] Σ_3DGS translation std of a refined-pose prior
   reopt_factor:           2.0       # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
+  map_poses:              refined   # after a re-solve, map at: refined (tracked poses) | graph (the re-solved poses, every ring moved)
 
 evaluate_render:             # PSNR / SSIM / LPIPS of the final map
   lpips_weights:          null      # local folder with LPIPS-VGG weights (vgg16 features + lpips linear layers); null = n/a
