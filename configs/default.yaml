@@ -199,7 +199,7 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   sigma_3dgs_rot_rad:     0.01      # [rad] Σ_3DGS rotation std of a refined-pose prior
   sigma_3dgs_m:           0.02      # [m] Σ_3DGS translation std of a refined-pose prior
   reopt_factor:           2.0       # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
-  map_poses:              refined   # after a re-solve, map at: refined (tracked poses) | graph (the re-solved poses, every ring moved)
+  map_poses:              graph     # after a re-solve, map at: graph (the re-solved poses, every ring moved) | refined (tracked poses)
 
 evaluate_render:             # PSNR / SSIM / LPIPS of the final map
   lpips_weights:          null      # local folder with LPIPS-VGG weights (vgg16 features + lpips linear layers); null = n/a
