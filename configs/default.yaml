@@ -149,6 +149,7 @@ rings:                       # frames grouped by horizontal distance from the ta
   min_ring_frames:        4         # a ring with fewer usable frames joins the next outward ring
   seed_min_frames:        8         # the seed ring grows outward until it has this many usable frames
   heldout_every:          8         # every k-th frame (by stamp) is held out of mapping, only tracked; 0 = none
+  keyframe_every:         1         # only every k-th frame (by stamp) enters the loop; the others keep the graph's (re-solved) pose
 
 splat:                       # the ReefMapGS loop: seed, ring-by-ring track / densify / map / factors, final pass
   poses:                  graph     # initial poses: the pose graph, or the survey's reference
@@ -163,7 +164,7 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   voxel_m:                0.02      # [m] voxel-downsampling of the back-projected points
   init_opacity:           0.1       # initial opacity (3DGS: 0.1)
   knn:                    3         # neighbours for the initial scale (3DGS distCUDA2: 3)
-  max_gaussians:          400000    # clone / split stop at this many (growth from depth into empty space does not)
+  max_gaussians:          2000000   # clone / split stop at this many (growth from depth does not); once reached, new rings cannot densify: size it for the whole site
   track_optimizer:        gauss_newton # LM direct alignment | MonoGS' Adam
   track_dof:              xy_yaw    # refined directions (gauss_newton): xy_yaw (z from the pressure sensor too) | xyz_yaw (roll/pitch from gravity) | se3 (all six)
   track_iterations:       100       # at most this many steps per frame and resolution level (MonoGS: 100)

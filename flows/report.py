@@ -596,6 +596,8 @@ def _warnings(ctx: ReportContext) -> Section:
             t = formats.read_table(m.path(file))
             if flag in t.columns and "reason" in t.columns:
                 for r in t[~t[flag].astype(bool)].itertuples(index=False):
+                    if str(r.reason).startswith("not a keyframe"):     # a choice (rings.keyframe_every), not a fault
+                        continue
                     bad.append({"stage": name, "frame": str(r.name), "reason": str(r.reason) or "(no reason given)"})
     add("bad frames", bad)
     rej = []

@@ -123,6 +123,8 @@ def rings(out: Path, cfg: RingsSection, ingest: Manifest, graph: Manifest, recti
             why = "no depth map"
         elif not np.isfinite(T[i]).all():
             why = "no reference pose" if poses == "reference" else "no pose"
+        elif cfg.keyframe_every > 1 and i % cfg.keyframe_every:
+            why = f"not a keyframe (rings.keyframe_every {cfg.keyframe_every})"
         usable.append(why == "")
         reason.append(why)
     usable = np.asarray(usable)
@@ -147,7 +149,9 @@ def rings(out: Path, cfg: RingsSection, ingest: Manifest, graph: Manifest, recti
     logger.info("rings: %d rings of %.2f m, seed %d frames, %d held out, %d unusable", r.count, cfg.ring_width_m,
                 table[0]["frames"] if table else 0, int(r.heldout.sum()), int((~usable).sum()))
     return {"rings": r.count, "seed_frames": table[0]["frames"] if table else 0,
-            "heldout_frames": int(r.heldout.sum()), "unusable_frames": int((~usable).sum()),
+            "heldout_frames": int(r.heldout.sum()),
+            "unusable_frames": int(sum(not u and not w.startswith("not a keyframe") for u, w in zip(usable, reason))),
+            "non_keyframes": int(sum(w.startswith("not a keyframe") for w in reason)),
             "extent_m": round(extent, 3), "per_ring": table}
 
 

@@ -22,6 +22,7 @@ class RingsSection(Section):
     min_ring_frames: int = Field(4, ge=1)          # a ring with fewer usable frames joins the next outward ring
     seed_min_frames: int = Field(8, ge=1)          # the seed ring grows outward until it has this many usable frames
     heldout_every: int = Field(8, ge=0)            # every k-th frame (by stamp) is held out of mapping, only tracked; 0 = none
+    keyframe_every: int = Field(1, ge=1)           # only every k-th frame (by stamp) enters the loop; the others keep the graph's (re-solved) pose (keyframes, as SLAM systems select them)
 
 
 class SplatSection(Section):
@@ -44,7 +45,7 @@ class SplatSection(Section):
     voxel_m: float = Field(0.02, gt=0)             # [m] voxel-downsampling of the back-projected points
     init_opacity: float = Field(0.1, gt=0, lt=1)   # initial opacity (3DGS: 0.1)
     knn: int = Field(3, ge=1)                      # neighbours for the initial scale (3DGS distCUDA2: 3)
-    max_gaussians: int = Field(400_000, ge=1000)   # clone / split stop at this many (growth from depth into empty space does not)
+    max_gaussians: int = Field(2_000_000, ge=1000)  # clone / split stop at this many (growth from depth does not); reached, new rings cannot densify (tektite ring 3 at a 400k cap: coverage 0.34, L1 0.232; uncapped 0.95, 0.069)
 
     # -- tracking: photometric alignment of each new frame against the map (stages/splat/track.py)
     track_optimizer: Literal["gauss_newton", "adam"] = "gauss_newton"  # LM direct alignment | MonoGS' Adam

@@ -146,15 +146,19 @@ def local_map(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, max_step_m
     lim = theta + math.radians(max_step_deg)
     if lim >= math.pi / 2 - 1e-3:
         return None                                           # the cone test is not valid beyond 90 deg
-    m = g.means.detach().double()
-    v = m - torch.as_tensor(c)
+    # float32 and no trigonometry per Gaussian (a mapping step culls a site-sized map every time):
+    # α - asin(r/d) <= lim  <=>  cos α >= cos(lim + β) = cos lim cos β - sin lim sin β, β = asin(r/d)
+    # (both angles in [0, π), lim < π/2); the 1e-5 slack keeps float32 rounding on the safe side
+    m = g.means.detach().float()
+    v = m - torch.as_tensor(c, dtype=torch.float32)
     d = v.norm(dim=1).clamp_min(1e-9)
-    cos_a = (v @ torch.as_tensor(axis)) / d
-    alpha = torch.arccos(cos_a.clamp(-1.0, 1.0))
+    cos_a = (v @ torch.as_tensor(axis, dtype=torch.float32)) / d
     f = min(camera.fx, camera.fy)
-    sigma = g.log_scales.detach().double().exp().reshape(-1)
+    sigma = g.log_scales.detach().float().exp().reshape(-1)
     r = FOOTPRINT_SIGMAS * (sigma + math.sqrt(0.3) * d / f) + d / f + max_step_m
-    keep = (r >= d) | (alpha - torch.arcsin((r / d).clamp(max=1.0)) <= lim)
+    sin_b = (r / d).clamp(max=1.0)
+    cos_b = (1.0 - sin_b * sin_b).clamp_min(0.0).sqrt()
+    keep = (r >= d) | (cos_a >= math.cos(lim) * cos_b - math.sin(lim) * sin_b - 1e-5)
     if bool(keep.all()):
         return None
     return torch.nonzero(keep).reshape(-1)
