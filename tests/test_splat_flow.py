@@ -208,3 +208,23 @@ def test_the_site_benchmark_reads_the_loop_and_says_why_colmap_is_missing(uninte
     assert "no baseline.colmap stage" in f["colmap"]["why"] and f["colmap_over_loop"] is None
     assert f["loop"]["splat"]["figures"]["frames_refined"] >= 0
 
+
+
+def test_keyframes_only_enter_the_loop_and_the_trajectory_keeps_every_frame(survey, uninterrupted):
+    """rings.keyframe_every=2 on the same workdir: half the frames enter the loop, the rest are
+    counted apart from the unusable ones and left out of the report's bad frames, and the loop's
+    trajectory still has every frame (the graph's pose for the others)."""
+    import pandas as pd
+
+    r = subprocess.run(_cmd(survey, uninterrupted, ("rings.keyframe_every=2",)), capture_output=True, text=True,
+                       cwd=ROOT, env=_env(), timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    s = _status(uninterrupted)["stages"]
+    f = s["rings"]["figures"]
+    assert f["non_keyframes"] == 4 and f["unusable_frames"] == 0
+    rings = pd.read_parquet(uninterrupted / "artifacts" / "rings" / s["rings"]["key"] / "rings.parquet")
+    assert (rings["ring"][1::2] == -1).all() and (rings["reason"][1::2].str.startswith("not a keyframe")).all()
+    traj = pd.read_parquet(uninterrupted / "artifacts" / "splat" / s["splat"]["key"] / "trajectory.parquet")
+    assert len(traj) == 8 and set(traj["status"][1::2]) == {"pending"}
+    html = (uninterrupted / "report" / "index.html").read_text()
+    assert "not a keyframe" not in html
