@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import logging
 import os
-import time
 from pathlib import Path
 from typing import Optional
 
@@ -146,12 +145,12 @@ def rings(out: Path, cfg: RingsSection, ingest: Manifest, graph: Manifest, recti
     if seed_s is not None and others and seed_s > min(others):
         logger.warning("rings: the seed ring's mean σ_pos %.4f m is not the lowest (%.4f m): the tag region is "
                        "not the best-constrained one", seed_s, min(others))
-    logger.info("rings: %d rings of %.2f m, seed %d frames, %d held out, %d unusable", r.count, cfg.ring_width_m,
-                table[0]["frames"] if table else 0, int(r.heldout.sum()), int((~usable).sum()))
+    non_key = int(sum(w.startswith("not a keyframe") for w in reason))
+    unusable = int((~usable).sum()) - non_key
+    logger.info("rings: %d rings of %.2f m, seed %d frames, %d held out, %d unusable, %d not keyframes", r.count,
+                cfg.ring_width_m, table[0]["frames"] if table else 0, int(r.heldout.sum()), unusable, non_key)
     return {"rings": r.count, "seed_frames": table[0]["frames"] if table else 0,
-            "heldout_frames": int(r.heldout.sum()),
-            "unusable_frames": int(sum(not u and not w.startswith("not a keyframe") for u, w in zip(usable, reason))),
-            "non_keyframes": int(sum(w.startswith("not a keyframe") for w in reason)),
+            "heldout_frames": int(r.heldout.sum()), "unusable_frames": unusable, "non_keyframes": non_key,
             "extent_m": round(extent, 3), "per_ring": table}
 
 
