@@ -14,8 +14,8 @@ and add Gaussians from metric depth where the map is still empty.
   ``opacity_reset_min_visits`` times on average before the call ends. 3DGS resets every 3,000 of
   30,000 steps over 100-300 views, so each view is seen 10-30 times after a reset; an incremental
   map over thousands of frames gets far fewer steps per frame, and a reset there handed the next
-  ring a transparent map (tektite, 4,794 frames: from ring 2 on, 60-99 % of a ring's frames found
-  the map covering under 500 px, and the final pass ended at L1 0.40, PSNR 9.5 dB).
+  ring a transparent map (tektite, 4,794 frames: after a reset with 530 steps left in ring 1, 60 of
+  ring 2's frames found the map covering 0 px; that run's final pass ended at L1 0.40).
 - Each step renders only the Gaussians that can reach the frame's view cone
   (:func:`stages.splat.track.local_map` with no margin); the others get no gradient either way, so
   the step is the same up to float rounding, and its cost no longer grows with the site.
@@ -108,8 +108,9 @@ def sample_frames(rings: Sequence[int], n: int, rng: np.random.Generator, new_ri
     a share ``new_share`` of the steps goes to that ring first (the one just added: its Gaussians
     start transparent, at the initial opacity), the rest is balanced over every ring as above —
     MonoGS maps its current keyframe window and adds random past keyframes (Matsuki et al. 2024,
-    Sec. 3.4); spread evenly over k rings alone, a new ring got 1/k of the steps and stayed
-    transparent (tektite: from ring 3 on, no frame of the next ring found half its view covered)."""
+    Sec. 3.4); spread evenly over k rings alone, a new ring gets 1/k of the steps, and its Gaussians
+    start at the initial opacity (on tektite that run also hit the Gaussian cap; the two were not
+    measured apart)."""
     rings = np.asarray(rings)
     labels = np.unique(rings)
     members = [np.flatnonzero(rings == r) for r in labels]
