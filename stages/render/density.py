@@ -41,28 +41,20 @@ class GradStats:
     def update(self, out: Render, camera: Camera, index: torch.Tensor | None = None) -> None:
         """Adds one render (after ``loss.backward()``). ``index`` [M]: the rows of the Gaussians
         the render was given, when it was given a subset of them (a culled view)."""
-        g = out.grad2d().to(self.grad2d.device)  # [N, 2] px
-        if index is not None:
-            if g.shape[0] != int(index.numel()):
-                raise RenderError(f"render has {g.shape[0]} Gaussians, index {int(index.numel())}")
-            sub = GradStats(int(index.numel()), self.grad2d.device)
-            for name in ("grad2d", "count", "max_radius"):
-                setattr(sub, name, getattr(self, name)[index])
-            sub.update(out, camera)
-            for name in ("grad2d", "count", "max_radius"):
-                getattr(self, name)[index] = getattr(sub, name)
-            return
-        if g.shape[0] != self.num:
-            raise RenderError(f"render has {g.shape[0]} Gaussians, GradStats tracks "
-                              f"{self.num}: select()/extend() it with the parameters")
+        g = out.grad2d().to(self.grad2d.device)  # [M, 2] px
+        expected = self.num if index is None else int(index.numel())
+        if g.shape[0] != expected:
+            raise RenderError(f"render has {g.shape[0]} Gaussians, GradStats tracks {expected}"
+                              + ("" if index is not None else ": select()/extend() it with the parameters"))
         scale = torch.tensor([camera.width / 2.0, camera.height / 2.0], device=g.device,
                              dtype=g.dtype)
         radii = out.radii.to(self.grad2d.device)
         vis = radii > 0
-        self.grad2d[vis] += (g[vis] * scale).norm(dim=-1).to(self.grad2d.dtype)
-        self.count[vis] += 1
+        rows = vis if index is None else index.to(self.grad2d.device)[vis]   # the rows those renders land on
+        self.grad2d[rows] += (g[vis] * scale).norm(dim=-1).to(self.grad2d.dtype)
+        self.count[rows] += 1
         frac = radii[vis].to(self.max_radius.dtype) / float(max(camera.width, camera.height))
-        self.max_radius[vis] = torch.maximum(self.max_radius[vis], frac)
+        self.max_radius[rows] = torch.maximum(self.max_radius[rows], frac)
 
     def mean_grad2d(self) -> torch.Tensor:
         """[N] average NDC gradient norm over the renders that saw each Gaussian (0 if none)."""
