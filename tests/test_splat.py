@@ -14,7 +14,7 @@ from stages.splat.gaussians import GaussianMap, LearningRates, init_arrays, voxe
 from stages.splat.losses import depth_tv, l1, map_loss
 from stages.splat.mapping import MapParams, densify_and_prune, grow_from_depth, optimise, sample_frames
 from stages.splat.ply import PLY_PROPERTIES, from_ply_fields, to_ply_fields
-from stages.splat.rings import assign_rings, ring_table, should_resolve
+from stages.splat.rings import assign_rings, ring_table, rule_sigmas, should_resolve
 from stages.splat.track import TrackParams, _pose, _subset, _track_gn, local_map, track_frame
 from storage import formats
 from storage.errors import StageError
@@ -179,6 +179,22 @@ def test_resolve_rule_fires_only_within_the_factor():
     assert not should_resolve(0.07, 0.03, 2.0)
     assert not should_resolve(float("nan"), 0.03, 2.0)  # marginals off: never
     assert should_resolve(0.07, 0.03, 3.0)
+
+
+def test_resolve_rule_reads_the_current_or_the_initial_marginals():
+    # the priors of two re-solves shrank the seed's σ from 0.04 to 0.015 and ring 3's from 0.07 to 0.035
+    ring_of = np.array([0, 0, 1, 2, 3, 3])
+    initial = np.array([0.04, 0.04, 0.05, 0.06, 0.07, 0.07])
+    current = np.array([0.015, 0.015, 0.02, 0.03, 0.035, np.nan])   # a NaN marginal is left out
+    seed, front = rule_sigmas(current, initial, ring_of, 3, "current")
+    assert (seed, front) == pytest.approx((0.015, 0.035))
+    assert not should_resolve(front, seed, 2.0)                      # 0.035 > 0.03: the paper's rule stops
+    seed, front = rule_sigmas(current, initial, ring_of, 3, "initial")
+    assert (seed, front) == pytest.approx((0.04, 0.07))
+    assert should_resolve(front, seed, 2.0)                          # 0.07 <= 0.08
+    assert np.isnan(rule_sigmas(current, initial, ring_of, 5)[1])   # an empty ring: never fires
+    with pytest.raises(ValueError, match="reopt_sigma"):
+        rule_sigmas(current, initial, ring_of, 3, "latest")
 
 
 def test_rings_by_distance_merge_small_rings_and_hold_out_frames():

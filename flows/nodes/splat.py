@@ -45,7 +45,7 @@ from stages.splat.gaussians import GaussianMap, scene_extent
 from stages.splat.loop import inv, map_params, ring_iteration, seed_map
 from stages.splat.mapping import BetaWeighting, optimise
 from stages.splat.ply import to_ply_fields
-from stages.splat.rings import assign_rings, ring_table, should_resolve
+from stages.splat.rings import assign_rings, ring_table, rule_sigmas, should_resolve
 from stages.splat.uncertainty import BetaModel, BetaParams
 from storage import formats
 from storage.errors import StageError
@@ -392,8 +392,8 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
             # -- factors: accepted refined poses become Σ_3DGS priors; the re-solve rule (paper Sec. III-C).
             # Run between tracking and mapping, so that with map_poses: graph the ring is mapped at the
             # re-solved poses.
-            seed_sigma = float(np.nanmean(st.sigma_pos[ring_of == 0])) if (ring_of == 0).any() else float("nan")
-            frontier_sigma = float(np.nanmean(st.sigma_pos[new_rows])) if len(new_rows) else float("nan")
+            seed_sigma, frontier_sigma = rule_sigmas(st.sigma_pos, rdf["sigma_pos_m"].to_numpy(float), ring_of,
+                                                     ring, cfg.reopt_sigma)
             solved = {"prior_index": st.prior_index, "prior_T": st.prior_T, "estimate": st.estimate,
                       "sigma": st.sigma_pos, "cov": st.cov, "resolves": st.resolves, "resolved": False}
 

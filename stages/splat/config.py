@@ -89,6 +89,7 @@ class SplatSection(Section):
     sigma_3dgs_rot_rad: float = Field(0.01, gt=0)  # [rad] Σ_3DGS rotation std of a refined-pose prior
     sigma_3dgs_m: float = Field(0.02, gt=0)        # [m] Σ_3DGS translation std of a refined-pose prior
     reopt_factor: float = Field(2.0, gt=0)         # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
+    reopt_sigma: Literal["current", "initial"] = "current"  # the σ_pos the rule compares: current = the latest solve's marginals (the priors shrink the seed's) | initial = the graph's before the loop
     map_poses: Literal["refined", "graph"] = "graph"  # after a re-solve, map a ring at: graph = the re-solved graph's poses, every ring's frames moved with them (demo-hard: loop ATE 0.1274 vs 0.1327 m, held-out PSNR 27.51 vs 26.71 dB) | refined = its tracked poses
 
 

@@ -89,3 +89,22 @@ def should_resolve(frontier_sigma_m: float, seed_sigma_m: float, factor: float) 
     if not (np.isfinite(frontier_sigma_m) and np.isfinite(seed_sigma_m)):
         return False
     return bool(frontier_sigma_m <= factor * seed_sigma_m)
+
+
+def rule_sigmas(sigma_current: np.ndarray, sigma_initial: np.ndarray, ring_of: np.ndarray, ring: int,
+                which: str = "current") -> tuple[float, float]:
+    """(seed ring's, ring ``ring``'s) mean σ_pos for :func:`should_resolve`. ``current``: the
+    latest solve's marginals, as the paper's rule reads (Sec. III-C); every re-solve adds 3DGS
+    priors that shrink the seed's σ, so the rule tightens as the loop goes. ``initial``: the
+    graph's marginals before the loop, a fixed ratio per ring."""
+    if which not in ("current", "initial"):
+        raise ValueError(f"reopt_sigma must be current or initial, not {which!r}")
+    s = np.asarray(sigma_current if which == "current" else sigma_initial, np.float64)
+    ring_of = np.asarray(ring_of)
+
+    def mean(mask: np.ndarray) -> float:
+        v = s[mask]
+        v = v[np.isfinite(v)]
+        return float(v.mean()) if len(v) else float("nan")
+    return mean(ring_of == 0), mean(ring_of == ring)
+
