@@ -46,6 +46,16 @@ def _configure_prefect(workdir: Path) -> None:
     _prefect.configure(os.environ.get("REEFMAP_PREFECT_HOME") or Path(workdir).resolve() / ".prefect")
 
 
+def _hint(error: str) -> str:
+    """The fix for a flow-level failure we know."""
+    if "ephemeral Prefect API server" in error:
+        return (f" (the temporary Prefect server did not start within "
+                f"{os.environ.get('PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS', '90')} s, which happens on a "
+                "machine busy with other jobs: raise PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS, or start one "
+                "persistent server with `reefmap server start` and name it in run.prefect_api)")
+    return ""
+
+
 def cmd_run(args) -> int:
     from flows.config import load_config
 
@@ -73,8 +83,13 @@ def cmd_run(args) -> int:
         tb = summary.get("traceback")
         if tb and cfg.run.log_level == "DEBUG":
             print(tb, file=sys.stderr)
-        print(f"reefmap: the run failed; each failed stage's traceback is in {summary.get('events')} "
-              f"(its \"failed\" events); rerun the same command to resume", file=sys.stderr)
+        failed = [n for n, st in (summary.get("stages") or {}).items() if st.get("state") == "failed"]
+        if failed or not summary.get("error"):
+            print(f"reefmap: the run failed; each failed stage's traceback is in {summary.get('events')} "
+                  f"(its \"failed\" events); rerun the same command to resume", file=sys.stderr)
+        else:      # nothing failed in a stage: the flow itself did (e.g. Prefect's server never came up)
+            print(f"reefmap: the run failed before any stage failed: {summary['error']}{_hint(summary['error'])}; "
+                  "nothing computed was lost: rerun the same command to resume", file=sys.stderr)
         return EXIT_FAILED
     return EXIT_OK
 

@@ -123,6 +123,24 @@ def test_cli_failure_exits_non_zero_and_names_the_journal(tmp_path, capsys):
     assert "evaluate_trajectory" in out and "skipped (upstream graph failed)" in out
 
 
+def test_a_flow_level_failure_prints_its_error_and_the_fix(tmp_path, capsys, monkeypatch):
+    """No stage failed (Prefect's temporary server never came up on a busy machine): the
+    message gives the error and the fix, not a pointer to an empty journal."""
+    from flows import reconstruct
+
+    def failed_to_start(survey, workdir, cfg, command):
+        return {"run_id": "r1", "state": "failed", "stages": {"ingest": {"state": "pending", "figures": {}}},
+                "error": "RuntimeError: Timed out while attempting to connect to ephemeral Prefect API server.",
+                "events": str(workdir / "runs" / "r1" / "events.jsonl")}
+    monkeypatch.setattr(reconstruct, "run_reconstruction", failed_to_start)
+    survey = make_survey(tmp_path / "survey")
+    rc, _, err = _cli(["run", "--survey", str(survey), "--workdir", str(tmp_path / "work")], capsys)
+    assert rc == 1
+    assert "before any stage failed: RuntimeError: Timed out while attempting to connect" in err
+    assert "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS" in err and "reefmap server start" in err
+    assert "traceback is in" not in err
+
+
 def test_status_of_a_4800_frame_stage_is_fast(tmp_path):
     """Per-item records of 3 × 4,800 frames (a tektite-sized survey) in the journal."""
     from flows.runs import new_run, run_status
