@@ -228,3 +228,22 @@ def test_keyframes_only_enter_the_loop_and_the_trajectory_keeps_every_frame(surv
     assert len(traj) == 8 and set(traj["status"][1::2]) == {"pending"}
     html = (uninterrupted / "report" / "index.html").read_text()
     assert "not a keyframe" not in html
+
+
+def test_no_heldout_frames_says_why(tmp_path):
+    """heldout_every 0, or a loop too small to hold one out: each says which."""
+    import pandas as pd
+
+    from flows.nodes.splat import _no_heldout_reason
+    from storage import formats
+
+    class Rings:
+        def path(self, name):
+            return tmp_path / name
+
+    rdf = pd.DataFrame({"ring": [0, -1, -1]})
+    formats.write_json(tmp_path / "rings.json", {"rings": [], "heldout_every": 0})
+    assert _no_heldout_reason(Rings(), rdf) == "n/a (no held-out frames: rings.heldout_every is 0)"
+    formats.write_json(tmp_path / "rings.json", {"rings": [], "heldout_every": 4})
+    why = _no_heldout_reason(Rings(), rdf)
+    assert "rings.heldout_every is 4" in why and "1 frame(s)" in why, why

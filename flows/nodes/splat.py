@@ -139,7 +139,8 @@ def rings(out: Path, cfg: RingsSection, ingest: Manifest, graph: Manifest, recti
         "distance_m": r.distance_m, "sigma_pos_m": sigma, "usable": usable, "reason": reason,
         **ekf_alg.pose_rows(np.where(np.isfinite(T), T, np.eye(4)))}))
     extent = scene_extent(T[usable])
-    formats.write_json(out / "rings.json", {"rings": table, "extent_m": extent, "poses": poses})
+    formats.write_json(out / "rings.json", {"rings": table, "extent_m": extent, "poses": poses,
+                                            "heldout_every": cfg.heldout_every})
     seed_s = table[0]["mean_sigma_pos_m"] if table else None
     others = [t["mean_sigma_pos_m"] for t in table[1:] if t["mean_sigma_pos_m"] is not None]
     if seed_s is not None and others and seed_s > min(others):
@@ -694,12 +695,21 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
             "lpips_heldout": mean(ho["lpips"]) if lp is not None else lp_reason,
             "coverage": mean(df["coverage"])}
     if not len(ho):
-        figs["psnr_heldout_db"] = figs["ssim_heldout"] = "n/a (no held-out frames: rings.heldout_every is 0)"
+        figs["psnr_heldout_db"] = figs["ssim_heldout"] = _no_heldout_reason(rings, rdf)
     figs.update(_distractor_figures(df, masks, beta, b_scores, b_labels, auc))
     logger.info("evaluate_render: PSNR %s dB / SSIM %s on %d training frames, %s dB / %s on %d held-out",
                 figs["psnr_db"], figs["ssim"], figs["frames"], figs["psnr_heldout_db"], figs["ssim_heldout"],
                 figs["heldout_frames"])
     return figs
+
+
+def _no_heldout_reason(rings: Manifest, rdf: pd.DataFrame) -> str:
+    every = formats.read_json(rings.path("rings.json")).get("heldout_every")
+    if not every:
+        return "n/a (no held-out frames: rings.heldout_every is 0)"
+    n = int((rdf["ring"] >= 0).sum())
+    return (f"n/a (no held-out frames: rings.heldout_every is {every}, and the loop has {n} frame(s); "
+            "each ring keeps at least one frame for mapping)")
 
 
 def _psnr_where(pred: torch.Tensor, target: torch.Tensor, where: np.ndarray) -> float:
