@@ -200,7 +200,7 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   sigma_3dgs_rot_rad:     0.01      # [rad] Σ_3DGS rotation std of a refined-pose prior
   sigma_3dgs_m:           0.02      # [m] Σ_3DGS translation std of a refined-pose prior
   reopt_factor:           2.0       # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
-  reopt_sigma:            current   # σ_pos the rule compares: current (the latest solve's marginals) | initial (the graph's, before the loop)
+  reopt_sigma:            current   # σ_pos the rule compares: current (the latest solve's marginals) | initial (the graph's, before the loop; tektite: 0.1702 vs 0.1569 m)
   map_poses:              graph     # after a re-solve, map at: graph (the re-solved poses, every ring moved) | refined (tracked poses)
 
 evaluate_render:             # PSNR / SSIM / LPIPS of the final map
