@@ -172,7 +172,7 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   track_lr_trans:         0.001     # [m] adam: lr of the translation part (MonoGS: 0.001)
   track_min_alpha:        0.95      # pixels whose rendered alpha is below this are ignored
   track_min_pixels:       500       # fewer opaque pixels than this: no refinement (rejected)
-  track_min_coverage:     0.5       # the map covers less of the frame than this fraction at the graph pose: rejected
+  track_min_coverage:     0.5       # the map covers less of the frame than this fraction at the graph pose: rejected (tektite: 0.25 accepts 548 frames, not 407, loop ATE 0.1705 vs 0.1569 m)
   track_downscale:        2         # coarsest level (gauss_newton: then halved to full resolution; adam: the only one)
   track_converged:        0.0001    # stop when a step moves the pose by less than this [m, rad] (MonoGS)
   track_max_step_m:       0.5       # [m] a correction larger than this is implausible: rejected
