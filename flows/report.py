@@ -35,6 +35,7 @@ from typing import Any, Callable
 import numpy as np
 import pandas as pd
 
+from stages.splat.rings import NOT_KEYFRAME
 from storage import formats
 from storage.errors import ReefMapError
 from storage.store import ArtifactStore
@@ -596,7 +597,7 @@ def _warnings(ctx: ReportContext) -> Section:
             t = formats.read_table(m.path(file))
             if flag in t.columns and "reason" in t.columns:
                 for r in t[~t[flag].astype(bool)].itertuples(index=False):
-                    if str(r.reason).startswith("not a keyframe"):     # a choice (rings.keyframe_every), not a fault
+                    if str(r.reason).startswith(NOT_KEYFRAME):     # a choice (rings.keyframe_every), not a fault
                         continue
                     bad.append({"stage": name, "frame": str(r.name), "reason": str(r.reason) or "(no reason given)"})
     add("bad frames", bad)

@@ -45,7 +45,7 @@ from stages.splat.gaussians import GaussianMap, scene_extent
 from stages.splat.loop import inv, map_params, ring_iteration, seed_map
 from stages.splat.mapping import BetaWeighting, optimise
 from stages.splat.ply import to_ply_fields
-from stages.splat.rings import assign_rings, ring_table, rule_sigmas, should_resolve
+from stages.splat.rings import NOT_KEYFRAME, assign_rings, ring_table, rule_sigmas, should_resolve
 from stages.splat.uncertainty import BetaModel, BetaParams
 from storage import formats
 from storage.errors import StageError
@@ -123,7 +123,7 @@ def rings(out: Path, cfg: RingsSection, ingest: Manifest, graph: Manifest, recti
         elif not np.isfinite(T[i]).all():
             why = "no reference pose" if poses == "reference" else "no pose"
         elif cfg.keyframe_every > 1 and i % cfg.keyframe_every:
-            why = f"not a keyframe (rings.keyframe_every {cfg.keyframe_every})"
+            why = f"{NOT_KEYFRAME} (rings.keyframe_every {cfg.keyframe_every})"
         usable.append(why == "")
         reason.append(why)
     usable = np.asarray(usable)
@@ -146,7 +146,7 @@ def rings(out: Path, cfg: RingsSection, ingest: Manifest, graph: Manifest, recti
     if seed_s is not None and others and seed_s > min(others):
         logger.warning("rings: the seed ring's mean σ_pos %.4f m is not the lowest (%.4f m): the tag region is "
                        "not the best-constrained one", seed_s, min(others))
-    non_key = int(sum(w.startswith("not a keyframe") for w in reason))
+    non_key = int(sum(w.startswith(NOT_KEYFRAME) for w in reason))
     unusable = int((~usable).sum()) - non_key
     logger.info("rings: %d rings of %.2f m, seed %d frames, %d held out, %d unusable, %d not keyframes", r.count,
                 cfg.ring_width_m, table[0]["frames"] if table else 0, int(r.heldout.sum()), unusable, non_key)

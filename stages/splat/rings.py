@@ -82,6 +82,10 @@ def ring_table(rings: Rings, sigma_pos_m: np.ndarray) -> list[dict]:
     return out
 
 
+# the reason a frame left out of the loop by rings.keyframe_every carries: a choice, not a fault
+NOT_KEYFRAME = "not a keyframe"
+
+
 def should_resolve(frontier_sigma_m: float, seed_sigma_m: float, factor: float) -> bool:
     """The paper's re-optimisation rule: re-solve the graph with the 3DGS pose priors only
     while the frontier ring's mean pose uncertainty is at most ``factor`` (2) × the seed
