@@ -469,18 +469,28 @@ class PoseGraph:
 
     # -- later stages ---------------------------------------------------------------
     def add_pose_priors(self, indices: Sequence[int], T_world_cam: Sequence[np.ndarray],
-                        sigma6: Sequence[float] | np.ndarray) -> int:
+                        sigma6: Sequence[float] | np.ndarray | None = None,
+                        covariances: np.ndarray | None = None) -> int:
         """Prior factors on poses (e.g. refined by 3DGS tracking, Σ_3DGS).
 
-        indices [K] frame indices; T_world_cam [K] 4x4 poses; sigma6 [6] (shared) or
-        [K, 6] std in GTSAM tangent order [rot rad, trans m]. Returns the number of priors
-        now in the graph. Call :meth:`solve` (warm start) afterwards."""
-        s = np.asarray(sigma6, np.float64)
-        s = np.broadcast_to(s, (len(indices), 6))
-        for i, T, si in zip(indices, T_world_cam, s):
+        indices [K] frame indices; T_world_cam [K] 4x4 poses; either sigma6 [6] (shared) or
+        [K, 6] std in GTSAM tangent order [rot rad, trans m], or covariances [K, 6, 6] in that
+        order (full, positive definite). Returns the number of priors now in the graph. Call
+        :meth:`solve` (warm start) afterwards."""
+        if (sigma6 is None) == (covariances is None):
+            raise ValueError("add_pose_priors: give either sigma6 or covariances")
+        if covariances is not None:
+            C = np.asarray(covariances, np.float64)
+            if C.shape != (len(indices), 6, 6):
+                raise ValueError(f"add_pose_priors: covariances of shape {C.shape}, expected ({len(indices)}, 6, 6)")
+            models = [gtsam.noiseModel.Gaussian.Covariance(c) for c in C]
+        else:
+            s = np.broadcast_to(np.asarray(sigma6, np.float64), (len(indices), 6))
+            models = [gtsam.noiseModel.Diagonal.Sigmas(si) for si in s]
+        for i, T, m in zip(indices, T_world_cam, models):
             if not 0 <= int(i) < self.N:
                 raise StageError(f"graph: pose prior for frame index {i}, but the graph has {self.N} poses")
-            self._priors.append(gtsam.PriorFactorPose3(X(int(i)), _pose(T), gtsam.noiseModel.Diagonal.Sigmas(si)))
+            self._priors.append(gtsam.PriorFactorPose3(X(int(i)), _pose(T), m))
         return len(self._priors)
 
     def clear_pose_priors(self) -> None:

@@ -173,6 +173,81 @@ def test_bridge_round_trips_and_matches_gtsam_retract():
     np.testing.assert_allclose(bridge.sigma3dgs(0.01, 0.02), [0.01] * 3 + [0.02] * 3)
 
 
+@pytest.mark.parametrize("dof", ["xy_yaw", "xyz_yaw", "se3"])
+def test_tracked_parameters_map_to_the_graph_tangent(dof):
+    """xi = A x to first order: tracking's world translation / rotation about the centre against
+    GTSAM's Logmap(X0⁻¹ X1) of the same pose change; A's columns are orthonormal."""
+    import gtsam
+
+    rng = np.random.default_rng(5)
+    R = S.T_world_cam(0.0, 0.0)[:3, :3] @ gtsam.Rot3.RzRyRx(0.2, -0.1, 0.7).matrix()
+    T_wc0 = np.eye(4)
+    T_wc0[:3, :3], T_wc0[:3, 3] = R, [0.4, -0.3, 1.8]
+    n = {"xy_yaw": 3, "xyz_yaw": 4, "se3": 6}[dof]
+    A = bridge.tracked_to_graph_jacobian(dof, R)
+    assert A.shape == (6, n)
+    np.testing.assert_allclose(A.T @ A, np.eye(n), atol=1e-12)
+    for _ in range(3):
+        x = rng.normal(0, 1e-4, n)
+        X1 = np.linalg.inv(_pose(T_wc0, x, dof))
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(T_wc0).between(gtsam.Pose3(X1)))
+        np.testing.assert_allclose(xi, A @ x, atol=1e-7)         # second-order terms: |x|² ~ 1e-8
+    with pytest.raises(ValueError, match="unknown tracking dof"):
+        bridge.tracked_to_graph_jacobian("xyz", R)
+
+
+def test_tracked_prior_covariances_scale_to_the_ring_median_and_keep_the_rest_fixed():
+    """Three frames whose Laplace variances are 1x, 4x and 16x: the median one gets the fixed
+    σ's in the refined directions (world x, y, yaw), the others 0.5x and 2x; the correlation of
+    x and yaw is kept; z, roll and pitch keep the fixed σ's; a frame with no covariance gets the
+    fixed diagonal."""
+    R = S.T_world_cam(0.0, 0.0)[:3, :3]
+    c = np.array([[4e-8, 0.0, 1e-8], [0.0, 4e-8, 0.0], [1e-8, 0.0, 1e-8]])   # corr(x, yaw) = 0.5
+    covs = bridge.tracked_prior_covariances([c, 4 * c, 16 * c, None], "xy_yaw", np.stack([R] * 4), 0.01, 0.02)
+    assert covs.shape == (4, 6, 6)
+    for k, f in enumerate([0.5, 1.0, 2.0]):
+        C = covs[k]
+        assert np.all(np.linalg.eigvalsh(C) > 0)
+        Ct, Cr = R @ C[3:, 3:] @ R.T, R @ C[:3, :3] @ R.T                  # world frame
+        np.testing.assert_allclose(np.sqrt(np.diag(Ct)), [0.02 * f, 0.02 * f, 0.02], rtol=1e-9)
+        np.testing.assert_allclose(np.sqrt(np.diag(Cr)), [0.01, 0.01, 0.01 * f], rtol=1e-9)
+        Cx_yaw = (R @ C[3:, :3] @ R.T)[0, 2]                               # world x with world yaw
+        assert Cx_yaw / np.sqrt(Ct[0, 0] * Cr[2, 2]) == pytest.approx(0.5, rel=1e-9)
+    np.testing.assert_allclose(covs[3], np.diag(bridge.sigma3dgs(0.01, 0.02) ** 2))
+    none = bridge.tracked_prior_covariances([None], "xy_yaw", np.stack([R]), 0.01, 0.02)
+    np.testing.assert_allclose(none[0], np.diag(bridge.sigma3dgs(0.01, 0.02) ** 2))
+
+
+def test_gauss_newton_tracking_reports_a_covariance_that_grows_with_less_view(scene):
+    """The Laplace covariance of an accepted refinement is positive definite, in the dof's
+    parameters, and larger when the map covers a strip of the view than the whole of it."""
+    arr, T, f = scene
+    T0 = _pose(T, np.array([0.02, -0.01, 0.0]), "xy_yaw")
+    full = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3),
+                       TrackParams(min_pixels=100, backend="cpu"))
+    part = {k: v[arr["means"][:, 0] > 0.45] for k, v in arr.items()}
+    strip = track_frame(S.gaussians_of(part), f.camera, T0, f.rgb, torch.zeros(3),
+                        TrackParams(min_pixels=100, backend="cpu", min_coverage=0.1))
+    assert full.accepted and strip.accepted and full.dof == "xy_yaw"
+    for r in (full, strip):
+        assert r.cov_x.shape == (3, 3) and np.all(np.linalg.eigvalsh(r.cov_x) > 0)
+    assert np.trace(strip.cov_x[:2, :2]) > 2 * np.trace(full.cov_x[:2, :2])
+    assert strip.cov_x[2, 2] > full.cov_x[2, 2]
+    adam = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3),
+                       TrackParams(min_pixels=100, backend="cpu", optimizer="adam", iterations=5))
+    assert adam.cov_x is None and adam.dof == ""
+
+
+def test_tracked_sigma_needs_gauss_newton():
+    from pydantic import ValidationError
+
+    from stages.splat.config import SplatSection
+
+    assert SplatSection(sigma_3dgs="tracked").sigma_3dgs == "tracked"
+    with pytest.raises(ValidationError, match="sigma_3dgs=tracked needs track_optimizer=gauss_newton"):
+        SplatSection(sigma_3dgs="tracked", track_optimizer="adam")
+
+
 def test_resolve_rule_fires_only_within_the_factor():
     assert should_resolve(0.05, 0.03, 2.0)            # 0.05 <= 0.06
     assert should_resolve(0.06, 0.03, 2.0)

@@ -247,3 +247,47 @@ def test_no_heldout_frames_says_why(tmp_path):
     formats.write_json(tmp_path / "rings.json", {"rings": [], "heldout_every": 4})
     why = _no_heldout_reason(Rings(), rdf)
     assert "rings.heldout_every is 4" in why and "1 frame(s)" in why, why
+
+
+
+def test_the_resolve_weighs_each_prior_by_its_own_covariance(uninterrupted):
+    """The loop's graph re-solve (flows.nodes.splat._resolve) on the tiny survey's artifacts:
+    priors 5 cm off in world x and y, with a covariance tight in x and loose in y (as tracking's
+    Hessian gives for a view textured along one axis), move the poses in x and not in y; with
+    splat.sigma_3dgs: fixed (the same σ in both) they move in both. A loop state without
+    covariances says what to do. (The tiny survey's frames are too small for tracking to accept
+    one, so the loop itself never adds a prior there.)"""
+    import numpy as np
+
+    from flows.nodes.splat import _resolve
+    from stages.graph import GraphSection
+    from stages.splat.config import SplatSection
+    from storage.errors import StageError
+    from storage.store import ArtifactStore
+
+    s = _status(uninterrupted)["stages"]
+    store = ArtifactStore(uninterrupted)
+    m = {k: store.lookup(k, s[k]["key"]) for k in ("ingest", "ekf", "landmark", "attitude", "splat.seed")}
+    est = np.load(m["splat.seed"].path("graph_state.npz"))["estimate"]
+    gcfg = GraphSection(on_no_tag="odometry")
+    idx = np.array([2, 5])
+    prior_T = est[idx].copy()
+    prior_T[:, 0, 3] += 0.05
+    prior_T[:, 1, 3] += 0.05
+    cov = np.zeros((2, 6, 6))
+    for k, i in enumerate(idx):
+        R = prior_T[k, :3, :3]
+        cov[k, :3, :3] = np.eye(3) * 1e-8
+        cov[k, 3:, 3:] = R.T @ np.diag([1e-8, 1.0, 1e-8]) @ R           # world x: 0.1 mm, world y: 1 m
+    T, sig, _ = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov,
+                         SplatSection(sigma_3dgs="tracked"))
+    d = T[idx, :3, 3] - est[idx, :3, 3]
+    np.testing.assert_allclose(d[:, 0], 0.05, atol=1e-3)
+    assert np.abs(d[:, 1]).max() < 0.2 * 0.05, d
+    Tf, _, _ = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov[:0],
+                        SplatSection(sigma_3dgs_m=1e-4))
+    df = Tf[idx, :3, 3] - est[idx, :3, 3]
+    np.testing.assert_allclose(df[:, :2], 0.05, atol=1e-3)
+    with pytest.raises(StageError, match="2 pose priors but 0 covariances"):
+        _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov[:0],
+                 SplatSection(sigma_3dgs="tracked"))

@@ -226,10 +226,12 @@ class LoopState:
 
     def __init__(self, gmap: GaussianMap, step: int, estimate: np.ndarray, sigma_pos: np.ndarray, cov: np.ndarray,
                  prior_index: np.ndarray, prior_T: np.ndarray, resolves: int, poses: pd.DataFrame,
-                 beta: Optional[BetaModel] = None):
+                 beta: Optional[BetaModel] = None, prior_cov: Optional[np.ndarray] = None):
         self.gmap, self.step, self.beta = gmap, step, beta
         self.estimate, self.sigma_pos, self.cov = estimate, sigma_pos, cov
         self.prior_index, self.prior_T, self.resolves = prior_index, prior_T, resolves
+        # [P, 6, 6] each prior's covariance with splat.sigma_3dgs: tracked; [0, 6, 6] with fixed
+        self.prior_cov = np.zeros((0, 6, 6)) if prior_cov is None else prior_cov
         self.poses = poses
 
     @classmethod
@@ -238,7 +240,7 @@ class LoopState:
         g = np.load(m.path("graph_state.npz"))
         b = BetaModel.from_npz(m.path("beta.npz"), beta) if beta is not None and m.path("beta.npz").is_file() else None
         return cls(gmap, int(extra["step"]), g["estimate"], g["sigma_pos"], g["cov"], g["prior_index"],
-                   g["prior_T"], int(g["resolves"]), formats.read_table(m.path("poses.parquet")), b)
+                   g["prior_T"], int(g["resolves"]), formats.read_table(m.path("poses.parquet")), b, g["prior_cov"])
 
     def write(self, out: Path) -> None:
         (out / "map.npz").write_bytes(self.gmap.to_npz_bytes({"step": np.asarray(self.step, np.int64)}))
@@ -246,7 +248,7 @@ class LoopState:
         with open(out / "graph_state.npz", "wb") as f:
             np.savez(f, estimate=self.estimate, sigma_pos=self.sigma_pos, cov=self.cov,
                      prior_index=self.prior_index.astype(np.int64), prior_T=self.prior_T,
-                     resolves=np.asarray(self.resolves, np.int64))
+                     prior_cov=self.prior_cov, resolves=np.asarray(self.resolves, np.int64))
         formats.write_table(out / "poses.parquet", self.poses)
         if self.beta is not None:
             (out / "beta.npz").write_bytes(self.beta.to_npz_bytes())
@@ -395,7 +397,8 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
             # re-solved poses.
             seed_sigma, frontier_sigma = rule_sigmas(st.sigma_pos, rdf["sigma_pos_m"].to_numpy(float), ring_of,
                                                      ring, cfg.reopt_sigma)
-            solved = {"prior_index": st.prior_index, "prior_T": st.prior_T, "estimate": st.estimate,
+            solved = {"prior_index": st.prior_index, "prior_T": st.prior_T, "prior_cov": st.prior_cov,
+                      "estimate": st.estimate,
                       "sigma": st.sigma_pos, "cov": st.cov, "resolves": st.resolves, "resolved": False}
 
             def resolve(tracks: dict) -> Optional[dict]:
@@ -403,13 +406,17 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
                 if not (_reopt(cfg) and acc):
                     return None
                 solved["prior_index"] = np.concatenate([st.prior_index, np.array([f.index for f in acc], np.int64)])
-                solved["prior_T"] = np.concatenate([st.prior_T, np.stack([inv(tracks[f.name].T_cam_world)
-                                                                          for f in acc])])
+                T_acc = np.stack([inv(tracks[f.name].T_cam_world) for f in acc])
+                solved["prior_T"] = np.concatenate([st.prior_T, T_acc])
+                if cfg.sigma_3dgs == "tracked":
+                    solved["prior_cov"] = np.concatenate([st.prior_cov, bridge.tracked_prior_covariances(
+                        [tracks[f.name].cov_x for f in acc], cfg.track_dof, T_acc[:, :3, :3],
+                        cfg.sigma_3dgs_rot_rad, cfg.sigma_3dgs_m)])
                 if not should_resolve(frontier_sigma, seed_sigma, cfg.reopt_factor):
                     return None
                 solved["estimate"], solved["sigma"], solved["cov"] = _resolve(
                     graph_cfg, ingest, ekf, landmark, attitude, st.estimate, solved["prior_index"], solved["prior_T"],
-                    cfg)
+                    solved["prior_cov"], cfg)
                 solved["resolves"] += 1
                 solved["resolved"] = True
                 if cfg.map_poses != "graph":
@@ -428,6 +435,14 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
     if mapped_frames:      # the earlier rings' frames, moved with the re-solve when map_poses is graph
         _set_pose(poses, np.array([f.index for f in mapped_frames], np.int64),
                   np.stack([res.T_world_cam_mapped[f.name] for f in mapped_frames]))
+    # each new prior's σ in the world frame (horizontal translation, yaw): what its covariance weighs
+    new_cov = solved["prior_cov"][len(st.prior_cov):]
+    prior_sig = {}
+    if len(new_cov):
+        for j, i in enumerate(solved["prior_index"][len(st.prior_index):]):
+            R = solved["prior_T"][len(st.prior_index) + j][:3, :3]
+            prior_sig[int(i)] = (float(np.sqrt(np.trace((R @ new_cov[j][3:, 3:] @ R.T)[:2, :2]) / 2)),
+                                 float(np.degrees(np.sqrt((R @ new_cov[j][:3, :3] @ R.T)[2, 2]))))
     tracks = []
     for f in new_frames:
         r = res.tracks[f.name]
@@ -438,16 +453,20 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
         tracks.append({"name": f.name, "index": f.index, "heldout": f.heldout, "accepted": r.accepted,
                        "reason": r.reason, "loss_initial": r.loss_initial, "loss_final": r.loss_final,
                        "iterations": r.iterations, "pixels": r.pixels, "correction_m": r.correction_m,
-                       "correction_deg": r.correction_deg})
+                       "correction_deg": r.correction_deg,
+                       "prior_sigma_xy_m": prior_sig.get(f.index, (np.nan, np.nan))[0],
+                       "prior_sigma_yaw_deg": prior_sig.get(f.index, (np.nan, np.nan))[1]})
     tdf = pd.DataFrame(tracks, columns=["name", "index", "heldout", "accepted", "reason", "loss_initial",
-                                        "loss_final", "iterations", "pixels", "correction_m", "correction_deg"])
+                                        "loss_final", "iterations", "pixels", "correction_m", "correction_deg",
+                                        "prior_sigma_xy_m", "prior_sigma_yaw_deg"])
     acc = tdf[tdf["accepted"]] if len(tdf) else tdf
-    prior_index, prior_T = solved["prior_index"], solved["prior_T"]
+    prior_index, prior_T, prior_cov = solved["prior_index"], solved["prior_T"], solved["prior_cov"]
     estimate, sigma, cov, resolves, resolved = (solved[k] for k in ("estimate", "sigma", "cov", "resolves",
                                                                     "resolved"))
     if not resolved:
         res.seconds.pop("resolve_s", None)
-    state = LoopState(st.gmap, res.step, estimate, sigma, cov, prior_index, prior_T, resolves, poses, st.beta)
+    state = LoopState(st.gmap, res.step, estimate, sigma, cov, prior_index, prior_T, resolves, poses, st.beta,
+                      prior_cov)
     state.write(out)
     formats.write_table(out / "tracks.parquet", tdf)
     examples = _beta_examples(out, st.beta, [f for f in new_frames if not f.heldout],
@@ -482,10 +501,11 @@ def _r(x: float, nd: int = 5):
 
 
 def _resolve(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, landmark: Manifest, attitude: Manifest,
-             estimate: np.ndarray, prior_index: np.ndarray, prior_T: np.ndarray, cfg: SplatSection
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The graph rebuilt from its artifacts, every 3DGS prior so far (Σ_3DGS, paper Eq. 1-2),
-    warm-started from ``estimate``, solved with marginals."""
+             estimate: np.ndarray, prior_index: np.ndarray, prior_T: np.ndarray, prior_cov: np.ndarray,
+             cfg: SplatSection) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The graph rebuilt from its artifacts, every 3DGS prior so far (Σ_3DGS, paper Eq. 1-2; with
+    ``splat.sigma_3dgs: tracked`` each its own covariance ``prior_cov``), warm-started from
+    ``estimate``, solved with marginals."""
     import gtsam
     from gtsam.symbol_shorthand import L, X
 
@@ -495,7 +515,13 @@ def _resolve(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, landmark:
     if pg.N != len(estimate):
         raise StageError(f"splat: the graph has {pg.N} poses, the loop state {len(estimate)}; the graph artifact "
                          "changed under the loop (recompute from the rings stage)")
-    pg.add_pose_priors(prior_index, prior_T, bridge.sigma3dgs(cfg.sigma_3dgs_rot_rad, cfg.sigma_3dgs_m))
+    if cfg.sigma_3dgs == "tracked":
+        if len(prior_cov) != len(prior_index):
+            raise StageError(f"splat: {len(prior_index)} pose priors but {len(prior_cov)} covariances in the loop "
+                             "state; it was written with splat.sigma_3dgs: fixed (recompute from the rings stage)")
+        pg.add_pose_priors(prior_index, prior_T, covariances=prior_cov)
+    else:
+        pg.add_pose_priors(prior_index, prior_T, bridge.sigma3dgs(cfg.sigma_3dgs_rot_rad, cfg.sigma_3dgs_m))
     v = gtsam.Values()
     for i in range(pg.N):
         v.insert(X(i), gtsam.Pose3(np.asarray(estimate[i], np.float64)))
@@ -543,7 +569,7 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
     estimate, sigma = st.estimate, st.sigma_pos
     if _reopt(cfg) and len(st.prior_index):
         estimate, sigma, _ = _resolve(graph_cfg, ingest, ekf, landmark, attitude, st.estimate, st.prior_index,
-                                      st.prior_T, cfg)
+                                      st.prior_T, st.prior_cov, cfg)
     T_loop = estimate if _reopt(cfg) else T_final
     stamps = poses["stamp_s"].to_numpy(float)
     base = {"stamp_s": poses["stamp_s"], "name": poses["name"], "status": poses["status"], "ring": poses["ring"],

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from storage.config_base import Section
 
@@ -88,9 +88,18 @@ class SplatSection(Section):
     # -- 3DGS pose factors and the re-solve rule (paper Eq. 1-2, Sec. III-C)
     sigma_3dgs_rot_rad: float = Field(0.01, gt=0)  # [rad] Σ_3DGS rotation std of a refined-pose prior
     sigma_3dgs_m: float = Field(0.02, gt=0)        # [m] Σ_3DGS translation std of a refined-pose prior
+    sigma_3dgs: Literal["fixed", "tracked"] = "fixed"  # fixed = the σ's above for every prior (paper Eq. 1-2) | tracked = each prior's own covariance from tracking's Gauss-Newton Hessian, scaled so a ring's median frame has the σ's above (gauss_newton only; stages/splat/bridge.py)
     reopt_factor: float = Field(2.0, gt=0)         # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
     reopt_sigma: Literal["current", "initial"] = "current"  # the σ_pos the rule compares: current = the latest solve's marginals (the priors shrink the seed's) | initial = the graph's before the loop
     map_poses: Literal["refined", "graph"] = "graph"  # after a re-solve, map a ring at: graph = the re-solved graph's poses, every ring's frames moved with them (demo-hard: loop ATE 0.1274 vs 0.1327 m, held-out PSNR 27.51 vs 26.71 dB) | refined = its tracked poses
+
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.sigma_3dgs == "tracked" and self.track_optimizer != "gauss_newton":
+            raise ValueError("sigma_3dgs=tracked needs track_optimizer=gauss_newton (the covariance is its "
+                             "Hessian; adam has none); use sigma_3dgs=fixed with adam")
+        return self
 
 
 class EvaluateRenderSection(Section):

@@ -38,7 +38,7 @@ kernels' vector lanes and scalar tails take the Gaussians in other groups). LM t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -78,6 +78,8 @@ class TrackResult:
     pixels: int                # covered pixels at the initial pose (tracking resolution)
     correction_m: float        # |translation| of the correction of the camera centre [m]
     correction_deg: float      # rotation angle of the correction [deg]
+    cov_x: np.ndarray | None = None  # [n, n] gauss_newton: Laplace covariance of the refined parameters (see _gn_level)
+    dof: str = ""                    # the parameters of cov_x (TrackParams.dof); "" with adam
 
 
 def _masked_l1(g: Gaussians, cam: Camera, T: torch.Tensor, target: torch.Tensor, bg: torch.Tensor,
@@ -199,16 +201,16 @@ def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: to
         x = res[0]
         its += res[3]
     if res[0] is None:
-        _, loss0, _, _, pix0 = res
+        _, loss0, _, _, pix0, _ = res
         frac = pix0 / float(target.shape[0] * target.shape[1])
         return TrackResult(np.asarray(T_cam_world0, np.float64), np.zeros(6), False,
                            f"map covers {pix0} px ({100 * frac:.0f} % of the frame) < track_min_pixels {p.min_pixels}"
                            f" or track_min_coverage {p.min_coverage:g}", loss0, loss0, 0, pix0, 0.0, 0.0)
     # the initial and final loss at full resolution, on the pixels covered at each pose
-    _, loss0_full, loss1, _, pix0 = res
+    _, loss0_full, loss1, _, pix0, cov_x = res
     T1 = _pose(T_wc0, x, p.dof)
     E = T1 @ T_wc0                      # Exp(delta) = T_cw1 T_cw0^-1
-    return _result(T_cam_world0, T1, E, loss0_full, loss1, its, pix0, p)
+    return replace(_result(T_cam_world0, T1, E, loss0_full, loss1, its, pix0, p), cov_x=cov_x, dof=p.dof)
 
 
 @torch.no_grad()
@@ -216,8 +218,15 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
               background: torch.Tensor, p: TrackParams, level: int, pix_w: torch.Tensor | None = None,
               local: tuple[Gaussians, float, float] | None = None):
     """Levenberg-Marquardt at one resolution from x0. Returns (x, loss at the level's start
-    (T_wc0 itself on the first level, else x0), loss at x, iterations, covered pixels at the start);
-    x is None when fewer than min_pixels (full-resolution pixels) are covered."""
+    (T_wc0 itself on the first level, else x0), loss at x, iterations, covered pixels at the start,
+    covariance of x); x is None when fewer than min_pixels (full-resolution pixels) are covered.
+
+    The covariance is the Laplace (Gauss-Newton) approximation of the last linearisation,
+    σ̂² (JᵀWJ)⁻¹ with σ̂² = Σ w r² / (m − n), the IRLS estimate of a robust M-estimator's
+    covariance (Huber 1981, "Robust Statistics", Sec. 7.6; Hartley & Zisserman 2004, Sec. 5.2.3);
+    None when no step was linearised. It treats pixels as independent, so its size is far
+    below the pose's true error; its shape and its relative size across frames carry the
+    information (how covered and how textured the view is)."""
     n = len(x0)
     eps = 1e-3  # [m, rad] forward-difference step (~0.3 px at 2 m for the demo's crop)
 
@@ -239,9 +248,10 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     loss0 = float(l1(col0, tgt, mask0.to(tgt.dtype)))
     col, alpha = (col0, alpha0) if not x.any() else render_at(x)
     if pix0 < p.min_pixels or pix0 < p.min_coverage * tgt.shape[0] * tgt.shape[1] * level * level:
-        return None, loss0, loss0, 0, pix0
+        return None, loss0, loss0, 0, pix0, None
     lam = 1e-3
     it = 0
+    cov_x = None
     for it in range(1, p.iterations + 1):
         m = alpha > p.min_alpha
         if int(m.sum()) * level * level < p.min_pixels:
@@ -262,6 +272,11 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
         H = J.T @ (w[:, None] * J)
         b = J.T @ (w * r)
         cost = float((w * r * r).sum())
+        if r.numel() > n:
+            try:
+                cov_x = (cost / (r.numel() - n)) * torch.linalg.inv(H).numpy()
+            except RuntimeError:    # singular normal matrix: no covariance from this linearisation
+                cov_x = None
         step = None
         while lam < 1e6:
             dx = -torch.linalg.solve(H + lam * torch.diag(torch.diag(H) + 1e-12), b).numpy()
@@ -282,8 +297,8 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     # "improved" (tektite: 7-11 deg corrections accepted at 20-30 % coverage)
     both = (mask0 & (alpha > p.min_alpha)).to(tgt.dtype)
     if float(both.sum()) * level * level < p.min_pixels:
-        return x, loss0, float("inf"), it, pix0
-    return x, float(l1(col0, tgt, both)), float(l1(col, tgt, both)), it, pix0
+        return x, loss0, float("inf"), it, pix0, cov_x
+    return x, float(l1(col0, tgt, both)), float(l1(col, tgt, both)), it, pix0, cov_x
 
 
 def _result(T_cam_world0, T1, E, loss0, loss1, it, pix0, p: TrackParams) -> TrackResult:
@@ -318,8 +333,6 @@ def gate(r: TrackResult, T_cam_world0: np.ndarray, sigma_pos_m: float, k: float)
     pose ``T_cam_world0`` then stands. ``k`` <= 0 or a σ that is not finite: no gate."""
     if not r.accepted or k <= 0 or not math.isfinite(sigma_pos_m) or r.correction_m <= k * sigma_pos_m:
         return r
-    from dataclasses import replace
-
     return replace(r, T_cam_world=np.asarray(T_cam_world0, np.float64), accepted=False,
                    reason=f"correction {r.correction_m:.3f} m beyond track_gate_sigmas {k:g} x the graph's "
                           f"sigma_pos {sigma_pos_m:.3f} m")
