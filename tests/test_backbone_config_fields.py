@@ -70,3 +70,18 @@ def test_monodepth_training_knobs_do_not_key_the_pseudo_ground_truth():
     # torch_threads keys it: a relative model's output changes in the last bits with the thread count
     for change in ({"min_sparse_points": 30}, {"pseudo_gt": "interpolate"}, {"seed": 1}, {"torch_threads": 1}):
         assert monodepth_pseudo_gt.key(base.model_copy(update=change), {}) != k, change
+
+
+def test_the_loop_s_factor_and_tracking_knobs_do_not_key_the_seed():
+    """A Table II reopt run, or another Σ_3DGS, reuses the seed map; what shapes it keys it."""
+    from flows.nodes.splat import splat_seed
+    from stages.splat.config import SplatSection
+
+    base = SplatSection()
+    k = splat_seed.key(base, {})
+    for change in ({"reopt": False}, {"sigma_3dgs": "tracked"}, {"sigma_3dgs_m": 0.05}, {"reopt_sigma": "initial"},
+                   {"map_poses": "refined"}, {"track_min_coverage": 0.25}, {"final_iterations_per_frame": 1}):
+        assert splat_seed.key(base.model_copy(update=change), {}) == k, change
+    for change in ({"schedule": "batch"}, {"init": "sfm"}, {"poses": "reference"}, {"voxel_m": 0.03}, {"seed": 1},
+                   {"max_gaussians": 5000}, {"map_min_iterations": 50}, {"lr_means": 1e-4}):
+        assert splat_seed.key(base.model_copy(update=change), {}) != k, change

@@ -285,7 +285,15 @@ def _progress_fn(p: Progress):
 
 
 # -- splat.seed ------------------------------------------------------------------------------
-@stage("splat.seed", version="1")
+# What the seed does not read: tracking, the 3DGS pose factors and the re-solve, the final pass. Changing
+# one (a Table II reopt run, splat.sigma_3dgs) reuses the seed; every other splat field keys it.
+SEED_UNREAD = ("reopt", "sigma_3dgs_rot_rad", "sigma_3dgs_m", "sigma_3dgs", "reopt_factor", "reopt_sigma", "map_poses",
+               "final_iterations_per_frame",
+               *(f for f in SplatSection.model_fields if f.startswith("track_")))
+SEED_FIELDS = tuple(f for f in SplatSection.model_fields if f not in SEED_UNREAD)
+
+
+@stage("splat.seed", version="1", config_fields=SEED_FIELDS)
 def splat_seed(out: Path, cfg: SplatSection, rings: Manifest, graph: Manifest, rectify: Manifest,
                monodepth: Manifest, ingest: Manifest, threads: int, ucfg: Optional[UncertaintySection] = None,
                features: Optional[Manifest] = None) -> dict:
