@@ -246,3 +246,33 @@ def test_cpu_renders_an_empty_scene_as_background(ext):
     assert torch.equal(out.color, bg.expand(23, 37, 3)) and out.alpha.abs().max() == 0
     out.color.sum().backward()  # no Gaussians: gradients of shape [0, k], no crash
     assert empty.means.grad.shape == (0, 3)
+
+
+def test_two_checkouts_of_the_same_kernels_share_one_build(monkeypatch, tmp_path):
+    """The extension is compiled from a copy of the sources inside its hash-named build
+    folder, so the compile commands (which name the source paths) are the same from any
+    checkout and a second checkout reuses the build instead of recompiling it."""
+    monkeypatch.setenv("REEFMAP_EXT_DIR", str(tmp_path / "ext"))
+    staged = []
+    for co in ("checkout-a", "checkout-b"):
+        csrc = tmp_path / co / "csrc"
+        csrc.mkdir(parents=True)
+        for name in cpu_mod._SOURCES:
+            (csrc / name).write_bytes((cpu_mod._CSRC / name).read_bytes())
+        monkeypatch.setattr(cpu_mod, "_CSRC", csrc)
+        staged.append(cpu_mod._stage_sources())
+    (name_a, build_a, src_a), (name_b, build_b, src_b) = staged
+    assert (name_a, build_a, src_a) == (name_b, build_b, src_b)
+    assert src_a.parent == build_a and build_a.parent == tmp_path / "ext"
+    for name in cpu_mod._SOURCES:
+        assert (src_a / name).read_bytes() == (cpu_mod._CSRC / name).read_bytes()
+    # unchanged sources are not rewritten (a new mtime would make ninja rebuild)
+    mtimes = {n: (src_a / n).stat().st_mtime_ns for n in cpu_mod._SOURCES}
+    cpu_mod._stage_sources()
+    assert {n: (src_a / n).stat().st_mtime_ns for n in cpu_mod._SOURCES} == mtimes
+    # changed kernels get their own module and folder
+    (cpu_mod._CSRC / "raster_kernel.inc").write_bytes(b"// edited\n")
+    name_c, build_c, src_c = cpu_mod._stage_sources()
+    assert name_c != name_a and build_c != build_a
+    assert (src_c / "raster_kernel.inc").read_bytes() == b"// edited\n"
+    assert not list(src_c.glob(".*.tmp"))

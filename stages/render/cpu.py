@@ -4,7 +4,8 @@ real graph node whose ``.grad`` feeds adaptive density control.
 
 The extension is compiled at first use with ``torch.utils.cpp_extension.load`` into
 ``$REEFMAP_EXT_DIR`` (default ``~/.cache/reefmap/torch_extensions``) and reused
-afterwards. The kernels are compiled for AVX-512, AVX2+FMA and baseline x86-64 in one
+afterwards, from a copy of the sources in a folder named by their hash (shared by every
+checkout of the same kernels). The kernels are compiled for AVX-512, AVX2+FMA and baseline x86-64 in one
 binary and chosen at run time (``REEFMAP_RENDER_ISA=auto|avx512|avx2|generic``).
 float32 only.
 
@@ -48,22 +49,41 @@ def _build_dir() -> Path:
     return Path(root)
 
 
+def _stage_sources() -> tuple[str, Path, Path]:
+    """The module name, its build folder and a copy of the sources inside it, all named by
+    the sources' hash. Compiling the copy, not the checkout's files, keeps ninja's command
+    lines (which name the source and include paths) the same for every checkout of the same
+    sources, so a second checkout or a worktree reuses the build instead of redoing it
+    (measured: 120-186 s per switch when the checkout's own paths were compiled)."""
+    blobs = {n: (_CSRC / n).read_bytes() for n in _SOURCES}
+    digest = hashlib.sha256()
+    for n in _SOURCES:
+        digest.update(blobs[n])
+    name = f"reefmap_render_cpu_{digest.hexdigest()[:12]}"  # new sources -> new module
+    build = _build_dir() / name
+    src = build / "src"
+    src.mkdir(parents=True, exist_ok=True)
+    for n, blob in blobs.items():
+        dst = src / n
+        if dst.is_file() and dst.read_bytes() == blob:
+            continue  # unchanged: keep its mtime, or ninja would rebuild
+        tmp = dst.with_name(f".{n}.{os.getpid()}.tmp")
+        tmp.write_bytes(blob)
+        os.replace(tmp, dst)  # atomic: a concurrent build never reads half a file
+    return name, build, src
+
+
 def _load():
     """Compile (or load the cached build of) the extension. Replaced in tests."""
     from torch.utils import cpp_extension
 
-    digest = hashlib.sha256()
-    for name in _SOURCES:
-        digest.update((_CSRC / name).read_bytes())
-    name = f"reefmap_render_cpu_{digest.hexdigest()[:12]}"  # new sources -> new module
-    build = _build_dir() / name
-    build.mkdir(parents=True, exist_ok=True)
+    name, build, src = _stage_sources()
     os.environ.setdefault("TORCH_EXTENSIONS_DIR", str(_build_dir()))
     t0 = time.perf_counter()
     mod = cpp_extension.load(
         name=name,
-        sources=[str(_CSRC / "render_cpu.cpp")],
-        extra_include_paths=[str(_CSRC)],
+        sources=[str(src / "render_cpu.cpp")],
+        extra_include_paths=[str(src)],
         # No -march=native and no -ffast-math: wide ISAs only inside the dispatched kernels,
         # exact IEEE semantics (the rounding trick in vexp) and no FMA contraction, so that the
         # kernel's discrete decisions (alpha >= 1/255, T >= 1e-4) are bit-for-bit those of
