@@ -33,7 +33,7 @@ OPTIONAL = ("features",)   # planned only when β is on (flows.config.GROUP_SWIT
 def _ring_inputs(cfg, a: dict[str, Manifest], threads: int) -> dict[str, Any]:
     return {"rectify": a["rectify"], "monodepth": a["monodepth"], "ingest": a["ingest"], "ekf": a["ekf"],
             "landmark": a["landmark"], "attitude": a["attitude"], "graph_cfg": cfg.graph, "threads": threads,
-            **_beta_inputs(cfg, a)}
+            "numerics": nodes.resolve_numerics(cfg.splat), **_beta_inputs(cfg, a)}
 
 
 def _beta_inputs(cfg, a: dict[str, Manifest]) -> dict[str, Any]:
@@ -80,12 +80,14 @@ def splat_group(ctx: RunContext, cfg, survey: Path, needs: dict[str, Any]) -> di
         return {s: skip(ctx, s, e.upstream) for s in STAGES}
     threads = nodes.resolve_threads(cfg.splat)
     try:
+        numerics = nodes.resolve_numerics(cfg.splat)   # keys the training stages (float rounding)
         results["rings"] = rings_m = resolve(submit(
             nodes.rings, ctx, cfg.rings, ingest=a["ingest"], graph=a["graph"], rectify=a["rectify"],
             monodepth=a["monodepth"], poses=cfg.splat.poses, max_time_diff_s=cfg.evaluate_trajectory.max_time_diff_s))
         results["splat.seed"] = seed_m = resolve(submit(
             nodes.splat_seed, ctx, cfg.splat, rings=rings_m, graph=a["graph"], rectify=a["rectify"],
-            monodepth=a["monodepth"], ingest=a["ingest"], threads=threads, **_beta_inputs(cfg, a)))
+            monodepth=a["monodepth"], ingest=a["ingest"], threads=threads, numerics=numerics,
+            **_beta_inputs(cfg, a)))
         loop = rings_subflow if in_flow() else rings_subflow.fn
         try:
             ring_arts = loop(ctx, cfg, Opaque(a), rings_m, seed_m, threads)
@@ -98,7 +100,7 @@ def splat_group(ctx: RunContext, cfg, survey: Path, needs: dict[str, Any]) -> di
             nodes.splat_final, ctx, cfg.splat, last=results["splat.ring"], rings=rings_m, rectify=a["rectify"],
             monodepth=a["monodepth"], ingest=a["ingest"], ekf=a["ekf"], landmark=a["landmark"],
             attitude=a["attitude"], graph_cfg=cfg.graph, ring_artifacts=ring_arts, threads=threads,
-            max_time_diff_s=cfg.evaluate_trajectory.max_time_diff_s, **_beta_inputs(cfg, a),
+            numerics=numerics, max_time_diff_s=cfg.evaluate_trajectory.max_time_diff_s, **_beta_inputs(cfg, a),
             beta_off=None if a.get("features") is not None else cfg.uncertainty.off_reason()))
         lp = Path(cfg.evaluate_render.lpips_weights) if cfg.evaluate_render.lpips_weights else None
         results["evaluate_render"] = submit(

@@ -291,3 +291,48 @@ def test_the_resolve_weighs_each_prior_by_its_own_covariance(uninterrupted):
     with pytest.raises(StageError, match="2 pose priors but 0 covariances"):
         _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov[:0],
                  SplatSection(sigma_3dgs="tracked"))
+
+
+def test_other_render_kernels_recompute_the_loop_and_nothing_before_it(survey, uninterrupted, tmp_path):
+    """Each kernel ISA sums the backward pass in its own order, so the loop's artifacts are keyed
+    on the kernels (as on the thread count): a workdir resumed with other kernels reuses every
+    stage before the loop and recomputes the loop, instead of continuing another rounding's
+    rings."""
+    import shutil
+
+    wd = tmp_path / "work"
+    shutil.copytree(uninterrupted, wd)
+    env = dict(_env(), REEFMAP_RENDER_ISA="generic")
+    r = subprocess.run(_cmd(survey, wd), capture_output=True, text=True, cwd=ROOT, env=env, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    ev = _events(wd)
+    done = {e["stage"] for e in ev if e["event"] == "done"}
+    cached = {e["stage"] for e in ev if e["event"] == "cached"}
+    assert {"splat.seed", "splat.ring", "splat"} <= done, sorted(done)
+    assert {"graph", "monodepth", "rings"} <= cached and not done & {"graph", "monodepth", "rings", "develop"}
+
+
+def test_the_numerics_key_names_the_backend_and_the_kernels(monkeypatch):
+    import torch
+
+    import stages.render.cpu as cpu_render
+    from flows.config import load_config
+    from flows.nodes import splat as nodes
+
+    cfg = load_config(None, []).splat
+    cap = torch.backends.cpu.get_cpu_capability()
+    assert nodes.resolve_numerics(cfg.model_copy(update={"backend": "reference"})) == f"reference torch:{cap}"
+    ext = cpu_render.load_extension()
+    try:
+        ext.set_isa("generic")
+        assert nodes.resolve_numerics(cfg.model_copy(update={"backend": "cpu"})) == f"cpu:generic torch:{cap}"
+    finally:
+        ext.set_isa(os.environ.get("REEFMAP_RENDER_ISA", "auto"))
+    assert nodes.resolve_numerics(cfg) == f"cpu:{cpu_render.kernel_isa()} torch:{cap}"
+
+    def unbuilt():
+        raise cpu_render.RenderError("no compiler")
+    monkeypatch.setattr(cpu_render, "kernel_isa", unbuilt)
+    # auto falls back to reference as stages.render does; cpu leaves the error to the stage
+    assert nodes.resolve_numerics(cfg.model_copy(update={"backend": "auto"})) == f"reference torch:{cap}"
+    assert nodes.resolve_numerics(cfg.model_copy(update={"backend": "cpu"})) == f"cpu:unavailable torch:{cap}"

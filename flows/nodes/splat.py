@@ -48,7 +48,7 @@ from stages.splat.ply import to_ply_fields
 from stages.splat.rings import NOT_KEYFRAME, assign_rings, ring_table, rule_sigmas, should_resolve
 from stages.splat.uncertainty import BetaModel, BetaParams
 from storage import formats
-from storage.errors import StageError
+from storage.errors import RenderError, StageError
 from storage.store import Manifest
 
 logger = logging.getLogger(__name__)
@@ -67,6 +67,31 @@ def resolve_threads(cfg: SplatSection) -> int:
     if cfg.threads:
         return int(cfg.threads)
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def resolve_numerics(cfg: SplatSection) -> str:
+    """What the splat stages' float rounding depends on besides their inputs, passed to them as a
+    keyed input (as the thread count): the render backend ``auto`` resolves to here, the cpu
+    kernels' ISA and torch's CPU capability. Each ISA sums the backward pass in its own lane
+    order (measured, one scene: avx2 and generic give the same render and pose gradients up to
+    4e-4 apart), and the loop amplifies that (README: ≤ 2e-7 moved the demo's ATE by 7 mm), so
+    a ring resumed on a machine with other kernels would continue another run's trajectory. A
+    workdir moved to such a machine recomputes the loop; to share one across machines, pin
+    ``REEFMAP_RENDER_ISA`` and ``ATEN_CPU_CAPABILITY`` to an ISA they all have."""
+    import torch
+
+    from stages.render import cpu as cpu_render
+
+    cap = f"torch:{torch.backends.cpu.get_cpu_capability()}"
+    if cfg.backend == "gsplat":
+        return f"gsplat {cap}"
+    if cfg.backend == "reference":
+        return f"reference {cap}"
+    try:
+        return f"cpu:{cpu_render.kernel_isa()} {cap}"
+    except RenderError:
+        # backend cpu: the stage itself fails with the build error; auto falls back as stages.render does
+        return f"{'cpu:unavailable' if cfg.backend == 'cpu' else 'reference'} {cap}"
 
 
 def _rectified(rectify: Manifest) -> pd.DataFrame:
@@ -295,8 +320,8 @@ SEED_FIELDS = tuple(f for f in SplatSection.model_fields if f not in SEED_UNREAD
 
 @stage("splat.seed", version="1", config_fields=SEED_FIELDS)
 def splat_seed(out: Path, cfg: SplatSection, rings: Manifest, graph: Manifest, rectify: Manifest,
-               monodepth: Manifest, ingest: Manifest, threads: int, ucfg: Optional[UncertaintySection] = None,
-               features: Optional[Manifest] = None) -> dict:
+               monodepth: Manifest, ingest: Manifest, threads: int, numerics: str = "",
+               ucfg: Optional[UncertaintySection] = None, features: Optional[Manifest] = None) -> dict:
     torch.set_num_threads(threads)
     rdf = formats.read_table(rings.path("rings.parquet"))
     extent = float(formats.read_json(rings.path("rings.json"))["extent_m"])
@@ -376,8 +401,8 @@ def _sfm_points(ingest: Manifest, rdf: pd.DataFrame, T_world_cam: np.ndarray) ->
 @stage("splat.ring", version="1")
 def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ring: int, rectify: Manifest,
                monodepth: Manifest, ingest: Manifest, ekf: Manifest, landmark: Manifest, attitude: Manifest,
-               graph_cfg: GraphSection, threads: int, ucfg: Optional[UncertaintySection] = None,
-               features: Optional[Manifest] = None) -> dict:
+               graph_cfg: GraphSection, threads: int, numerics: str = "",
+               ucfg: Optional[UncertaintySection] = None, features: Optional[Manifest] = None) -> dict:
     torch.set_num_threads(threads)
     rdf = formats.read_table(rings.path("rings.parquet"))
     info = formats.read_json(rings.path("rings.json"))
@@ -544,7 +569,7 @@ def _resolve(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, landmark:
 def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, rectify: Manifest,
                 monodepth: Manifest, ingest: Manifest, ekf: Manifest, landmark: Manifest, attitude: Manifest,
                 graph_cfg: GraphSection, ring_artifacts: list, threads: int, max_time_diff_s: float,
-                ucfg: Optional[UncertaintySection] = None, features: Optional[Manifest] = None,
+                numerics: str = "", ucfg: Optional[UncertaintySection] = None, features: Optional[Manifest] = None,
                 beta_off: Optional[str] = None) -> dict:
     torch.set_num_threads(threads)
     rdf = formats.read_table(rings.path("rings.parquet"))
