@@ -15,7 +15,7 @@ from stages.splat.losses import depth_tv, l1, map_loss
 from stages.splat.mapping import MapParams, densify_and_prune, grow_from_depth, optimise, sample_frames
 from stages.splat.ply import PLY_PROPERTIES, from_ply_fields, to_ply_fields
 from stages.splat.rings import assign_rings, ring_table, rule_sigmas, should_resolve
-from stages.splat.track import TrackParams, _pose, _subset, _track_gn, local_map, track_frame
+from stages.splat.track import TrackParams, _pose, _subset, _track_gn, abort_bounds, local_map, track_frame
 from storage import formats
 from storage.errors import StageError
 
@@ -118,6 +118,54 @@ def test_tracking_rejects_an_implausibly_large_correction(scene):
                     TrackParams(min_pixels=100, backend="cpu", max_step_m=0.02))
     assert not r.accepted and "track_max_step_m" in r.reason
     np.testing.assert_array_equal(r.T_cam_world, T0)   # the graph pose stands
+
+
+def test_tracking_abandons_a_solve_that_passes_the_abort_limits(scene):
+    """The solve heads for a 6 cm correction that max_step_m 2 cm rejects anyway: with the abort at
+    2 x 2 cm it stops once past 4 cm, with fewer iterations, and the graph pose stands."""
+    arr, T, f = scene
+    T0 = _pose(T, np.array([0.06, 0.0, 0.0, 0.0]), "xyz_yaw")
+    p = TrackParams(min_pixels=100, backend="cpu", dof="xyz_yaw", max_step_m=0.02)
+    full = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3), p)
+    cut = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3), abort_bounds(p, 2.0))
+    assert not full.accepted and "track_max_step_m" in full.reason
+    assert not cut.accepted and cut.reason.startswith("abandoned at iteration")
+    assert "0.040 m / 20.0 deg" in cut.reason
+    assert cut.correction_m > 0.04                    # (the coarse level overshoots to 6.6 cm)
+    assert cut.iterations < full.iterations
+    np.testing.assert_array_equal(cut.T_cam_world, T0)
+
+
+def test_the_abort_limits_leave_a_solve_within_them_unchanged(scene):
+    arr, T, f = scene
+    T0 = _pose(T, np.array([0.05, -0.04, 0.03]), "xy_yaw")
+    p = TrackParams(min_pixels=100, backend="cpu", dof="xy_yaw")
+    a = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3), p)
+    b = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3), abort_bounds(p, 2.0, 0.03, 3.0))
+    assert a.accepted and b.accepted
+    np.testing.assert_array_equal(a.T_cam_world, b.T_cam_world)
+    assert (a.iterations, a.loss_final) == (b.iterations, b.loss_final)
+
+
+def test_abort_bounds_are_a_multiple_of_what_can_be_accepted():
+    p = TrackParams(max_step_m=0.5, max_step_deg=10.0)
+    b = abort_bounds(p, 2.0, 0.03, 3.0)               # the gate (3 x 0.03 m) is tighter than max_step_m
+    assert (b.abort_m, b.abort_deg) == (pytest.approx(0.18), 20.0)
+    b = abort_bounds(p, 2.0, 0.5, 3.0)                # max_step_m is tighter than the gate
+    assert (b.abort_m, b.abort_deg) == (1.0, 20.0)
+    for sig, k in [(float("nan"), 3.0), (0.03, 0.0)]:  # no σ, or the gate off: max_step_m alone
+        assert abort_bounds(p, 2.0, sig, k).abort_m == 1.0
+    off = abort_bounds(p, 0.0, 0.03, 3.0)
+    assert off.abort_m == float("inf") and off.abort_deg == float("inf")
+
+
+def test_an_abort_factor_below_one_is_refused():
+    from stages.splat.config import SplatSection
+
+    with pytest.raises(ValueError, match="track_abort_factor 0.5 would abandon solves that can still be accepted"):
+        SplatSection(track_abort_factor=0.5)
+    assert SplatSection(track_abort_factor=0).track_abort_factor == 0
+    assert SplatSection(track_abort_factor=1.5).track_abort_factor == 1.5
 
 
 def test_adam_tracking_reduces_the_loss(scene):

@@ -507,6 +507,7 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
     n_acc = int(tdf["accepted"].sum()) if len(tdf) else 0
     figs = {"ring": ring, "frames": len(new_frames), "heldout": int(sum(f.heldout for f in new_frames)),
             "refined": n_acc, "rejected": int(len(tdf) - n_acc),
+            "abandoned": int(tdf["reason"].str.startswith("abandoned").sum()) if len(tdf) else 0,
             "mean_correction_m": round(float(acc["correction_m"].mean()), 5) if n_acc else None,
             "mean_correction_deg": round(float(acc["correction_deg"].mean()), 4) if n_acc else None,
             "added": res.added, "gaussians": st.gmap.num, "steps": res.report.steps,

@@ -61,6 +61,7 @@ class SplatSection(Section):
     track_max_step_m: float = Field(0.5, gt=0)     # [m] a correction larger than this is implausible: rejected
     track_max_step_deg: float = Field(10.0, gt=0)  # [deg] a correction larger than this is implausible: rejected
     track_gate_sigmas: float = Field(3.0, ge=0)    # a correction beyond this many graph σ_pos of the frame is rejected (innovation gate); 0 = off
+    track_abort_factor: float = Field(1.5, ge=0)   # gauss_newton: abandon (reject) a solve once its correction passes this × the largest one that can be accepted (max step, gate); 0 = off, else >= 1 (tektite ring 10: tracking 320 -> 189 s, no frame's outcome changed; 1.2 lost one accepted frame)
 
     # -- densification from depth where the map is empty
     densify_alpha: float = Field(0.5, gt=0, lt=1)  # add Gaussians at pixels whose rendered alpha is below this
@@ -96,6 +97,9 @@ class SplatSection(Section):
 
     @model_validator(mode="after")
     def _check(self):
+        if 0 < self.track_abort_factor < 1:
+            raise ValueError(f"track_abort_factor {self.track_abort_factor:g} would abandon solves that can still be "
+                             "accepted; use 0 (off) or a factor >= 1 (e.g. 2)")
         if self.sigma_3dgs == "tracked" and self.track_optimizer != "gauss_newton":
             raise ValueError("sigma_3dgs=tracked needs track_optimizer=gauss_newton (the covariance is its "
                              "Hessian; adam has none); use sigma_3dgs=fixed with adam")

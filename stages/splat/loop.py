@@ -23,7 +23,7 @@ from .config import SplatSection
 from .frames import Frame
 from .gaussians import GaussianMap, LearningRates, init_arrays, voxel_downsample
 from .mapping import MapParams, MapReport, Weights, grow_from_depth, optimise
-from .track import TrackParams, TrackResult, gate, track_frame
+from .track import TrackParams, TrackResult, abort_bounds, gate, track_frame
 
 logger = logging.getLogger(__name__)
 
@@ -115,10 +115,11 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
     t0 = time.perf_counter()
     for f in new_frames:
         w = weights.weight(f) if weights is not None and not isinstance(weights, dict) else None
-        r = track_frame(g, f.camera, inv(T_world_cam_init[f.name]), f.rgb, bg, tp, weight=w)
+        sig = float(sigma_pos.get(f.name, float("nan"))) if sigma_pos is not None else float("nan")
+        tpf = abort_bounds(tp, sp.track_abort_factor, sig, sp.track_gate_sigmas)
+        r = track_frame(g, f.camera, inv(T_world_cam_init[f.name]), f.rgb, bg, tpf, weight=w)
         if sigma_pos is not None:
-            r = gate(r, inv(T_world_cam_init[f.name]), float(sigma_pos.get(f.name, float("nan"))),
-                     sp.track_gate_sigmas)
+            r = gate(r, inv(T_world_cam_init[f.name]), sig, sp.track_gate_sigmas)
         out.tracks[f.name] = r
         out.T_world_cam[f.name] = inv(r.T_cam_world)
         if progress is not None:

@@ -23,6 +23,10 @@ tolerance. The increment is the renderer's left twist ``pose_delta = [rho, phi]`
 
 A refinement is rejected — the graph pose stands — when its final loss is not below the
 initial one, when it moved the pose implausibly far, or when too few pixels are covered.
+A Gauss-Newton solve whose correction passes a multiple of the largest one that could be
+accepted is abandoned there (``abort_bounds``): on tektite 240x136 the solves that ended beyond
+the limits took 66 % of tracking's iterations (13,105 of 19,806), for frames that were rejected in
+the end; beyond the local map's limits (below) each of their renders takes the whole map.
 
 Local map (gauss_newton): a frame sees a few square metres of a map that covers a whole site, and
 a render projects every Gaussian it is given, so tracking cost grew with the map (2.3 s a frame
@@ -64,6 +68,8 @@ class TrackParams:
     optimizer: str = "gauss_newton"   # gauss_newton | adam
     dof: str = "xy_yaw"               # xy_yaw | xyz_yaw | se3 (gauss_newton only)
     min_coverage: float = 0.0         # fraction of the frame the map must cover at the initial pose
+    abort_m: float = math.inf         # gauss_newton: abandon the solve once its correction passes this [m] ...
+    abort_deg: float = math.inf       # ... or this [deg] (abort_bounds: a multiple of what can be accepted)
 
 
 @dataclass(frozen=True)
@@ -80,6 +86,30 @@ class TrackResult:
     correction_deg: float      # rotation angle of the correction [deg]
     cov_x: np.ndarray | None = None  # [n, n] gauss_newton: Laplace covariance of the refined parameters (see _gn_level)
     dof: str = ""                    # the parameters of cov_x (TrackParams.dof); "" with adam
+
+
+def abort_bounds(p: TrackParams, factor: float, sigma_pos_m: float = math.nan, gate_sigmas: float = 0.0
+                 ) -> TrackParams:
+    """``p`` with the abort limits of one frame: ``factor`` × the largest correction that can be
+    accepted, i.e. ``max_step_m`` (tightened to ``gate_sigmas`` × ``sigma_pos_m`` where the gate
+    applies, as :func:`gate`) and ``max_step_deg``. ``factor`` <= 0: no abort. A solve beyond them can
+    still come back within the limits, so the factor trades that chance for time (it is > 1)."""
+    if factor <= 0:
+        return replace(p, abort_m=math.inf, abort_deg=math.inf)
+    bound = p.max_step_m
+    if gate_sigmas > 0 and math.isfinite(sigma_pos_m):
+        bound = min(bound, gate_sigmas * sigma_pos_m)
+    return replace(p, abort_m=factor * bound, abort_deg=factor * p.max_step_deg)
+
+
+def _correction(x: np.ndarray, dof: str) -> tuple[float, float]:
+    """The correction [m, deg] of the parameters x of :func:`_pose`: the camera centre moves by the
+    translation, and the rotation about it is the angle of the rotation vector (yaw in xy_yaw / xyz_yaw)."""
+    if dof == "xy_yaw":
+        return float(np.hypot(x[0], x[1])), math.degrees(abs(float(x[2])))
+    if dof == "xyz_yaw":
+        return float(np.linalg.norm(x[:3])), math.degrees(abs(float(x[3])))
+    return float(np.linalg.norm(x[:3])), math.degrees(float(np.linalg.norm(x[3:6])))
 
 
 def _masked_l1(g: Gaussians, cam: Camera, T: torch.Tensor, target: torch.Tensor, bg: torch.Tensor,
@@ -200,17 +230,25 @@ def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: to
             break
         x = res[0]
         its += res[3]
+        if res[6]:                # abandoned: the correction passed the abort limits
+            break
     if res[0] is None:
-        _, loss0, _, _, pix0, _ = res
+        _, loss0, _, _, pix0, _, _ = res
         frac = pix0 / float(target.shape[0] * target.shape[1])
         return TrackResult(np.asarray(T_cam_world0, np.float64), np.zeros(6), False,
                            f"map covers {pix0} px ({100 * frac:.0f} % of the frame) < track_min_pixels {p.min_pixels}"
                            f" or track_min_coverage {p.min_coverage:g}", loss0, loss0, 0, pix0, 0.0, 0.0)
     # the initial and final loss at full resolution, on the pixels covered at each pose
-    _, loss0_full, loss1, _, pix0, cov_x = res
+    _, loss0_full, loss1, _, pix0, cov_x, aborted = res
     T1 = _pose(T_wc0, x, p.dof)
     E = T1 @ T_wc0                      # Exp(delta) = T_cw1 T_cw0^-1
-    return replace(_result(T_cam_world0, T1, E, loss0_full, loss1, its, pix0, p), cov_x=cov_x, dof=p.dof)
+    r = replace(_result(T_cam_world0, T1, E, loss0_full, loss1, its, pix0, p), cov_x=cov_x, dof=p.dof)
+    if aborted:
+        r = replace(r, T_cam_world=np.asarray(T_cam_world0, np.float64), accepted=False,
+                    reason=f"abandoned at iteration {its}: correction {r.correction_m:.3f} m / {r.correction_deg:.2f} "
+                           f"deg passed the abort limits {p.abort_m:.3f} m / {p.abort_deg:.1f} deg "
+                           f"(track_abort_factor x the largest correction that can be accepted)")
+    return r
 
 
 @torch.no_grad()
@@ -248,10 +286,11 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     loss0 = float(l1(col0, tgt, mask0.to(tgt.dtype)))
     col, alpha = (col0, alpha0) if not x.any() else render_at(x)
     if pix0 < p.min_pixels or pix0 < p.min_coverage * tgt.shape[0] * tgt.shape[1] * level * level:
-        return None, loss0, loss0, 0, pix0, None
+        return None, loss0, loss0, 0, pix0, None, False
     lam = 1e-3
     it = 0
     cov_x = None
+    aborted = False
     for it in range(1, p.iterations + 1):
         m = alpha > p.min_alpha
         if int(m.sum()) * level * level < p.min_pixels:
@@ -290,6 +329,10 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
         if step is None:
             break
         x = x + step
+        cm, cd = _correction(x, p.dof)
+        if cm > p.abort_m or cd > p.abort_deg:
+            aborted = True
+            break
         if float(np.linalg.norm(step)) < p.converged:
             break
     # the accept test compares the initial and the final pose on the same pixels (covered at both): on
@@ -297,8 +340,8 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     # "improved" (tektite: 7-11 deg corrections accepted at 20-30 % coverage)
     both = (mask0 & (alpha > p.min_alpha)).to(tgt.dtype)
     if float(both.sum()) * level * level < p.min_pixels:
-        return x, loss0, float("inf"), it, pix0, cov_x
-    return x, float(l1(col0, tgt, both)), float(l1(col, tgt, both)), it, pix0, cov_x
+        return x, loss0, float("inf"), it, pix0, cov_x, aborted
+    return x, float(l1(col0, tgt, both)), float(l1(col, tgt, both)), it, pix0, cov_x, aborted
 
 
 def _result(T_cam_world0, T1, E, loss0, loss1, it, pix0, p: TrackParams) -> TrackResult:
