@@ -15,7 +15,8 @@ from stages.splat.losses import depth_tv, l1, map_loss
 from stages.splat.mapping import MapParams, densify_and_prune, grow_from_depth, optimise, sample_frames
 from stages.splat.ply import PLY_PROPERTIES, from_ply_fields, to_ply_fields
 from stages.splat.rings import assign_rings, ring_table, rule_sigmas, should_resolve
-from stages.splat.track import TrackParams, _pose, _subset, _track_gn, abort_bounds, local_map, track_frame
+from stages.splat.track import (TrackParams, _LocalMap, _pose, _subset, _track_gn, abort_bounds, local_map,
+                                track_frame)
 from storage import formats
 from storage.errors import StageError
 
@@ -100,6 +101,38 @@ def test_tracking_on_the_local_map_gives_the_whole_map_result(dof, x0, max_step_
     rest = _subset(g, torch.as_tensor(out))
     assert float(render(rest, f.camera, torch.as_tensor(T0, dtype=torch.float32), torch.zeros(3),
                         backend="cpu").alpha.max()) == 0.0
+
+
+def test_a_solve_that_leaves_the_local_map_rebuilds_it_where_it_is():
+    """A 7 deg yaw error, beyond the local map's 5 deg: the solve rebuilds the local map around its
+    current pose instead of rendering the whole map, the renders there equal the whole map's, and the
+    tracked pose is the whole map's to well below a millimetre."""
+    torch.set_num_threads(2)
+    arr = S.floor(spacing=0.04, half=4.0, freq=6.0)
+    T = S.T_world_cam(1.2, -0.7, 1.5)
+    f = S.make_frame(arr, T, backend="cpu")
+    g = S.gaussians_of(arr)
+    T0 = _pose(T, np.array([0.02, -0.01, np.radians(7.0)]), "xy_yaw")
+    lm = _LocalMap(g, f.camera, T0, "xy_yaw", 0.25, 5.0)
+    first = lm.at(np.zeros(3))
+    assert lm.builds == 1 and lm.at(np.array([0.1, -0.2, np.radians(4.9)])) is first   # within the limits
+    x = np.array([-0.02, 0.01, np.radians(-6.0)])                  # beyond them: rebuilt there
+    moved = lm.at(x)
+    assert lm.builds == 2 and moved is not first and moved.num < 0.35 * g.num
+    for dx in (np.zeros(3), np.array([0.15, 0.1, np.radians(-4.0)]), np.array([-0.2, 0.0, np.radians(4.5)])):
+        assert lm.at(x + dx) is moved
+        Tx = torch.as_tensor(_pose(np.linalg.inv(T0), x + dx, "xy_yaw"), dtype=torch.float32)
+        full = render(g, f.camera, Tx, torch.zeros(3), backend="cpu")
+        loc = render(moved, f.camera, Tx, torch.zeros(3), backend="cpu")
+        assert float((full.color - loc.color).abs().max()) < 1e-6
+        assert float((full.alpha - loc.alpha).abs().max()) < 1e-6
+    p = TrackParams(min_pixels=100, backend="cpu", dof="xy_yaw")
+    a = _track_gn(g, f.camera, T0, f.rgb, torch.zeros(3), p, cull=True)
+    b = _track_gn(g, f.camera, T0, f.rgb, torch.zeros(3), p, cull=False)
+    assert a.accepted and b.accepted and a.correction_deg > 5.0
+    pos, deg = _errors(a.T_cam_world, np.linalg.inv(b.T_cam_world))
+    assert pos < 1e-4 and deg < 1e-3
+    assert _errors(a.T_cam_world, T)[0] < 2e-3
 
 
 def test_tracking_rejects_a_frame_the_map_does_not_cover(scene):

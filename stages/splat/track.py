@@ -26,14 +26,17 @@ initial one, when it moved the pose implausibly far, or when too few pixels are 
 A Gauss-Newton solve whose correction passes a multiple of the largest one that could be
 accepted is abandoned there (``abort_bounds``): on tektite 240x136 the solves that ended beyond
 the limits took 66 % of tracking's iterations (13,105 of 19,806), for frames that were rejected in
-the end; beyond the local map's limits (below) each of their renders takes the whole map.
+the end.
 
 Local map (gauss_newton): a frame sees a few square metres of a map that covers a whole site, and
 a render projects every Gaussian it is given, so tracking cost grew with the map (2.3 s a frame
 against 150k Gaussians on the 4,794-frame tektite survey, 120x68 crop). Each frame renders only
 the Gaussians whose contributing footprint can reach its view cone from any pose within 0.25 m
 and 5 deg of its initial pose, the "local map" of keyframe SLAM (e.g. ORB-SLAM's local map,
-MonoGS' visible set). A pose beyond those limits renders the whole map. Every Gaussian left out
+MonoGS' visible set). A solve that moves beyond those limits rebuilds the local map around its
+current pose (``_LocalMap``): before, it rendered the whole map there, and on tektite 240x136 48 of
+ring 10's 130 accepted frames (median yaw correction 3.9 deg) and all its abandoned ones left the
+first cone, so each of their later renders projected 0.6-0.7 M Gaussians. Every Gaussian left out
 contributes nothing, but the renders are equal only to float rounding: on the demo's seed map 8 of
 280 renders at poses within the limits differed, by at most 1.8e-7 at 12-64 pixels (the cpu
 kernels' vector lanes and scalar tails take the Gaussians in other groups). LM then ends up to
@@ -200,6 +203,43 @@ def _subset(g: Gaussians, idx: torch.Tensor) -> Gaussians:
     return Gaussians(g.means[idx], g.log_scales[idx], g.opacity_logits[idx], g.colors[idx])
 
 
+class _LocalMap:
+    """The Gaussians one solve renders at its parameters x (of :func:`_pose` about ``T_wc0``): the
+    local map of the pose it was last built at, rebuilt at x once x leaves that pose's limits
+    (``lim_m`` of camera-centre motion, ``lim_deg`` of relative rotation). ``builds`` counts them."""
+
+    def __init__(self, g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, dof: str, lim_m: float, lim_deg: float):
+        self.g, self.camera, self.dof = g, camera, dof
+        self.T_cam_world0 = np.asarray(T_cam_world0, np.float64)
+        self.T_wc0 = np.linalg.inv(self.T_cam_world0)
+        self.lim_m, self.lim_deg = lim_m, lim_deg
+        self.centre: np.ndarray | None = None
+        self.gaussians = g
+        self.builds = 0
+
+    def _within(self, x: np.ndarray) -> bool:
+        from stages.geometry import so3_exp
+
+        c = self.centre
+        if self.dof == "se3":     # the relative rotation exp(w_x) exp(w_c)^T: its angle
+            R = so3_exp(np.asarray(x[3:6], np.float64)) @ so3_exp(np.asarray(c[3:6], np.float64)).T
+            rot = math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0)))
+            dm = float(np.linalg.norm(x[:3] - c[:3]))
+        else:                     # rotations about the same vertical axis: the yaw difference
+            k = 2 if self.dof == "xy_yaw" else 3
+            dm, rot = float(np.linalg.norm(x[:k] - c[:k])), abs(float(x[-1] - c[-1]))
+        return dm <= self.lim_m and rot <= math.radians(self.lim_deg)
+
+    def at(self, x: np.ndarray) -> Gaussians:
+        if self.centre is None or not self._within(x):
+            T = self.T_cam_world0 if not np.any(x) else _pose(self.T_wc0, x, self.dof)
+            idx = local_map(self.g, self.camera, T, self.lim_m, self.lim_deg)
+            self.gaussians = self.g if idx is None else _subset(self.g, idx)
+            self.centre = np.array(x, np.float64)
+            self.builds += 1
+        return self.gaussians
+
+
 @torch.no_grad()
 def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: torch.Tensor,
               background: torch.Tensor, p: TrackParams, weight: torch.Tensor | None = None,
@@ -218,10 +258,9 @@ def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: to
     res = None
     its = 0
     # the local map covers the corrections tracking usually makes (LOCAL_STEP_*; demo-hard: 11 cm / 2.3 deg
-    # mean); a pose beyond them, up to the plausibility limits, renders the whole map
+    # mean); a solve that goes beyond them rebuilds it where it is
     lm, ld = min(p.max_step_m, LOCAL_STEP_M), min(p.max_step_deg, LOCAL_STEP_DEG)
-    idx = local_map(g, camera, T_cam_world0, lm, ld) if cull else None
-    local = None if idx is None else (_subset(g, idx), lm, math.radians(ld))
+    local = _LocalMap(g, camera, T_cam_world0, p.dof, lm, ld) if cull else None
     for lvl in levels:
         wl = None if weight is None else downscale_image(weight[..., None], lvl)[..., 0]
         res = _gn_level(g, downscale_camera(camera, lvl), downscale_image(target, lvl), T_wc0, x, background, p, lvl,
@@ -254,7 +293,7 @@ def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: to
 @torch.no_grad()
 def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x0: np.ndarray,
               background: torch.Tensor, p: TrackParams, level: int, pix_w: torch.Tensor | None = None,
-              local: tuple[Gaussians, float, float] | None = None):
+              local: "_LocalMap | None" = None):
     """Levenberg-Marquardt at one resolution from x0. Returns (x, loss at the level's start
     (T_wc0 itself on the first level, else x0), loss at x, iterations, covered pixels at the start,
     covariance of x); x is None when fewer than min_pixels (full-resolution pixels) are covered.
@@ -269,12 +308,7 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     eps = 1e-3  # [m, rad] forward-difference step (~0.3 px at 2 m for the demo's crop)
 
     def render_at(x):
-        gm = g
-        if local is not None:  # the local map while the pose stays within the limits it was built for
-            k = 2 if p.dof == "xy_yaw" else 3
-            rot = abs(float(x[-1])) if p.dof != "se3" else float(np.linalg.norm(x[3:6]))
-            if float(np.linalg.norm(x[:k])) <= local[1] and rot <= local[2]:
-                gm = local[0]
+        gm = g if local is None else local.at(x)
         out = render(gm, cam, torch.as_tensor(_pose(T_wc0, x, p.dof), dtype=torch.float32), background,
                      backend=p.backend)
         return out.color, out.alpha
