@@ -296,7 +296,8 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
               local: "_LocalMap | None" = None):
     """Levenberg-Marquardt at one resolution from x0. Returns (x, loss at the level's start
     (T_wc0 itself on the first level, else x0), loss at x, iterations, covered pixels at the start,
-    covariance of x); x is None when fewer than min_pixels (full-resolution pixels) are covered.
+    covariance of x, abandoned); x is None when fewer than min_pixels (full-resolution pixels) are
+    covered; abandoned when a step took the correction beyond ``p.abort_m`` / ``p.abort_deg``.
 
     The covariance is the Laplace (Gauss-Newton) approximation of the last linearisation,
     σ̂² (JᵀWJ)⁻¹ with σ̂² = Σ w r² / (m − n), the IRLS estimate of a robust M-estimator's
