@@ -30,10 +30,10 @@ NEEDS = ("ingest", "rectify", "monodepth", "graph", "ekf", "landmark", "attitude
 OPTIONAL = ("features",)   # planned only when β is on (flows.config.GROUP_SWITCHES)
 
 
-def _ring_inputs(cfg, a: dict[str, Manifest], threads: int) -> dict[str, Any]:
+def _ring_inputs(cfg, a: dict[str, Manifest], threads: int, numerics: str) -> dict[str, Any]:
     return {"rectify": a["rectify"], "monodepth": a["monodepth"], "ingest": a["ingest"], "ekf": a["ekf"],
             "landmark": a["landmark"], "attitude": a["attitude"], "graph_cfg": cfg.graph, "threads": threads,
-            "numerics": nodes.resolve_numerics(cfg.splat), **_beta_inputs(cfg, a)}
+            "numerics": numerics, **_beta_inputs(cfg, a)}
 
 
 def _beta_inputs(cfg, a: dict[str, Manifest]) -> dict[str, Any]:
@@ -44,27 +44,28 @@ def _beta_inputs(cfg, a: dict[str, Manifest]) -> dict[str, Any]:
 
 
 def rings_loop_body(ctx: RunContext, cfg, a: dict[str, Manifest], rings_m: Manifest, seed_m: Manifest,
-                    threads: int) -> list[Manifest]:
+                    threads: int, numerics: str) -> list[Manifest]:
     """Rings 1 .. R-1 in order (ring 0 is the seed); each waits for the one before."""
     out: list[Manifest] = []
     if cfg.splat.schedule != "incremental":
         return out
     prev = seed_m
     n = int(rings_m.figures["rings"])
+    inputs = _ring_inputs(cfg, a, threads, numerics)
     for k, item in enumerate(nodes.ring_items(n)[1:], start=1):
         prev = resolve(submit(nodes.splat_ring, ctx, cfg.splat, item=item, prev=prev, rings=rings_m, ring=k,
-                              **_ring_inputs(cfg, a, threads)))
+                              **inputs))
         out.append(prev)
     return out
 
 
 @flow(name="splat-rings", validate_parameters=False, log_prints=False)
 def rings_subflow(ctx: RunContext, cfg, a: Opaque, rings_m: Manifest, seed_m: Manifest,
-                  threads: int) -> list[Manifest]:
+                  threads: int, numerics: str) -> list[Manifest]:
     """``a``, the upstream manifests, comes wrapped: Prefect stores a flow run's parameters through the API
     (at most 512 KB serialised), and the per-frame stages' manifests list one input digest per frame (1.9 MB
     on a 4,794-frame survey). Prefect records an unencodable parameter as a placeholder ("<Opaque>")."""
-    return rings_loop_body(ctx, cfg, _unwrapped(a), rings_m, seed_m, threads)
+    return rings_loop_body(ctx, cfg, _unwrapped(a), rings_m, seed_m, threads, numerics)
 
 
 def splat_group(ctx: RunContext, cfg, survey: Path, needs: dict[str, Any]) -> dict[str, Any]:
@@ -90,7 +91,7 @@ def splat_group(ctx: RunContext, cfg, survey: Path, needs: dict[str, Any]) -> di
             **_beta_inputs(cfg, a)))
         loop = rings_subflow if in_flow() else rings_subflow.fn
         try:
-            ring_arts = loop(ctx, cfg, Opaque(a), rings_m, seed_m, threads)
+            ring_arts = loop(ctx, cfg, Opaque(a), rings_m, seed_m, threads, numerics)
         except UpstreamFailed:
             raise
         except Exception as e:  # noqa: BLE001 - a ring failed inside the subflow: journalled by the stage
