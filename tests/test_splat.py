@@ -15,8 +15,8 @@ from stages.splat.losses import depth_tv, l1, map_loss
 from stages.splat.mapping import MapParams, densify_and_prune, grow_from_depth, optimise, sample_frames
 from stages.splat.ply import PLY_PROPERTIES, from_ply_fields, to_ply_fields
 from stages.splat.rings import assign_rings, ring_table, rule_sigmas, should_resolve
-from stages.splat.track import (TrackParams, _LocalMap, _pose, _subset, _track_gn, abort_bounds, local_map,
-                                track_frame)
+from stages.splat.track import (TrackParams, _image_jacobian, _LocalMap, _pose, _subset, _track_gn, abort_bounds,
+                                local_map, track_frame)
 from storage import formats
 from storage.errors import StageError
 
@@ -38,18 +38,55 @@ def _errors(T_cam_world: np.ndarray, T_world_cam_true: np.ndarray) -> tuple[floa
             float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))))
 
 
+@pytest.mark.parametrize("jacobian", ["render", "image"])
 @pytest.mark.parametrize("x0", [[0.03, -0.02, 0.01, 0.02], [0.15, -0.1, 0.0, 0.03]])
-def test_tracking_recovers_a_perturbed_pose_against_a_known_map(scene, x0):
+def test_tracking_recovers_a_perturbed_pose_against_a_known_map(scene, x0, jacobian):
     arr, T, f = scene
     T0 = _pose(T, np.array(x0), "xyz_yaw")            # the pose moved by x0 (m, rad of yaw)
     assert _errors(T0, T)[0] > 0.03
     r = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3),
-                    TrackParams(min_pixels=100, backend="cpu", dof="xyz_yaw"))
+                    TrackParams(min_pixels=100, backend="cpu", dof="xyz_yaw", jacobian=jacobian))
     pos, deg = _errors(r.T_cam_world, T)
     assert r.accepted and r.reason == ""
     assert pos < 2e-3 and deg < 0.05                   # measured: < 1e-4 m, 1e-4 deg
     assert r.loss_final < 0.1 * r.loss_initial
     assert r.correction_m == pytest.approx(np.linalg.norm(x0[:3]), rel=0.05)
+
+
+@pytest.mark.parametrize("dof", ["xy_yaw", "xyz_yaw"])
+def test_image_jacobian_matches_forward_differences_of_renders(scene, dof):
+    """The image-gradient Jacobian (one render) against forward differences of renders, column by
+    column, on the pixels it is defined at (measured: correlation 0.981-0.993, scale 0.89-0.93: the
+    central difference of the 0.3 px low-passed render is a little flatter)."""
+    arr, T, f = scene
+    g = S.gaussians_of(arr)
+    T_wc0 = np.linalg.inv(T)
+    n = 3 if dof == "xy_yaw" else 4
+    out = render(g, f.camera, torch.as_tensor(T, dtype=torch.float32), torch.zeros(3), backend="cpu")
+    J, inner = _image_jacobian(out.color, out.alpha, out.depth, f.camera, T_wc0, np.zeros(n), dof, 0.95)
+    assert J.shape == (3 * int(inner.sum()), n)
+    assert 0.8 * inner.numel() < int(inner.sum()) < int((out.alpha > 0.95).sum())   # interior of the covered pixels
+    for k in range(n):
+        e = np.zeros(n)
+        e[k] = 1e-3
+        o = render(g, f.camera, torch.as_tensor(_pose(T_wc0, e, dof), dtype=torch.float32), torch.zeros(3),
+                   backend="cpu")
+        fd = ((o.color - out.color).double() / 1e-3)[inner].reshape(-1)
+        ji = J[:, k]
+        assert float(torch.corrcoef(torch.stack([fd, ji]))[0, 1]) > 0.97
+        assert 0.8 < float(ji @ fd / (fd @ fd)) < 1.1
+
+
+def test_image_jacobian_excludes_uncovered_pixels_and_their_neighbours(scene):
+    arr, T, f = scene
+    out = render(S.gaussians_of(arr), f.camera, torch.as_tensor(T, dtype=torch.float32), torch.zeros(3),
+                 backend="cpu")
+    alpha = out.alpha.clone()
+    alpha[10, 20] = 0.0                                      # one uncovered pixel inside the view
+    _, inner = _image_jacobian(out.color, alpha, out.depth, f.camera, np.linalg.inv(T), np.zeros(3), "xy_yaw", 0.95)
+    assert not inner[10, 20] and not inner[9, 20] and not inner[11, 20] and not inner[10, 19] and not inner[10, 21]
+    assert inner[12, 22]
+    assert not inner[0].any() and not inner[:, -1].any()     # no central difference at the border
 
 
 def test_xy_yaw_tracking_keeps_z_and_recovers_x_y_yaw(scene):

@@ -40,7 +40,8 @@ def map_params(sp: SplatSection, extent: float, backend: str) -> MapParams:
 def track_params(sp: SplatSection, backend: str) -> TrackParams:
     return TrackParams(sp.track_iterations, sp.track_lr_rot, sp.track_lr_trans, sp.track_min_alpha,
                        sp.track_min_pixels, sp.track_downscale, sp.track_converged, sp.track_max_step_m,
-                       sp.track_max_step_deg, backend, sp.track_optimizer, sp.track_dof, sp.track_min_coverage)
+                       sp.track_max_step_deg, backend, sp.track_optimizer, sp.track_dof, sp.track_min_coverage,
+                       jacobian=sp.track_jacobian)
 
 
 def learning_rates(sp: SplatSection, extent: float) -> LearningRates:

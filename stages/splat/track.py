@@ -4,11 +4,13 @@ Two optimisers:
 
 - ``gauss_newton`` (default): Levenberg-Marquardt on the photometric residuals of the
   covered pixels (direct image alignment, Baker & Matthews 2004 "Lucas-Kanade 20 Years On";
-  as LSD-SLAM / DSO track), Jacobians by forward differences of renders, Huber IRLS
-  weights. By default only x, y and yaw (about the vertical through the camera) are
-  refined: roll and pitch are observable from gravity (the attitude filter) and z from the
-  pressure sensor, so x/y/yaw are what navigation cannot observe (cf. the 4-DoF pose graph
-  of VINS-Mono, Qin et al. 2018, which has no depth sensor). Over a near-planar floor a
+  as LSD-SLAM / DSO track), Huber IRLS weights. Jacobians (``jacobian``): ``render``, forward
+  differences of renders (n + 1 renders per linearisation), or ``image``, the image gradient of
+  the render times the pixel flow of its rendered depth (``_image_jacobian``: no extra render).
+  By default only x, y and yaw (about the vertical through the camera) are refined: roll
+  and pitch are observable from gravity (the attitude filter) and z from the pressure sensor,
+  so x/y/yaw are what navigation cannot observe (cf. the 4-DoF pose graph of VINS-Mono,
+  Qin et al. 2018, which has no depth sensor). Over a near-planar floor a
   small roll/pitch and a translation give almost the same image, so refining them from
   photometry trades one for the other (a 3.7 cm translation error became 2.2 cm + 0.9°
   with the full se(3) on the test floor); z, refined against a map whose height comes from
@@ -73,6 +75,7 @@ class TrackParams:
     min_coverage: float = 0.0         # fraction of the frame the map must cover at the initial pose
     abort_m: float = math.inf         # gauss_newton: abandon the solve once its correction passes this [m] ...
     abort_deg: float = math.inf       # ... or this [deg] (abort_bounds: a multiple of what can be accepted)
+    jacobian: str = "render"          # gauss_newton: render (forward differences of renders) | image (_image_jacobian)
 
 
 @dataclass(frozen=True)
@@ -291,6 +294,43 @@ def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: to
 
 
 @torch.no_grad()
+def _image_jacobian(col: torch.Tensor, alpha: torch.Tensor, depth: torch.Tensor, cam: Camera, T_wc0: np.ndarray,
+                    x: np.ndarray, dof: str, min_alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(J [3M, n], mask [H, W]): d(render)/dx at x from one render, on the M pixels of ``mask``
+    (covered, with all four neighbours covered), rows in ``(render - target)[mask].reshape(-1)``'s
+    order. The image-gradient Jacobian of direct alignment (Baker & Matthews 2004, Sec. 3.1,
+    forward additive; the photometric Jacobian of dense visual odometry, Kerl et al. 2013 "Robust
+    Odometry Estimation for RGB-D Cameras", Eq. 11-12, with the rendered depth as the depth map):
+    brightness constancy gives render_{x+δ}(u) ≈ render_x(u) − ∇render_x(u) · (∂u/∂x) δ, with
+    ∇render a central difference and ∂u/∂x the pinhole projection's derivative at the pixel's
+    surface point P_c (back-projected with the normalised rendered depth, camera frame). A
+    camera-centre step t along the world axis e moves P_c by −R_cw e; a rotation δ about the world
+    axis a through the centre (``_pose``'s parameters) by −δ (R_cw a) × P_c, exact for yaw, first
+    order in se3's rotation vector. No render: what moving the camera changes besides the warp
+    (occlusion order, the footprints' low-pass) is left out, and the LM step's test against a
+    real render catches it."""
+    cov = alpha > min_alpha
+    mask = torch.zeros_like(cov)
+    mask[1:-1, 1:-1] = cov[1:-1, 1:-1] & cov[2:, 1:-1] & cov[:-2, 1:-1] & cov[1:-1, 2:] & cov[1:-1, :-2]
+    mask &= depth > cam.near * alpha
+    i, j = torch.nonzero(mask, as_tuple=True)
+    gx = 0.5 * (col[i, j + 1] - col[i, j - 1])                               # [M, 3]
+    gy = 0.5 * (col[i + 1, j] - col[i - 1, j])
+    z = depth[i, j] / alpha[i, j]
+    Pc = torch.stack(((j + 0.5 - cam.cx) / cam.fx * z, (i + 0.5 - cam.cy) / cam.fy * z, z), -1)   # pixel centres
+    R_cw = _pose(T_wc0, x, dof)[:3, :3]
+    axes = {"xy_yaw": [("t", 0), ("t", 1), ("r", 2)], "xyz_yaw": [("t", 0), ("t", 1), ("t", 2), ("r", 2)]}.get(
+        dof, [("t", 0), ("t", 1), ("t", 2), ("r", 0), ("r", 1), ("r", 2)])
+    J = torch.empty((len(i), 3, len(axes)), dtype=torch.float64)
+    for k, (kind, ax) in enumerate(axes):
+        e = torch.as_tensor(R_cw[:, ax], dtype=torch.float32)                 # R_cw e_ax
+        dP = -e.expand_as(Pc) if kind == "t" else -torch.linalg.cross(e.expand_as(Pc), Pc, dim=-1)
+        du = cam.fx * (dP[:, 0] - Pc[:, 0] / z * dP[:, 2]) / z
+        dv = cam.fy * (dP[:, 1] - Pc[:, 1] / z * dP[:, 2]) / z
+        J[:, :, k] = -(gx * du[:, None] + gy * dv[:, None])
+    return J.reshape(-1, len(axes)), mask
+
+
 def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x0: np.ndarray,
               background: torch.Tensor, p: TrackParams, level: int, pix_w: torch.Tensor | None = None,
               local: "_LocalMap | None" = None):
@@ -298,6 +338,9 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     (T_wc0 itself on the first level, else x0), loss at x, iterations, covered pixels at the start,
     covariance of x, abandoned); x is None when fewer than min_pixels (full-resolution pixels) are
     covered; abandoned when a step took the correction beyond ``p.abort_m`` / ``p.abort_deg``.
+    With ``p.jacobian == "image"`` the residuals are those of the pixels ``_image_jacobian`` is
+    defined at (covered, with covered neighbours), and each linearisation reuses the render of the
+    step that was accepted.
 
     The covariance is the Laplace (Gauss-Newton) approximation of the last linearisation,
     σ̂² (JᵀWJ)⁻¹ with σ̂² = Σ w r² / (m − n), the IRLS estimate of a robust M-estimator's
@@ -307,19 +350,20 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     information (how covered and how textured the view is)."""
     n = len(x0)
     eps = 1e-3  # [m, rad] forward-difference step (~0.3 px at 2 m for the demo's crop)
+    image_j = p.jacobian == "image"
 
     def render_at(x):
         gm = g if local is None else local.at(x)
         out = render(gm, cam, torch.as_tensor(_pose(T_wc0, x, p.dof), dtype=torch.float32), background,
                      backend=p.backend)
-        return out.color, out.alpha
+        return out.color, out.alpha, out.depth
 
     x = np.array(x0, np.float64)
-    col0, alpha0 = render_at(np.zeros(n))
+    col0, alpha0, dep0 = render_at(np.zeros(n))
     mask0 = alpha0 > p.min_alpha
     pix0 = int(mask0.sum()) * level * level
     loss0 = float(l1(col0, tgt, mask0.to(tgt.dtype)))
-    col, alpha = (col0, alpha0) if not x.any() else render_at(x)
+    col, alpha, dep = (col0, alpha0, dep0) if not x.any() else render_at(x)
     if pix0 < p.min_pixels or pix0 < p.min_coverage * tgt.shape[0] * tgt.shape[1] * level * level:
         return None, loss0, loss0, 0, pix0, None, False
     lam = 1e-3
@@ -327,16 +371,20 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     cov_x = None
     aborted = False
     for it in range(1, p.iterations + 1):
-        m = alpha > p.min_alpha
+        if image_j:
+            J, m = _image_jacobian(col, alpha, dep, cam, T_wc0, x, p.dof, p.min_alpha)
+        else:
+            m = alpha > p.min_alpha
         if int(m.sum()) * level * level < p.min_pixels:
             break
         r = (col - tgt)[m].reshape(-1).double()                           # [3M]
-        J = torch.empty((r.numel(), n), dtype=torch.float64)
-        for k in range(n):
-            e = np.zeros(n)
-            e[k] = eps
-            ck, _ = render_at(x + e)
-            J[:, k] = ((ck - tgt)[m].reshape(-1).double() - r) / eps
+        if not image_j:
+            J = torch.empty((r.numel(), n), dtype=torch.float64)
+            for k in range(n):
+                e = np.zeros(n)
+                e[k] = eps
+                ck, _, _ = render_at(x + e)
+                J[:, k] = ((ck - tgt)[m].reshape(-1).double() - r) / eps
         # Huber IRLS weights, k = 1.345 robust sigmas (MAD)
         sig = 1.4826 * float(r.abs().median()) + 1e-6
         w = torch.clamp(1.345 * sig / r.abs().clamp_min(1e-12), max=1.0)
@@ -354,10 +402,10 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
         step = None
         while lam < 1e6:
             dx = -torch.linalg.solve(H + lam * torch.diag(torch.diag(H) + 1e-12), b).numpy()
-            cn, an = render_at(x + dx)
+            cn, an, dn = render_at(x + dx)
             rn = (cn - tgt)[m].reshape(-1).double()
             if float((w * rn * rn).sum()) < cost:
-                step, col, alpha = dx, cn, an
+                step, col, alpha, dep = dx, cn, an, dn
                 lam = max(lam / 10, 1e-7)
                 break
             lam *= 10
