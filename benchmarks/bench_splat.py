@@ -2,7 +2,8 @@
 (render + paper Eq. 3 loss + backward + Adam) and one tracked frame (Levenberg-Marquardt,
 coarse to fine), at a crop size and map sizes you choose, on a synthetic textured floor.
 
-    python benchmarks/bench_splat.py [--width 320 --height 180] [--gaussians 50000,150000] [--json]
+    python benchmarks/bench_splat.py [--width 320 --height 180] [--gaussians 50000,150000]
+                                     [--jacobian render,image] [--json]
 
 Prints medians over repeats; the figures depend on the machine and its load (say which
 when you quote them). A whole run's per-ring phases are in `reefmap status --json`
@@ -55,6 +56,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
+    ap.add_argument("--jacobian", default="render,image", help="splat.track_jacobian values to time tracking with")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -75,23 +77,25 @@ def main(argv=None) -> int:
         optimise(gmap, [f], {"f": np.linalg.inv(T_wc)}, a.steps, p, np.random.default_rng(0), 0, torch.zeros(3))
         map_step = (time.perf_counter() - t0) / a.steps
         g = gmap.detached()
-        ts, its = [], []
-        for k in range(a.frames):
-            T0 = _pose(T_wc, np.array([0.04, -0.03, 0.01, 0.01 * (k + 1)]), "xyz_yaw")
-            t0 = time.perf_counter()
-            r = track_frame(g, cam, T0, tgt, torch.zeros(3), TrackParams())
-            ts.append(time.perf_counter() - t0)
-            its.append(r.iterations)
-        rows.append({"width": a.width, "height": a.height, "gaussians": n, "threads": a.threads,
-                     "map_step_ms": round(1e3 * map_step, 1), "track_frame_s": round(float(np.median(ts)), 3),
-                     "track_iterations": int(np.median(its))})
+        for jac in a.jacobian.split(","):
+            ts, its = [], []
+            for k in range(a.frames):
+                T0 = _pose(T_wc, np.array([0.04, -0.03, 0.01, 0.01 * (k + 1)]), "xyz_yaw")
+                t0 = time.perf_counter()
+                r = track_frame(g, cam, T0, tgt, torch.zeros(3), TrackParams(jacobian=jac))
+                ts.append(time.perf_counter() - t0)
+                its.append(r.iterations)
+            rows.append({"width": a.width, "height": a.height, "gaussians": n, "threads": a.threads,
+                         "map_step_ms": round(1e3 * map_step, 1), "jacobian": jac,
+                         "track_frame_s": round(float(np.median(ts)), 3), "track_iterations": int(np.median(its))})
     if a.json:
         print(json.dumps(rows, indent=1))
     else:
-        print(f"{'size':>9} {'gaussians':>9} {'threads':>7} {'map step ms':>11} {'track frame s':>13} {'LM its':>6}")
+        print(f"{'size':>9} {'gaussians':>9} {'threads':>7} {'map step ms':>11} {'jacobian':>8} {'track frame s':>13} "
+              f"{'LM its':>6}")
         for r in rows:
             print(f"{r['width']}x{r['height']:<5} {r['gaussians']:>9} {r['threads']:>7} {r['map_step_ms']:>11} "
-                  f"{r['track_frame_s']:>13} {r['track_iterations']:>6}")
+                  f"{r['jacobian']:>8} {r['track_frame_s']:>13} {r['track_iterations']:>6}")
     return 0
 
 
