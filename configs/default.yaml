@@ -178,7 +178,7 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   track_max_step_m:       0.5       # [m] a correction larger than this is implausible: rejected
   track_max_step_deg:     10.0      # [deg] a correction larger than this is implausible: rejected
   track_gate_sigmas:      3.0       # a correction beyond this many graph σ_pos of the frame is rejected (innovation gate); 0 = off
-  track_jacobian:         render    # gauss_newton: render (forward differences of renders) | image (image gradient x the rendered depth's pixel flow, no extra render; then render's at full resolution to converge)
+  track_jacobian:         render    # gauss_newton: render (forward differences of renders) | image (image gradient x the rendered depth's pixel flow, no extra render: tektite ring 10 tracked in 30 s instead of 62 s, ending 5 mm farther from the truth)
   track_abort_factor:     1.5       # gauss_newton: abandon (reject) a solve once its correction passes this x the largest one that can be accepted (max step, gate); 0 = off, else >= 1 (tektite ring 10: tracking 320 -> 189 s, no outcome changed; 1.2 lost one accepted frame)
   densify_alpha:          0.5       # add Gaussians at pixels whose rendered alpha is below this
   densify_pixel_stride:   4         # [px] candidate pixel grid

@@ -61,7 +61,7 @@ class SplatSection(Section):
     track_max_step_m: float = Field(0.5, gt=0)     # [m] a correction larger than this is implausible: rejected
     track_max_step_deg: float = Field(10.0, gt=0)  # [deg] a correction larger than this is implausible: rejected
     track_gate_sigmas: float = Field(3.0, ge=0)    # a correction beyond this many graph σ_pos of the frame is rejected (innovation gate); 0 = off
-    track_jacobian: Literal["render", "image"] = "render"  # gauss_newton: render (forward differences of renders, n + 1 renders per linearisation) | image (image gradient x the rendered depth's pixel flow, no extra render, then render's to converge at full resolution)
+    track_jacobian: Literal["render", "image"] = "render"  # gauss_newton: render (forward differences of renders, n + 1 renders per linearisation) | image (image gradient x the rendered depth's pixel flow, no extra render: tektite ring 10 tracked in 30 s instead of 62 s, ending 5 mm farther from the truth)
     track_abort_factor: float = Field(1.5, ge=0)   # gauss_newton: abandon (reject) a solve once its correction passes this × the largest one that can be accepted (max step, gate); 0 = off, else >= 1 (tektite ring 10: tracking 320 -> 189 s, no frame's outcome changed; 1.2 lost one accepted frame)
 
     # -- densification from depth where the map is empty

@@ -6,9 +6,12 @@ Two optimisers:
   covered pixels (direct image alignment, Baker & Matthews 2004 "Lucas-Kanade 20 Years On";
   as LSD-SLAM / DSO track), Huber IRLS weights. Jacobians (``jacobian``): ``render``, forward
   differences of renders (n + 1 renders per linearisation), or ``image``, the image gradient of
-  the render times the pixel flow of its rendered depth (``_image_jacobian``: no extra render),
-  finished with forward differences at full resolution (the image Jacobian's fixed point is not
-  the render's photometric optimum).
+  the render times the pixel flow of its rendered depth (``_image_jacobian``: no extra render).
+  On tektite's ring 10 (240x136, replayed) ``image`` tracked in 30 s against 62 s, accepting
+  as many frames, but its solves end 5 mm farther from the truth (mean, same frames): its fixed
+  point is not the render's photometric optimum (it leaves out what moving the camera does
+  besides the warp, and it has no rows at the edge of the covered pixels). Finishing each solve
+  with forward differences closed that to 0.8 mm but took 54 s.
   By default only x, y and yaw (about the vertical through the camera) are refined: roll
   and pitch are observable from gravity (the attitude filter) and z from the pressure sensor,
   so x/y/yaw are what navigation cannot observe (cf. the 4-DoF pose graph of VINS-Mono,
@@ -77,7 +80,7 @@ class TrackParams:
     min_coverage: float = 0.0         # fraction of the frame the map must cover at the initial pose
     abort_m: float = math.inf         # gauss_newton: abandon the solve once its correction passes this [m] ...
     abort_deg: float = math.inf       # ... or this [deg] (abort_bounds: a multiple of what can be accepted)
-    jacobian: str = "render"          # gauss_newton: render (forward differences of renders) | image (_image_jacobian, then render)
+    jacobian: str = "render"          # gauss_newton: render (forward differences of renders) | image (_image_jacobian)
 
 
 @dataclass(frozen=True)
@@ -333,6 +336,7 @@ def _image_jacobian(col: torch.Tensor, alpha: torch.Tensor, depth: torch.Tensor,
     return J.reshape(-1, len(axes)), mask
 
 
+@torch.no_grad()
 def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x0: np.ndarray,
               background: torch.Tensor, p: TrackParams, level: int, pix_w: torch.Tensor | None = None,
               local: "_LocalMap | None" = None):
@@ -341,9 +345,8 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     covariance of x, abandoned); x is None when fewer than min_pixels (full-resolution pixels) are
     covered; abandoned when a step took the correction beyond ``p.abort_m`` / ``p.abort_deg``.
     With ``p.jacobian == "image"`` the residuals are those of the pixels ``_image_jacobian`` is
-    defined at (covered, with covered neighbours) and each linearisation reuses the render of the
-    step that was accepted, until the solve converges (or no step lowers the cost); at full
-    resolution it then goes on with forward differences of renders to their convergence.
+    defined at (covered, with covered neighbours), and each linearisation reuses the render of the
+    step that was accepted.
 
     The covariance is the Laplace (Gauss-Newton) approximation of the last linearisation,
     σ̂² (JᵀWJ)⁻¹ with σ̂² = Σ w r² / (m − n), the IRLS estimate of a robust M-estimator's
@@ -412,18 +415,15 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
                 lam = max(lam / 10, 1e-7)
                 break
             lam *= 10
-        if step is not None:
-            x = x + step
-            cm, cd = _correction(x, p.dof)
-            if cm > p.abort_m or cd > p.abort_deg:
-                aborted = True
-                break
-        if step is None or float(np.linalg.norm(step)) < p.converged:
-            if not (image_j and level == 1):
-                break
-            # the image Jacobian's fixed point is not the photometric optimum (it leaves out what the render does
-            # besides the warp): finish on forward differences of renders, which converge to the render mode's
-            image_j, lam = False, 1e-3
+        if step is None:
+            break
+        x = x + step
+        cm, cd = _correction(x, p.dof)
+        if cm > p.abort_m or cd > p.abort_deg:
+            aborted = True
+            break
+        if float(np.linalg.norm(step)) < p.converged:
+            break
     # the accept test compares the initial and the final pose on the same pixels (covered at both): on
     # each pose's own pixels, a pose that slides the frame off the map onto its best-rendered part
     # "improved" (tektite: 7-11 deg corrections accepted at 20-30 % coverage)
