@@ -356,6 +356,18 @@ def test_gauss_newton_tracking_reports_a_covariance_that_grows_with_less_view(sc
     assert adam.cov_x is None and adam.dof == ""
 
 
+def test_image_jacobian_needs_gauss_newton():
+    from pydantic import ValidationError
+
+    from stages.splat.config import SplatSection
+
+    with pytest.raises(ValidationError, match="track_jacobian=image is gauss_newton's linearisation"):
+        SplatSection(track_jacobian="image", track_optimizer="adam")
+    with pytest.raises(ValidationError):
+        SplatSection(track_jacobian="analytic")
+    assert SplatSection(track_jacobian="image").track_jacobian == "image"
+
+
 def test_tracked_sigma_needs_gauss_newton():
     from pydantic import ValidationError
 

@@ -104,6 +104,9 @@ class SplatSection(Section):
         if self.sigma_3dgs == "tracked" and self.track_optimizer != "gauss_newton":
             raise ValueError("sigma_3dgs=tracked needs track_optimizer=gauss_newton (the covariance is its "
                              "Hessian; adam has none); use sigma_3dgs=fixed with adam")
+        if self.track_jacobian != "render" and self.track_optimizer != "gauss_newton":
+            raise ValueError(f"track_jacobian={self.track_jacobian} is gauss_newton's linearisation (adam takes the "
+                             "renderer's gradient); use track_optimizer=gauss_newton or track_jacobian=render")
         return self
 
 
