@@ -53,6 +53,9 @@ def sigma3dgs(sigma_rot_rad: float, sigma_trans_m: float) -> np.ndarray:
     return np.array([sigma_rot_rad] * 3 + [sigma_trans_m] * 3, np.float64)
 
 
+# the world axes that tracking's parameters x move along (stages.splat.track._pose), in x's order:
+# (camera-centre translation axes, axes of the rotation about the centre; yaw is about the world vertical)
+DOF_AXES = {"xy_yaw": ((0, 1), (2,)), "xyz_yaw": ((0, 1, 2), (2,)), "se3": ((0, 1, 2), (0, 1, 2))}
 # the parameters x of each tracking dof (stages.splat.track._pose): translation and rotation rows
 _DOF_T = {"xy_yaw": (0, 1), "xyz_yaw": (0, 1, 2), "se3": (0, 1, 2)}
 _DOF_R = {"xy_yaw": (2,), "xyz_yaw": (3,), "se3": (3, 4, 5)}
@@ -65,7 +68,7 @@ def tracked_to_graph_jacobian(dof: str, R_world_cam: np.ndarray) -> np.ndarray:
     if dof not in _DOF_T:
         raise ValueError(f"unknown tracking dof {dof!r} (xy_yaw | xyz_yaw | se3)")
     Rt = np.asarray(R_world_cam, np.float64).T
-    t_axes, r_axes = _DOF_T[dof], ((2,) if dof != "se3" else (0, 1, 2))   # yaw: about the world vertical
+    t_axes, r_axes = DOF_AXES[dof]
     A = np.zeros((6, len(t_axes) + len(r_axes)))
     for j, a in enumerate(t_axes):
         A[3:6, j] = Rt[:, a]

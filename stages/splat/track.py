@@ -59,6 +59,7 @@ import torch
 
 from stages.render import Camera, Gaussians, render, se3_exp
 
+from .bridge import DOF_AXES
 from .frames import downscale_camera, downscale_image
 from .losses import l1
 
@@ -324,8 +325,8 @@ def _image_jacobian(col: torch.Tensor, alpha: torch.Tensor, depth: torch.Tensor,
     z = depth[i, j] / alpha[i, j]
     Pc = torch.stack(((j + 0.5 - cam.cx) / cam.fx * z, (i + 0.5 - cam.cy) / cam.fy * z, z), -1)   # pixel centres
     R_cw = _pose(T_wc0, x, dof)[:3, :3]
-    axes = {"xy_yaw": [("t", 0), ("t", 1), ("r", 2)], "xyz_yaw": [("t", 0), ("t", 1), ("t", 2), ("r", 2)]}.get(
-        dof, [("t", 0), ("t", 1), ("t", 2), ("r", 0), ("r", 1), ("r", 2)])
+    t_axes, r_axes = DOF_AXES[dof]
+    axes = [("t", a) for a in t_axes] + [("r", a) for a in r_axes]
     J = torch.empty((len(i), 3, len(axes)), dtype=torch.float64)
     for k, (kind, ax) in enumerate(axes):
         e = torch.as_tensor(R_cw[:, ax], dtype=torch.float32)                 # R_cw e_ax
