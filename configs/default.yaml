@@ -200,7 +200,7 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   opacity_reset_every:    3000      # reset opacities to 0.01 every k mapping steps (3DGS opacity_reset_interval)
   opacity_reset_min_visits: 10.0    # ...only while each mapped frame is still sampled this often after it (3DGS: 10-30)
   sigma_3dgs_rot_rad:     0.01      # [rad] Σ_3DGS rotation std of a refined-pose prior
-  sigma_3dgs_m:           0.02      # [m] Σ_3DGS translation std of a refined-pose prior
+  sigma_3dgs_m:           0.02      # [m] Σ_3DGS translation std of a refined-pose prior (loop ATE at 0.01 / 0.02 / 0.05: tektite 0.161 / 0.169 / 0.192 m, demo 0.0285 / 0.0273 / 0.0255 m)
   sigma_3dgs:             fixed     # fixed (the σ's above for every prior, paper Eq. 1-2) | tracked (each prior's covariance from tracking's Hessian, scaled so a ring's median frame has the σ's above; tektite loop ATE 0.1531 vs 0.1569 m)
   reopt_factor:           2.0       # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
   reopt_sigma:            current   # σ_pos the rule compares: current (the latest solve's marginals) | initial (the graph's, before the loop; tektite: 0.1702 vs 0.1569 m)
