@@ -204,6 +204,10 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   sigma_3dgs:             fixed     # fixed (the σ's above for every prior, paper Eq. 1-2) | tracked (each prior's covariance from tracking's Hessian, scaled so a ring's median frame has the σ's above; tektite loop ATE 0.1531 vs 0.1569 m)
   reopt_factor:           2.0       # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
   reopt_sigma:            current   # σ_pos the rule compares: current (the latest solve's marginals) | initial (the graph's, before the loop; tektite: 0.1702 vs 0.1569 m)
+  reopt_odom_scale:       true      # each re-solve also estimates the odometry's horizontal scale (DVL scale-factor / sound-speed error; stages/splat/odom_scale.py)
+  odom_scale_sigma:       0.02      # [fraction] prior std of that scale about 1
+  odom_scale_range:       0.06      # [fraction] searched in [1 - r, 1 + r]
+  odom_scale_min_chi2:    3.84      # taken only if the likelihood-ratio statistic 2 (f(1) - f(s)) reaches this (chi2_1 95 %); else 1
   map_poses:              graph     # after a re-solve, map at: graph (the re-solved poses, every ring moved) | refined (tracked poses)
 
 evaluate_render:             # PSNR / SSIM / LPIPS of the final map

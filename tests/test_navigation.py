@@ -312,6 +312,35 @@ def test_pose_priors_and_warm_resolve(nav):
     np.testing.assert_allclose(s2.T_world_cam[:, :3, 3], s0.T_world_cam[:, :3, 3], atol=5e-3)
 
 
+def test_the_loop_resolve_estimates_the_odometry_scale_the_priors_imply(nav):
+    """stages.splat.odom_scale.solve_scaled, the loop's re-solve with splat.reopt_odom_scale: an
+    odometry 3 % long horizontally (a DVL left at the wrong sound speed), priors at the truth on
+    a third of the frames: the profile finds a scale near 1/1.03, and the solution is nearer the
+    truth than the one that drags each pose against the odometry; priors at the graph's own
+    solution leave the scale at 1."""
+    from stages.splat.odom_scale import scale_horizontal, solve_scaled
+
+    d, _, r = nav
+    T_long = scale_horizontal(r.T_odom_body, 1.03)
+    build = lambda T: PoseGraph(GraphSection(), T, r.rel_cov, T_BODY_CAM, detections(d))
+    est = build(T_long).solve().T_world_cam
+    idx = np.arange(0, len(est), 3)
+    sig = [0.005] * 3 + [0.01] * 3
+    truth = lambda pg: pg.add_pose_priors(idx, d.truth_T_world_cam[idx], sig)
+    sol, fit = solve_scaled(build, T_long, est, truth, True, 0.02, 0.06)
+    assert abs(fit.scale - 1 / 1.03) < 0.005, fit
+    assert fit.objective < fit.objective_at_1
+    sol1, none = solve_scaled(build, T_long, est, truth, False, 0.02, 0.06)
+    assert none is None
+    assert rmse(sol.T_world_cam, d.truth_T_world_cam) < 0.7 * rmse(sol1.T_world_cam, d.truth_T_world_cam)
+    assert np.isfinite(sol.sigma_pos_m).all()
+    own = lambda pg: pg.add_pose_priors(idx, est[idx], sig)
+    _, fit0 = solve_scaled(build, T_long, est, own, True, 0.02, 0.06, min_chi2=3.84)
+    assert abs(fit0.minimum - 1.0) < 0.003 and fit0.scale == 1.0, fit0
+    with pytest.raises(ValueError, match="the estimate 3"):
+        solve_scaled(build, T_long, est[:3], truth, False, 0.02, 0.06)
+
+
 def test_depth_and_gravity_factors_run_and_do_not_hurt(nav):
     d, att, r = nav
     base = PoseGraph(GraphSection(), r.T_odom_body, r.rel_cov, T_BODY_CAM, detections(d)).solve()

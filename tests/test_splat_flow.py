@@ -279,13 +279,14 @@ def test_the_resolve_weighs_each_prior_by_its_own_covariance(uninterrupted):
         R = prior_T[k, :3, :3]
         cov[k, :3, :3] = np.eye(3) * 1e-8
         cov[k, 3:, 3:] = R.T @ np.diag([1e-8, 1.0, 1e-8]) @ R           # world x: 0.1 mm, world y: 1 m
-    T, sig, _ = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov,
-                         SplatSection(sigma_3dgs="tracked"))
+    T, sig, _, fit = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov,
+                              SplatSection(sigma_3dgs="tracked", reopt_odom_scale=False))
+    assert fit is None
     d = T[idx, :3, 3] - est[idx, :3, 3]
     np.testing.assert_allclose(d[:, 0], 0.05, atol=1e-3)
     assert np.abs(d[:, 1]).max() < 0.2 * 0.05, d
-    Tf, _, _ = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov[:0],
-                        SplatSection(sigma_3dgs_m=1e-4))
+    Tf, _, _, _ = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov[:0],
+                           SplatSection(sigma_3dgs_m=1e-4, reopt_odom_scale=False))
     df = Tf[idx, :3, 3] - est[idx, :3, 3]
     np.testing.assert_allclose(df[:, :2], 0.05, atol=1e-3)
     with pytest.raises(StageError, match="2 pose priors but 0 covariances"):

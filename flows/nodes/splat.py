@@ -37,13 +37,14 @@ from flows.stage import stage
 from stages import ekf as ekf_alg
 from stages import evaluate_trajectory as ev_alg
 from stages.geometry import T_from_xyz_quat, matrix_to_quat_wxyz
-from stages.graph import GraphSection
+from stages.graph import GraphSection, PoseGraph
 from stages.splat import bridge
 from stages.splat.config import EvaluateRenderSection, RingsSection, SplatSection, UncertaintySection
 from stages.splat.frames import Frame
 from stages.splat.gaussians import GaussianMap, scene_extent
 from stages.splat.loop import inv, map_params, ring_iteration, seed_map
 from stages.splat.mapping import BetaWeighting, optimise
+from stages.splat.odom_scale import ScaleFit, solve_scaled
 from stages.splat.ply import to_ply_fields
 from stages.splat.rings import NOT_KEYFRAME, assign_rings, ring_table, rule_sigmas, should_resolve
 from stages.splat.uncertainty import BetaModel, BetaParams
@@ -313,7 +314,8 @@ def _progress_fn(p: Progress):
 # What the seed does not read: tracking, the 3DGS pose factors and the re-solve, the final pass. Changing
 # one (a Table II reopt run, splat.sigma_3dgs) reuses the seed; every other splat field keys it.
 SEED_UNREAD = ("reopt", "sigma_3dgs_rot_rad", "sigma_3dgs_m", "sigma_3dgs", "reopt_factor", "reopt_sigma", "map_poses",
-               "final_iterations_per_frame",
+               "final_iterations_per_frame", "reopt_odom_scale", "odom_scale_sigma", "odom_scale_range",
+               "odom_scale_min_chi2",
                *(f for f in SplatSection.model_fields if f.startswith("track_")))
 SEED_FIELDS = tuple(f for f in SplatSection.model_fields if f not in SEED_UNREAD)
 
@@ -432,7 +434,7 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
                                                      ring, cfg.reopt_sigma)
             solved = {"prior_index": st.prior_index, "prior_T": st.prior_T, "prior_cov": st.prior_cov,
                       "estimate": st.estimate,
-                      "sigma": st.sigma_pos, "cov": st.cov, "resolves": st.resolves, "resolved": False}
+                      "sigma": st.sigma_pos, "cov": st.cov, "resolves": st.resolves, "resolved": False, "scale": None}
 
             def resolve(tracks: dict) -> Optional[dict]:
                 acc = [f for f in new_frames if tracks[f.name].accepted]
@@ -447,7 +449,7 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
                         cfg.sigma_3dgs_rot_rad, cfg.sigma_3dgs_m)])
                 if not should_resolve(frontier_sigma, seed_sigma, cfg.reopt_factor):
                     return None
-                solved["estimate"], solved["sigma"], solved["cov"] = _resolve(
+                solved["estimate"], solved["sigma"], solved["cov"], solved["scale"] = _resolve(
                     graph_cfg, ingest, ekf, landmark, attitude, st.estimate, solved["prior_index"], solved["prior_T"],
                     solved["prior_cov"], cfg)
                 solved["resolves"] += 1
@@ -513,7 +515,8 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
             "added": res.added, "gaussians": st.gmap.num, "steps": res.report.steps,
             "mean_l1": round(res.report.mean_l1, 5), "cloned": res.report.cloned, "split": res.report.split,
             "pruned": res.report.pruned, "resolved": resolved, "frontier_sigma_pos_m": _r(frontier_sigma),
-            "seed_sigma_pos_m": _r(seed_sigma), "priors": int(len(prior_index)), **_beta_figures(weighting),
+            "seed_sigma_pos_m": _r(seed_sigma), "priors": int(len(prior_index)),
+            **(_scale_figures(solved["scale"], cfg) if resolved else {}), **_beta_figures(weighting),
             **({"beta_examples": examples} if examples else {}),
             "timings": {**{k: round(v, 3) for k, v in res.seconds.items()},
                         "track_per_frame_s": round(res.seconds["track_s"] / max(len(new_frames), 1), 4),
@@ -530,39 +533,57 @@ def _reopt(cfg: SplatSection) -> bool:
     return cfg.reopt and cfg.poses == "graph" and cfg.schedule == "incremental"
 
 
+def _scale_figures(fit: Optional[ScaleFit], cfg: SplatSection) -> dict:
+    """``odom_scale``: the odometry's horizontal scale of the last re-solve (1 = as the EKF had it)."""
+    if fit is None:
+        why = ("splat.reopt_odom_scale is off" if not cfg.reopt_odom_scale
+               else "no re-solve (reopt off, or no refined pose)")
+        return {"odom_scale": f"n/a ({why})"}
+    return {"odom_scale": round(fit.scale, 5), "odom_scale_minimum": round(fit.minimum, 5),
+            "odom_scale_chi2": round(fit.chi2, 3), "odom_scale_solves": fit.evaluations}
+
+
 def _r(x: float, nd: int = 5):
     return round(float(x), nd) if np.isfinite(x) else None
 
 
 def _resolve(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, landmark: Manifest, attitude: Manifest,
              estimate: np.ndarray, prior_index: np.ndarray, prior_T: np.ndarray, prior_cov: np.ndarray,
-             cfg: SplatSection) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             cfg: SplatSection) -> tuple[np.ndarray, np.ndarray, np.ndarray, Optional[ScaleFit]]:
     """The graph rebuilt from its artifacts, every 3DGS prior so far (Σ_3DGS, paper Eq. 1-2; with
     ``splat.sigma_3dgs: tracked`` each its own covariance ``prior_cov``), warm-started from
-    ``estimate``, solved with marginals."""
-    import gtsam
-    from gtsam.symbol_shorthand import L, X
+    ``estimate``, solved with marginals. With ``splat.reopt_odom_scale`` the odometry's horizontal
+    scale is estimated first (profile likelihood, stages/splat/odom_scale.py) and the graph is
+    solved at it; the fit is returned (None without)."""
+    from flows.nodes.navigation import _poses, build_pose_graph
 
-    from flows.nodes.navigation import build_pose_graph
-
-    pg, _ = build_pose_graph(graph_cfg, ingest, ekf, landmark, attitude)
-    if pg.N != len(estimate):
-        raise StageError(f"splat: the graph has {pg.N} poses, the loop state {len(estimate)}; the graph artifact "
+    pg1, odo = build_pose_graph(graph_cfg, ingest, ekf, landmark, attitude)
+    if pg1.N != len(estimate):
+        raise StageError(f"splat: the graph has {pg1.N} poses, the loop state {len(estimate)}; the graph artifact "
                          "changed under the loop (recompute from the rings stage)")
-    if cfg.sigma_3dgs == "tracked":
-        if len(prior_cov) != len(prior_index):
-            raise StageError(f"splat: {len(prior_index)} pose priors but {len(prior_cov)} covariances in the loop "
-                             "state; it was written with splat.sigma_3dgs: fixed (recompute from the rings stage)")
-        pg.add_pose_priors(prior_index, prior_T, covariances=prior_cov)
-    else:
-        pg.add_pose_priors(prior_index, prior_T, bridge.sigma3dgs(cfg.sigma_3dgs_rot_rad, cfg.sigma_3dgs_m))
-    v = gtsam.Values()
-    for i in range(pg.N):
-        v.insert(X(i), gtsam.Pose3(np.asarray(estimate[i], np.float64)))
-    v.insert(L(0), gtsam.Pose3())
-    pg.estimate = v
-    sol = pg.solve(warm_start=True, marginals=True)
-    return sol.T_world_cam, sol.sigma_pos_m, sol.cov
+    if cfg.sigma_3dgs == "tracked" and len(prior_cov) != len(prior_index):
+        raise StageError(f"splat: {len(prior_index)} pose priors but {len(prior_cov)} covariances in the loop "
+                         "state; it was written with splat.sigma_3dgs: fixed (recompute from the rings stage)")
+    rel = np.stack(odo["rel_cov_6x6"].map(lambda c: np.asarray(c, float).reshape(6, 6)))
+    seg = odo["imu_segment"].to_numpy(int) if "imu_segment" in odo.columns else None
+
+    def add_priors(pg: PoseGraph) -> None:
+        if cfg.sigma_3dgs == "tracked":
+            pg.add_pose_priors(prior_index, prior_T, covariances=prior_cov)
+        else:
+            pg.add_pose_priors(prior_index, prior_T, bridge.sigma3dgs(cfg.sigma_3dgs_rot_rad, cfg.sigma_3dgs_m))
+
+    # each graph from the inputs build_pose_graph read, its odometry's horizontal scale the trial's
+    sol, fit = solve_scaled(lambda T: PoseGraph(graph_cfg, T, rel, pg1.T_body_cam, pg1.det, pg1.depth_m,
+                                                pg1.up_in_body, pg1.stamp_s, seg),
+                            _poses(odo), estimate, add_priors, cfg.reopt_odom_scale, cfg.odom_scale_sigma,
+                            cfg.odom_scale_range, cfg.odom_scale_min_chi2)
+    if fit is not None:
+        logger.info("splat: odometry horizontal scale %.5f (profile minimum %.5f, χ² %.2f against 1, %s; "
+                    "%d graph solves)", fit.scale, fit.minimum, fit.chi2,
+                    "taken" if fit.scale != 1.0 or fit.minimum == 1.0 else
+                    f"below splat.odom_scale_min_chi2 {cfg.odom_scale_min_chi2:g}, kept 1", fit.evaluations)
+    return sol.T_world_cam, sol.sigma_pos_m, sol.cov, fit
 
 
 # -- splat (final pass) -------------------------------------------------------------------------
@@ -600,10 +621,10 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
     formats.write_ply(out / "map.ply", to_ply_fields(st.gmap.arrays()))
     # the loop's trajectory: with reopt, one last solve of the graph with every 3DGS prior (paper
     # Eq. 1-2); without, the poses the map is built with
-    estimate, sigma = st.estimate, st.sigma_pos
+    estimate, sigma, scale_fit = st.estimate, st.sigma_pos, None
     if _reopt(cfg) and len(st.prior_index):
-        estimate, sigma, _ = _resolve(graph_cfg, ingest, ekf, landmark, attitude, st.estimate, st.prior_index,
-                                      st.prior_T, st.prior_cov, cfg)
+        estimate, sigma, _, scale_fit = _resolve(graph_cfg, ingest, ekf, landmark, attitude, st.estimate,
+                                                 st.prior_index, st.prior_T, st.prior_cov, cfg)
     T_loop = estimate if _reopt(cfg) else T_final
     stamps = poses["stamp_s"].to_numpy(float)
     base = {"stamp_s": poses["stamp_s"], "name": poses["name"], "status": poses["status"], "ring": poses["ring"],
@@ -623,7 +644,7 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
             "mean_correction_m": _r(acc["correction_m"].mean()) if len(acc) else None,
             "mean_correction_deg": _r(acc["correction_deg"].mean(), 4) if len(acc) else None,
             "gaussians": st.gmap.num, "final_steps": rep.steps, "final_mean_l1": _r(rep.mean_l1),
-            "priors": int(len(st.prior_index)), "schedule": cfg.schedule, "reopt": _reopt(cfg), "poses": cfg.poses,
+            "priors": int(len(st.prior_index)), **_scale_figures(scale_fit, cfg), "schedule": cfg.schedule, "reopt": _reopt(cfg), "poses": cfg.poses,
             "init": cfg.init, "per_ring": ring_figures,
             "uncertainty": (features.figures.get("source") if features is not None and st.beta is not None
                             else (beta_off or "n/a (no features)")), **_beta_figures(weighting)}

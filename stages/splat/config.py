@@ -93,6 +93,10 @@ class SplatSection(Section):
     sigma_3dgs: Literal["fixed", "tracked"] = "fixed"  # fixed = the σ's above for every prior (paper Eq. 1-2) | tracked = each prior's own covariance from tracking's Gauss-Newton Hessian, scaled so a ring's median frame has the σ's above (gauss_newton only; stages/splat/bridge.py)
     reopt_factor: float = Field(2.0, gt=0)         # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
     reopt_sigma: Literal["current", "initial"] = "current"  # the σ_pos the rule compares: current = the latest solve's marginals (the priors shrink the seed's) | initial = the graph's before the loop
+    reopt_odom_scale: bool = True                  # each re-solve also estimates the odometry's horizontal scale (a DVL's scale-factor / sound-speed error; stages/splat/odom_scale.py)
+    odom_scale_sigma: float = Field(0.02, gt=0)    # [fraction] prior std of that scale about 1 (DVL datasheet ±0.4 % + a sound-speed error up to ~3 %)
+    odom_scale_range: float = Field(0.06, gt=0, lt=0.5)  # [fraction] the scale is searched in [1 − r, 1 + r]
+    odom_scale_min_chi2: float = Field(3.84, ge=0)  # take the scale only if the likelihood-ratio statistic 2 (f(1) − f(s)) reaches this (χ²₁: 3.84 = 95 %)
     map_poses: Literal["refined", "graph"] = "graph"  # after a re-solve, map a ring at: graph = the re-solved graph's poses, every ring's frames moved with them (demo-hard: loop ATE 0.1274 vs 0.1327 m, held-out PSNR 27.51 vs 26.71 dB) | refined = its tracked poses
 
 

@@ -1,0 +1,117 @@
+"""The odometry's horizontal scale, estimated in the loop's re-solve.
+
+A DVL's velocities carry a scale-factor error: its datasheet accuracy (Teledyne RDI Pathfinder
+±0.4 %) plus, for a piston-transducer DVL, the error of the sound speed it assumes (a fixed
+1500 m/s in 28 °C sea water is 2.7 % off; Medwin 1975). The EKF integrates them, so its horizontal
+odometry is too long or too short by that fraction, and the tag (seen only near the centre of a
+survey) does not observe it: the graph's error then grows linearly with the distance from the
+tag (tektite at 240×136: a Sim(3) fit to truth has scale 0.975 and ATE 0.077 m, the SE(3) fit
+0.188 m). Refined poses do observe it: tracking against a map built from metric depth measures
+metric baselines. DVL-aided navigation estimates this scale factor online (Kinsey & Whitcomb
+2007, "In situ alignment calibration of attitude and Doppler sensors for precision underwater
+vehicle navigation", IEEE J. Oceanic Eng. 32(2)); here it is one scalar s of the re-solve.
+
+    T_odom_body(s): every horizontal odometry displacement multiplied by s (z, from pressure, kept)
+
+and s is the maximum of the profile likelihood: the graph with every 3DGS prior is solved at
+each trial s, and s minimises (GTSAM's error = ½ Σ whitened², so the same units)
+
+    f(s) = graph.error(solution(s)) + ½ ((s − 1) / σ_s)²
+
+over [1 − r, 1 + r], with Brent's bounded search (scipy.optimize.minimize_scalar). The prior
+σ_s keeps s near 1 when the priors say little about it, and s is taken only when the
+likelihood-ratio statistic 2 (f(1) − f(s)) passes a χ²₁ threshold (Wilks 1938; 3.84 = 95 %):
+on the demo (no DVL scale error) 12 priors put the minimum at 0.996 with a statistic of 1.4,
+and taking it moved the loop's ATE from 0.0273 to 0.0320 m.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from stages.graph import GraphSolution, PoseGraph
+
+
+def scale_horizontal(T_odom_body: np.ndarray, s: float) -> np.ndarray:
+    """[N, 4, 4] odometry poses with every horizontal displacement from the first pose times s
+    (odom frame z up: x, y scale, z and the rotations do not). The centre does not matter: the
+    graph's tag anchor absorbs a translation of the odometry frame."""
+    T = np.array(T_odom_body, np.float64, copy=True)
+    if len(T):
+        p0 = T[0, :2, 3].copy()
+        T[:, :2, 3] = p0 + s * (T[:, :2, 3] - p0)
+    return T
+
+
+@dataclass(frozen=True)
+class ScaleFit:
+    scale: float            # the scale taken: the profile's minimum if significant, else 1
+    minimum: float          # s at the profile's minimum
+    objective: float        # f there
+    objective_at_1: float   # f(1): the graph without the scale
+    evaluations: int        # graph solves the search took
+
+    @property
+    def chi2(self) -> float:
+        """The likelihood-ratio statistic 2 (f(1) − f(minimum)) (GTSAM's error is ½ χ²)."""
+        return 2.0 * (self.objective_at_1 - self.objective)
+
+
+def profile_scale(error_at: Callable[[float], float], sigma: float, half_range: float,
+                  min_chi2: float = 0.0, xatol: float = 1e-4) -> ScaleFit:
+    """Minimise f(s) = error_at(s) + ½((s − 1)/sigma)² over [1 − half_range, 1 + half_range];
+    the minimum is taken when 2 (f(1) − f(min)) >= ``min_chi2``, else the scale stays 1.
+    ``error_at(s)``: the solved graph's error at scale s (deterministic: warm-started from the
+    same estimate every time, so the search depends only on its inputs)."""
+    from scipy.optimize import minimize_scalar
+
+    if not (sigma > 0 and 0 < half_range < 1):
+        raise ValueError(f"profile_scale: sigma {sigma} must be > 0 and half_range {half_range} in (0, 1)")
+    seen: dict[float, float] = {}
+
+    def f(s: float) -> float:
+        s = float(s)
+        if s not in seen:
+            seen[s] = float(error_at(s)) + 0.5 * ((s - 1.0) / sigma) ** 2
+        return seen[s]
+
+    f1 = f(1.0)
+    r = minimize_scalar(f, bounds=(1.0 - half_range, 1.0 + half_range), method="bounded",
+                        options={"xatol": xatol})
+    s_best, f_best = float(r.x), f(float(r.x))
+    if f1 <= f_best:          # the search's bracket missed a minimum at 1 (flat profile): keep the graph
+        s_best, f_best = 1.0, f1
+    taken = s_best if 2.0 * (f1 - f_best) >= min_chi2 else 1.0
+    return ScaleFit(taken, s_best, f_best, f1, len(seen))
+
+
+def solve_scaled(build: Callable[[np.ndarray], "PoseGraph"], T_odom_body: np.ndarray, estimate: np.ndarray,
+                 add_priors: Callable[["PoseGraph"], None], estimate_scale: bool, sigma: float,
+                 half_range: float, min_chi2: float = 0.0) -> tuple["GraphSolution", ScaleFit | None]:
+    """The pose graph with the loop's priors solved warm from ``estimate`` [N, 4, 4]
+    (T_world_cam), with marginals; with ``estimate_scale`` at the profile's odometry scale
+    (:func:`profile_scale`, each trial a fresh graph, ``build(scale_horizontal(T_odom_body, s))``,
+    solved from the same ``estimate``). ``add_priors(pg)`` adds the priors to a fresh graph."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    def graph_at(s: float):
+        pg = build(scale_horizontal(T_odom_body, s))
+        if pg.N != len(estimate):
+            raise ValueError(f"solve_scaled: the graph has {pg.N} poses, the estimate {len(estimate)}")
+        add_priors(pg)
+        v = gtsam.Values()
+        for i in range(pg.N):
+            v.insert(X(i), gtsam.Pose3(np.asarray(estimate[i], np.float64)))
+        v.insert(L(0), gtsam.Pose3())
+        pg.estimate = v
+        return pg
+
+    fit = None
+    if estimate_scale:
+        fit = profile_scale(lambda k: graph_at(k).solve(warm_start=True, marginals=False).error_final,
+                            sigma, half_range, min_chi2)
+    return graph_at(fit.scale if fit else 1.0).solve(warm_start=True, marginals=True), fit
