@@ -15,6 +15,10 @@ Artifacts:
   graph re-solved with every 3DGS prior when ``reopt``, else the map's poses; with sigma_pos_m),
   ``trajectory_map.parquet`` + ``.tum`` (the poses the map is built and rendered with: refined where
   tracking was accepted, the graph's elsewhere), ``ate.parquet``.
+  With ``splat.reopt_odom_scale`` each re-solve (a ring's, the final one) also estimates the
+  odometry's horizontal scale: figures ``odom_scale`` (taken), ``odom_scale_minimum``,
+  ``odom_scale_chi2`` (its likelihood-ratio statistic against 1), ``odom_scale_solves``. It is
+  recomputed from the priors at every re-solve, so it needs no state of its own.
 
 Each ring iteration is keyed on the previous ring's artifact, the rings artifact, the
 upstream artifacts and the config, and it rebuilds everything it needs (the map, the
