@@ -569,7 +569,6 @@ def _resolve(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, landmark:
         raise StageError(f"splat: {len(prior_index)} pose priors but {len(prior_cov)} covariances in the loop "
                          "state; it was written with splat.sigma_3dgs: fixed (recompute from the rings stage)")
     rel = np.stack(odo["rel_cov_6x6"].map(lambda c: np.asarray(c, float).reshape(6, 6)))
-    seg = odo["imu_segment"].to_numpy(int) if "imu_segment" in odo.columns else None
 
     def add_priors(pg: PoseGraph) -> None:
         if cfg.sigma_3dgs == "tracked":
@@ -579,13 +578,13 @@ def _resolve(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, landmark:
 
     # each graph from the inputs build_pose_graph read, its odometry's horizontal scale the trial's
     sol, fit = solve_scaled(lambda T: PoseGraph(graph_cfg, T, rel, pg1.T_body_cam, pg1.det, pg1.depth_m,
-                                                pg1.up_in_body, pg1.stamp_s, seg),
+                                                pg1.up_in_body, pg1.stamp_s, pg1.segment),
                             _poses(odo), estimate, add_priors, cfg.reopt_odom_scale, cfg.odom_scale_sigma,
                             cfg.odom_scale_range, cfg.odom_scale_min_chi2)
     if fit is not None:
         logger.info("splat: odometry horizontal scale %.5f (profile minimum %.5f, χ² %.2f against 1, %s; "
                     "%d graph solves)", fit.scale, fit.minimum, fit.chi2,
-                    "taken" if fit.scale != 1.0 or fit.minimum == 1.0 else
+                    "taken" if fit.scale == fit.minimum else
                     f"below splat.odom_scale_min_chi2 {cfg.odom_scale_min_chi2:g}, kept 1", fit.evaluations)
     return sol.T_world_cam, sol.sigma_pos_m, sol.cov, fit
 
