@@ -208,10 +208,6 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   odom_scale_sigma:       0.02      # [fraction] prior std of that scale about 1
   odom_scale_range:       0.06      # [fraction] searched in [1 - r, 1 + r]
   odom_scale_min_chi2:    3.84      # taken only if the likelihood-ratio statistic 2 (f(1) - f(s)) reaches this (chi2_1 95 %); else 1
-  reopt_prior_variance:   false     # each re-solve also estimates one factor of the priors' sigmas from their residuals (variance component estimation; stages/splat/prior_variance.py)
-  prior_variance_bound:   4.0       # that factor kept in [1/b, b]
-  prior_variance_min_redundancy: 5.0  # kept 1 while the priors' redundancy is below this
-  prior_variance_iterations: 5      # re-solves at most for its fixed point
   map_poses:              graph     # after a re-solve, map at: graph (the re-solved poses, every ring moved) | refined (tracked poses)
 
 evaluate_render:             # PSNR / SSIM / LPIPS of the final map

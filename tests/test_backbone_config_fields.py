@@ -82,8 +82,7 @@ def test_the_loop_s_factor_and_tracking_knobs_do_not_key_the_seed():
     for change in ({"reopt": False}, {"sigma_3dgs": "tracked"}, {"sigma_3dgs_m": 0.05}, {"reopt_sigma": "initial"},
                    {"map_poses": "refined"}, {"track_min_coverage": 0.25}, {"final_iterations_per_frame": 1},
                    {"reopt_odom_scale": False}, {"odom_scale_sigma": 0.01}, {"odom_scale_range": 0.1},
-                   {"odom_scale_min_chi2": 0.0}, {"reopt_prior_variance": True}, {"prior_variance_bound": 2.0},
-                   {"prior_variance_min_redundancy": 1.0}, {"prior_variance_iterations": 1}):
+                   {"odom_scale_min_chi2": 0.0}):
         assert splat_seed.key(base.model_copy(update=change), {}) == k, change
     for change in ({"schedule": "batch"}, {"init": "sfm"}, {"poses": "reference"}, {"voxel_m": 0.03}, {"seed": 1},
                    {"max_gaussians": 5000}, {"map_min_iterations": 50}, {"lr_means": 1e-4}):

@@ -341,49 +341,6 @@ def test_the_loop_resolve_estimates_the_odometry_scale_the_priors_imply(nav):
         solve_scaled(build, T_long, est[:3], truth, False, 0.02, 0.06)
 
 
-def test_the_loop_resolve_estimates_the_priors_real_noise(nav):
-    """stages.splat.prior_variance with the real pose graph (splat.reopt_prior_variance): priors on
-    a third of the frames, x, y and yaw perturbed by 3× the σ's they are given (z, roll, pitch at
-    the truth): κ comes out near 3 and the κ-weighted solution is nearer the truth than the one
-    that believes the σ's; priors with the noise they claim keep κ near 1."""
-    from stages.splat.bridge import sigma3dgs
-    from stages.splat.prior_variance import estimate_prior_variance, refined_directions
-
-    d, _, r = nav
-    build = lambda: PoseGraph(GraphSection(), r.T_odom_body, r.rel_cov, T_BODY_CAM, detections(d))
-    est = build().solve().T_world_cam
-    idx = np.arange(0, len(est), 3)
-    rng = np.random.default_rng(7)
-    C = np.broadcast_to(np.diag(sigma3dgs(0.01, 0.02) ** 2), (len(idx), 6, 6)).copy()
-
-    def priors(factor):
-        T = d.truth_T_world_cam[idx].copy()
-        e = rng.normal(0, 1, (len(idx), 3)) * factor * np.array([0.02, 0.02, 0.01])
-        c, s = np.cos(e[:, 2]), np.sin(e[:, 2])
-        Rz = np.zeros((len(idx), 3, 3))
-        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
-        T[:, :3, :3] = Rz @ T[:, :3, :3]
-        T[:, :2, 3] += e[:, :2]
-        return T
-
-    def solve_at(T):
-        def solve(Ck):
-            pg = build()
-            pg.solve()
-            pg.add_pose_priors(idx, T, covariances=Ck)
-            return pg.solve(warm_start=True, marginals=True)
-        return solve
-
-    for factor, lo, hi in ((3.0, 2.4, 3.6), (1.0, 0.8, 1.2)):
-        T = priors(factor)
-        A = refined_directions("xy_yaw", T[:, :3, :3])
-        sol, fit = estimate_prior_variance(solve_at(T), idx, T, C, A, 4.0, 5.0, 8)
-        assert fit.converged and lo < fit.factor < hi, (factor, fit)
-        if factor == 3.0:
-            believed = solve_at(T)(C)
-            assert rmse(sol.T_world_cam, d.truth_T_world_cam) < rmse(believed.T_world_cam, d.truth_T_world_cam)
-
-
 def test_depth_and_gravity_factors_run_and_do_not_hurt(nav):
     d, att, r = nav
     base = PoseGraph(GraphSection(), r.T_odom_body, r.rel_cov, T_BODY_CAM, detections(d)).solve()

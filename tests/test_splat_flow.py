@@ -279,27 +279,16 @@ def test_the_resolve_weighs_each_prior_by_its_own_covariance(uninterrupted):
         R = prior_T[k, :3, :3]
         cov[k, :3, :3] = np.eye(3) * 1e-8
         cov[k, 3:, 3:] = R.T @ np.diag([1e-8, 1.0, 1e-8]) @ R           # world x: 0.1 mm, world y: 1 m
-    T, sig, _, fit, _ = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov,
+    T, sig, _, fit = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov,
                               SplatSection(sigma_3dgs="tracked", reopt_odom_scale=False))
     assert fit is None
     d = T[idx, :3, 3] - est[idx, :3, 3]
     np.testing.assert_allclose(d[:, 0], 0.05, atol=1e-3)
     assert np.abs(d[:, 1]).max() < 0.2 * 0.05, d
-    Tf, _, _, _, _ = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov[:0],
+    Tf, _, _, _ = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov[:0],
                            SplatSection(sigma_3dgs_m=1e-4, reopt_odom_scale=False))
     df = Tf[idx, :3, 3] - est[idx, :3, 3]
     np.testing.assert_allclose(df[:, :2], 0.05, atol=1e-3)
-    # splat.reopt_prior_variance: two priors are too few to measure their own noise, so κ stays 1
-    # and the solution is the one above; the figures say why
-    from flows.nodes.splat import _variance_figures
-    vcfg = SplatSection(sigma_3dgs="tracked", reopt_odom_scale=False, reopt_prior_variance=True)
-    Tv, _, _, _, var = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov,
-                                vcfg)
-    assert var.factor == 1.0 and "too few priors" in var.why, var
-    np.testing.assert_allclose(Tv[:, :3, 3], T[:, :3, 3], atol=1e-6)
-    f = _variance_figures(var, vcfg)
-    assert f["prior_sigma_factor"] == 1.0 and "too few priors" in f["prior_variance_note"]
-    assert "off" in _variance_figures(None, SplatSection())["prior_sigma_factor"]
     with pytest.raises(StageError, match="2 pose priors but 0 covariances"):
         _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov[:0],
                  SplatSection(sigma_3dgs="tracked"))

@@ -30,7 +30,7 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 import numpy as np
 import pandas as pd
@@ -42,14 +42,13 @@ from stages import ekf as ekf_alg
 from stages import evaluate_trajectory as ev_alg
 from stages.geometry import T_from_xyz_quat, matrix_to_quat_wxyz
 from stages.graph import GraphSection, PoseGraph
-from stages.splat import bridge, prior_variance
+from stages.splat import bridge
 from stages.splat.config import EvaluateRenderSection, RingsSection, SplatSection, UncertaintySection
 from stages.splat.frames import Frame
 from stages.splat.gaussians import GaussianMap, scene_extent
 from stages.splat.loop import inv, map_params, ring_iteration, seed_map
 from stages.splat.mapping import BetaWeighting, optimise
 from stages.splat.odom_scale import ScaleFit, solve_scaled
-from stages.splat.prior_variance import VarianceFit
 from stages.splat.ply import to_ply_fields
 from stages.splat.rings import NOT_KEYFRAME, assign_rings, ring_table, rule_sigmas, should_resolve
 from stages.splat.uncertainty import BetaModel, BetaParams
@@ -320,8 +319,7 @@ def _progress_fn(p: Progress):
 # one (a Table II reopt run, splat.sigma_3dgs) reuses the seed; every other splat field keys it.
 SEED_UNREAD = ("reopt", "sigma_3dgs_rot_rad", "sigma_3dgs_m", "sigma_3dgs", "reopt_factor", "reopt_sigma", "map_poses",
                "final_iterations_per_frame", "reopt_odom_scale", "odom_scale_sigma", "odom_scale_range",
-               "odom_scale_min_chi2", "reopt_prior_variance", "prior_variance_bound", "prior_variance_min_redundancy",
-               "prior_variance_iterations",
+               "odom_scale_min_chi2",
                *(f for f in SplatSection.model_fields if f.startswith("track_")))
 SEED_FIELDS = tuple(f for f in SplatSection.model_fields if f not in SEED_UNREAD)
 
@@ -440,8 +438,7 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
                                                      ring, cfg.reopt_sigma)
             solved = {"prior_index": st.prior_index, "prior_T": st.prior_T, "prior_cov": st.prior_cov,
                       "estimate": st.estimate,
-                      "sigma": st.sigma_pos, "cov": st.cov, "resolves": st.resolves, "resolved": False, "scale": None,
-                      "variance": None}
+                      "sigma": st.sigma_pos, "cov": st.cov, "resolves": st.resolves, "resolved": False, "scale": None}
 
             def resolve(tracks: dict) -> Optional[dict]:
                 acc = [f for f in new_frames if tracks[f.name].accepted]
@@ -456,8 +453,7 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
                         cfg.sigma_3dgs_rot_rad, cfg.sigma_3dgs_m)])
                 if not should_resolve(frontier_sigma, seed_sigma, cfg.reopt_factor):
                     return None
-                (solved["estimate"], solved["sigma"], solved["cov"], solved["scale"],
-                 solved["variance"]) = _resolve(
+                solved["estimate"], solved["sigma"], solved["cov"], solved["scale"] = _resolve(
                     graph_cfg, ingest, ekf, landmark, attitude, st.estimate, solved["prior_index"], solved["prior_T"],
                     solved["prior_cov"], cfg)
                 solved["resolves"] += 1
@@ -524,8 +520,7 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
             "mean_l1": round(res.report.mean_l1, 5), "cloned": res.report.cloned, "split": res.report.split,
             "pruned": res.report.pruned, "resolved": resolved, "frontier_sigma_pos_m": _r(frontier_sigma),
             "seed_sigma_pos_m": _r(seed_sigma), "priors": int(len(prior_index)),
-            **(_scale_figures(solved["scale"], cfg) if resolved else {}),
-            **(_variance_figures(solved["variance"], cfg) if resolved else {}), **_beta_figures(weighting),
+            **(_scale_figures(solved["scale"], cfg) if resolved else {}), **_beta_figures(weighting),
             **({"beta_examples": examples} if examples else {}),
             "timings": {**{k: round(v, 3) for k, v in res.seconds.items()},
                         "track_per_frame_s": round(res.seconds["track_s"] / max(len(new_frames), 1), 4),
@@ -552,18 +547,6 @@ def _scale_figures(fit: Optional[ScaleFit], cfg: SplatSection) -> dict:
             "odom_scale_chi2": round(fit.chi2, 3), "odom_scale_solves": fit.evaluations}
 
 
-def _variance_figures(fit: Optional[VarianceFit], cfg: SplatSection) -> dict:
-    """``prior_sigma_factor``: κ, the 3DGS priors' σ's of the last re-solve over the configured ones."""
-    if fit is None:
-        why = ("splat.reopt_prior_variance is off" if not cfg.reopt_prior_variance
-               else "no re-solve (reopt off, or no refined pose)")
-        return {"prior_sigma_factor": f"n/a ({why})"}
-    return {"prior_sigma_factor": round(fit.factor, 4), "prior_sigma_m": round(fit.factor * cfg.sigma_3dgs_m, 5),
-            "prior_chi2": round(fit.chi2, 2), "prior_redundancy": round(fit.redundancy, 2),
-            "prior_variance_solves": fit.iterations, "prior_variance_converged": fit.converged,
-            **({"prior_variance_note": fit.why} if fit.why else {})}
-
-
 def _r(x: float, nd: int = 5):
     return round(float(x), nd) if np.isfinite(x) else None
 
@@ -587,57 +570,23 @@ def _resolve(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, landmark:
                          "state; it was written with splat.sigma_3dgs: fixed (recompute from the rings stage)")
     rel = np.stack(odo["rel_cov_6x6"].map(lambda c: np.asarray(c, float).reshape(6, 6)))
 
-    def add_priors(cov: Optional[np.ndarray]) -> Callable[[PoseGraph], None]:
-        def add(pg: PoseGraph) -> None:
-            if cov is not None:
-                pg.add_pose_priors(prior_index, prior_T, covariances=cov)
-            else:
-                pg.add_pose_priors(prior_index, prior_T, bridge.sigma3dgs(cfg.sigma_3dgs_rot_rad, cfg.sigma_3dgs_m))
-        return add
+    def add_priors(pg: PoseGraph) -> None:
+        if cfg.sigma_3dgs == "tracked":
+            pg.add_pose_priors(prior_index, prior_T, covariances=prior_cov)
+        else:
+            pg.add_pose_priors(prior_index, prior_T, bridge.sigma3dgs(cfg.sigma_3dgs_rot_rad, cfg.sigma_3dgs_m))
 
     # each graph from the inputs build_pose_graph read, its odometry's horizontal scale the trial's
-    def solve_with(cov: Optional[np.ndarray]):
-        return solve_scaled(lambda T: PoseGraph(graph_cfg, T, rel, pg1.T_body_cam, pg1.det, pg1.depth_m,
+    sol, fit = solve_scaled(lambda T: PoseGraph(graph_cfg, T, rel, pg1.T_body_cam, pg1.det, pg1.depth_m,
                                                 pg1.up_in_body, pg1.stamp_s, pg1.segment),
-                            _poses(odo), estimate, add_priors(cov), cfg.reopt_odom_scale, cfg.odom_scale_sigma,
+                            _poses(odo), estimate, add_priors, cfg.reopt_odom_scale, cfg.odom_scale_sigma,
                             cfg.odom_scale_range, cfg.odom_scale_min_chi2)
-
-    cov0 = prior_cov if cfg.sigma_3dgs == "tracked" else None
-    var = None
-    if cfg.reopt_prior_variance:
-        # Σ_3DGS's size from the priors' residuals (stages/splat/prior_variance.py); each trial
-        # profiles the odometry scale again at its covariances
-        fits: list = []
-
-        def solve_at(C: np.ndarray):
-            sol, f = solve_with(C)
-            fits.append(f)
-            return sol
-
-        C = (np.asarray(prior_cov, np.float64) if cov0 is not None else
-             np.broadcast_to(np.diag(bridge.sigma3dgs(cfg.sigma_3dgs_rot_rad, cfg.sigma_3dgs_m) ** 2),
-                             (len(prior_index), 6, 6)).copy())
-        A = prior_variance.refined_directions(_refined_dof(cfg), np.asarray(prior_T)[:, :3, :3])
-        sol, var = prior_variance.estimate_prior_variance(
-            solve_at, prior_index, prior_T, C, A, cfg.prior_variance_bound, cfg.prior_variance_min_redundancy,
-            cfg.prior_variance_iterations)
-        fit = fits[-1]
-        logger.info("splat: 3DGS prior σ's × %.4g (χ² %.1f on redundancy %.1f, %d solves%s%s)", var.factor, var.chi2,
-                    var.redundancy, var.iterations, "" if var.converged else ", not converged",
-                    f"; {var.why}" if var.why else "")
-    else:
-        sol, fit = solve_with(cov0)
     if fit is not None:
         logger.info("splat: odometry horizontal scale %.5f (profile minimum %.5f, χ² %.2f against 1, %s; "
                     "%d graph solves)", fit.scale, fit.minimum, fit.chi2,
                     "taken" if fit.scale == fit.minimum else
                     f"below splat.odom_scale_min_chi2 {cfg.odom_scale_min_chi2:g}, kept 1", fit.evaluations)
-    return sol.T_world_cam, sol.sigma_pos_m, sol.cov, fit, var
-
-
-def _refined_dof(cfg: SplatSection) -> str:
-    """The directions tracking refines: ``track_dof`` (gauss_newton), all six (adam's se(3) delta)."""
-    return cfg.track_dof if cfg.track_optimizer == "gauss_newton" else "se3"
+    return sol.T_world_cam, sol.sigma_pos_m, sol.cov, fit
 
 
 # -- splat (final pass) -------------------------------------------------------------------------
@@ -675,9 +624,9 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
     formats.write_ply(out / "map.ply", to_ply_fields(st.gmap.arrays()))
     # the loop's trajectory: with reopt, one last solve of the graph with every 3DGS prior (paper
     # Eq. 1-2); without, the poses the map is built with
-    estimate, sigma, scale_fit, var_fit = st.estimate, st.sigma_pos, None, None
+    estimate, sigma, scale_fit = st.estimate, st.sigma_pos, None
     if _reopt(cfg) and len(st.prior_index):
-        estimate, sigma, _, scale_fit, var_fit = _resolve(graph_cfg, ingest, ekf, landmark, attitude, st.estimate,
+        estimate, sigma, _, scale_fit = _resolve(graph_cfg, ingest, ekf, landmark, attitude, st.estimate,
                                                  st.prior_index, st.prior_T, st.prior_cov, cfg)
     T_loop = estimate if _reopt(cfg) else T_final
     stamps = poses["stamp_s"].to_numpy(float)
@@ -698,8 +647,7 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
             "mean_correction_m": _r(acc["correction_m"].mean()) if len(acc) else None,
             "mean_correction_deg": _r(acc["correction_deg"].mean(), 4) if len(acc) else None,
             "gaussians": st.gmap.num, "final_steps": rep.steps, "final_mean_l1": _r(rep.mean_l1),
-            "priors": int(len(st.prior_index)), **_scale_figures(scale_fit, cfg),
-            **_variance_figures(var_fit, cfg), "schedule": cfg.schedule, "reopt": _reopt(cfg), "poses": cfg.poses,
+            "priors": int(len(st.prior_index)), **_scale_figures(scale_fit, cfg), "schedule": cfg.schedule, "reopt": _reopt(cfg), "poses": cfg.poses,
             "init": cfg.init, "per_ring": ring_figures,
             "uncertainty": (features.figures.get("source") if features is not None and st.beta is not None
                             else (beta_off or "n/a (no features)")), **_beta_figures(weighting)}

@@ -97,10 +97,6 @@ class SplatSection(Section):
     odom_scale_sigma: float = Field(0.02, gt=0)    # [fraction] prior std of that scale about 1 (DVL datasheet ±0.4 % + a sound-speed error up to ~3 %)
     odom_scale_range: float = Field(0.06, gt=0, lt=0.5)  # [fraction] the scale is searched in [1 − r, 1 + r]
     odom_scale_min_chi2: float = Field(3.84, ge=0)  # take the scale only if the likelihood-ratio statistic 2 (f(1) − f(s)) reaches this (χ²₁: 3.84 = 95 %)
-    reopt_prior_variance: bool = False             # each re-solve also estimates one factor κ of the priors' σ's from their residuals against the rest of the graph (variance component estimation, Förstner 1979; stages/splat/prior_variance.py)
-    prior_variance_bound: float = Field(4.0, gt=1)  # κ is kept in [1/b, b]
-    prior_variance_min_redundancy: float = Field(5.0, gt=0)  # κ stays 1 while the priors' redundancy (Σ of their redundancy numbers) is below this
-    prior_variance_iterations: int = Field(5, ge=1)  # at most this many re-solves for κ's fixed point (each one profiles the odometry scale)
     map_poses: Literal["refined", "graph"] = "graph"  # after a re-solve, map a ring at: graph = the re-solved graph's poses, every ring's frames moved with them (demo-hard: loop ATE 0.1274 vs 0.1327 m, held-out PSNR 27.51 vs 26.71 dB) | refined = its tracked poses
 
 
