@@ -16,7 +16,7 @@ from stages.splat.mapping import MapParams, densify_and_prune, grow_from_depth, 
 from stages.splat.ply import PLY_PROPERTIES, from_ply_fields, to_ply_fields
 from stages.splat.rings import assign_rings, ring_table, rule_sigmas, should_resolve
 from stages.splat.track import (TrackParams, _image_jacobian, _LocalMap, _pose, _subset, _track_gn, abort_bounds,
-                                local_map, track_frame)
+                                local_map, rejection_counts, rejection_kind, track_frame)
 from storage import formats
 from storage.errors import StageError
 
@@ -178,6 +178,7 @@ def test_tracking_rejects_a_frame_the_map_does_not_cover(scene):
     r = track_frame(S.gaussians_of(arr), f.camera, np.linalg.inv(far), f.rgb, torch.zeros(3),
                     TrackParams(min_pixels=100, backend="cpu"))
     assert not r.accepted and "track_min_pixels" in r.reason
+    assert rejection_kind(r.reason) == "coverage"
     np.testing.assert_array_equal(r.T_cam_world, np.linalg.inv(far))
 
 
@@ -187,6 +188,7 @@ def test_tracking_rejects_an_implausibly_large_correction(scene):
     r = track_frame(S.gaussians_of(arr), f.camera, T0, f.rgb, torch.zeros(3),
                     TrackParams(min_pixels=100, backend="cpu", max_step_m=0.02))
     assert not r.accepted and "track_max_step_m" in r.reason
+    assert rejection_kind(r.reason) == "step"
     np.testing.assert_array_equal(r.T_cam_world, T0)   # the graph pose stands
 
 
@@ -201,6 +203,7 @@ def test_tracking_abandons_a_solve_that_passes_the_abort_limits(scene):
     assert not full.accepted and "track_max_step_m" in full.reason
     assert not cut.accepted and cut.reason.startswith("abandoned at iteration")
     assert "0.040 m / 20.0 deg" in cut.reason
+    assert rejection_kind(cut.reason) == "abandoned" and rejection_kind(full.reason) == "step"
     assert cut.correction_m > 0.04                    # (the coarse level overshoots to 6.6 cm)
     assert cut.iterations < full.iterations
     np.testing.assert_array_equal(cut.T_cam_world, T0)
@@ -628,12 +631,26 @@ def test_tracking_rejects_a_frame_the_map_covers_only_in_part(scene):
     r = track_frame(g, f.camera, T0, f.rgb, torch.zeros(3), TrackParams(min_pixels=100, backend="cpu",
                                                                         min_coverage=0.5))
     assert not r.accepted and "track_min_coverage 0.5" in r.reason
+    assert rejection_kind(r.reason) == "coverage"
     import re
     assert abs(int(re.search(r"\((\d+) % of the frame\)", r.reason).group(1)) - 100 * cover) < 3   # (counted at 2x)
     np.testing.assert_array_equal(r.T_cam_world, T0)
     r2 = track_frame(g, f.camera, T0, f.rgb, torch.zeros(3), TrackParams(min_pixels=100, backend="cpu",
                                                                          min_coverage=0.1))
     assert r2.iterations > 0 and "track_min_coverage" not in r2.reason
+
+
+def test_rejections_are_counted_by_kind():
+    """The splat figures' ``rejected_by``: each reason tracking writes, by kind (the producers'
+    own messages are checked in the tracking tests above)."""
+    assert rejection_kind("") == ""
+    assert rejection_kind("final loss 0.05000 not below initial 0.04000") == "loss"
+    assert rejection_kind("abandoned at iteration 3: correction 0.300 m / 1.00 deg passed the abort limits") == "abandoned"
+    assert rejection_kind("something new") == "other"
+    assert rejection_counts(["map covers 10 px < track_min_pixels 500", "final loss 1 not below initial 1",
+                             "map covers 0 px (0 % of the frame) < track_min_pixels 500 or track_min_coverage 0.5"]) \
+        == {"coverage": 2, "loss": 1}
+    assert rejection_counts([]) == {}
 
 
 def test_the_gate_rejects_corrections_beyond_k_graph_sigmas():
@@ -646,6 +663,7 @@ def test_the_gate_rejects_corrections_beyond_k_graph_sigmas():
     assert g is r
     g = gate(r, T0, 0.03, 3.0)                     # 0.12 m > 0.09 m: the graph pose stands
     assert not g.accepted and "track_gate_sigmas 3 x the graph's sigma_pos 0.030 m" in g.reason
+    assert rejection_kind(g.reason) == "gate"
     np.testing.assert_array_equal(g.T_cam_world, T0)
     assert g.correction_m == 0.12 and g.loss_final == 0.04   # the figures of the attempt are kept
     assert gate(r, T0, 0.03, 0.0) is r and gate(r, T0, float("nan"), 3.0) is r   # off / no σ

@@ -80,6 +80,9 @@ def test_the_loop_runs_end_to_end_and_reports_its_figures(uninterrupted):
     per_ring = s["splat.ring"]["per_item"]
     assert [p["item"] for p in per_ring] == [f"ring-{k:03d}" for k in range(1, f["rings_done"])]
     assert all("refined" in p["figures"] for p in per_ring)
+    # why frames were rejected, by kind, in each ring and over the loop (the counts add up)
+    assert sum(f["rejected_by"].values()) == f["frames_rejected"], f["rejected_by"]
+    assert all(sum(p["figures"]["rejected_by"].values()) == p["figures"]["rejected"] for p in per_ring)
     ev = s["evaluate_render"]["figures"]
     assert isinstance(ev["psnr_db"], float) and ev["lpips"].startswith("n/a")
     # β is off by default here (no DINOv2 weights, no fallback): said so, and no features stage planned

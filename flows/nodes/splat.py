@@ -51,6 +51,7 @@ from stages.splat.mapping import BetaWeighting, optimise
 from stages.splat.odom_scale import ScaleFit, solve_scaled
 from stages.splat.ply import to_ply_fields
 from stages.splat.rings import NOT_KEYFRAME, assign_rings, ring_table, rule_sigmas, should_resolve
+from stages.splat.track import rejection_counts
 from stages.splat.uncertainty import BetaModel, BetaParams
 from storage import formats
 from storage.errors import RenderError, StageError
@@ -514,6 +515,7 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
     figs = {"ring": ring, "frames": len(new_frames), "heldout": int(sum(f.heldout for f in new_frames)),
             "refined": n_acc, "rejected": int(len(tdf) - n_acc),
             "abandoned": int(tdf["reason"].str.startswith("abandoned").sum()) if len(tdf) else 0,
+            "rejected_by": rejection_counts(tdf.loc[~tdf["accepted"].astype(bool), "reason"]) if len(tdf) else {},
             "mean_correction_m": round(float(acc["correction_m"].mean()), 5) if n_acc else None,
             "mean_correction_deg": round(float(acc["correction_deg"].mean()), 4) if n_acc else None,
             "added": res.added, "gaussians": st.gmap.num, "steps": res.report.steps,
@@ -644,6 +646,7 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
     acc = poses[poses["status"] == "refined"]
     figs = {"rings_done": (1 + len(ring_figures)) if cfg.schedule == "incremental" else 0, "reopt_count": st.resolves,
             "frames_refined": int(len(acc)), "frames_rejected": int((poses["status"] == "rejected").sum()),
+            "rejected_by": rejection_counts(poses.loc[poses["status"] == "rejected", "reason"]),
             "mean_correction_m": _r(acc["correction_m"].mean()) if len(acc) else None,
             "mean_correction_deg": _r(acc["correction_deg"].mean(), 4) if len(acc) else None,
             "gaussians": st.gmap.num, "final_steps": rep.steps, "final_mean_l1": _r(rep.mean_l1),

@@ -100,6 +100,31 @@ class TrackResult:
     dof: str = ""                    # the parameters of cov_x (TrackParams.dof); "" with adam
 
 
+# why tracking rejected a frame, from its reason (the messages below): the splat figures count them
+REJECTIONS = ("coverage", "loss", "step", "gate", "abandoned", "other")
+
+
+def rejection_kind(reason: str) -> str:
+    """The kind of a rejected frame's ``reason`` (one of REJECTIONS; "" when accepted): coverage (the
+    map covers too little of the view), loss (no lower photometric loss), step (an implausible
+    correction), gate (beyond track_gate_sigmas × the graph's σ), abandoned (past the abort limits)."""
+    if not reason:
+        return ""
+    for prefix, kind in (("map covers", "coverage"), ("fewer than track_min_pixels", "coverage"),
+                         ("final loss", "loss"), ("abandoned", "abandoned")):
+        if reason.startswith(prefix):
+            return kind
+    if reason.startswith("correction"):
+        return "gate" if "track_gate_sigmas" in reason else "step" if "track_max_step" in reason else "other"
+    return "other"
+
+
+def rejection_counts(reasons) -> dict:
+    """{kind: frames} of the rejected frames' reasons (kinds with none left out)."""
+    kinds = [rejection_kind(str(r)) for r in reasons]
+    return {k: kinds.count(k) for k in REJECTIONS if k in kinds}
+
+
 def abort_bounds(p: TrackParams, factor: float, sigma_pos_m: float = math.nan, gate_sigmas: float = 0.0
                  ) -> TrackParams:
     """``p`` with the abort limits of one frame: ``factor`` × the largest correction that can be
