@@ -288,7 +288,7 @@ def print_summary(summary: dict, out) -> None:
     states = {name: stage_state(s) for name, s in stages.items()}
     swidth = max((len(v) for v in states.values()), default=11)
     for name, s in stages.items():
-        figs = " ".join(f"{k}={_fmt(v)}" for k, v in list(s.get("figures", {}).items())[:6])
+        figs = _line(name, s.get("figures", {}))
         err = f"  ERROR {s['error']}" if s.get("error") else ""
         out.write(f"  {name:<{width}} {states[name]:<{swidth}} {s.get('wall_s') or 0:8.2f} s  {figs}{err}\n")
     if summary.get("error"):
@@ -302,12 +302,27 @@ def stage_state(s: dict) -> str:
     return f"skipped ({s['reason']})" if s["state"] == "skipped" and s.get("reason") else s["state"]
 
 
+# the figures a stage's terminal line shows first (the rest follow in their order; six in all)
+HEADLINE = {"splat": ("ate_truth_m", "ate_m", "frames_refined", "frames_rejected", "rejected_by", "gaussians"),
+            "splat.ring": ("frames", "refined", "rejected", "rejected_by", "resolved", "gaussians"),
+            "evaluate_render": ("psnr_db", "ssim", "psnr_heldout_db", "ssim_heldout", "lpips", "frames")}
+
+
+def _line(stage: str, figures: dict, n: int = 6) -> str:
+    """``k=v`` of a stage's (or one of its items') first ``n`` figures, HEADLINE's first."""
+    first = [k for k in HEADLINE.get(stage, ()) if k in figures]
+    keys = (first + [k for k in figures if k not in first])[:n]
+    return " ".join(f"{k}={_fmt(figures[k])}" for k in keys)
+
+
 def _fmt(v) -> str:
     """A figure for the terminal; a missing one reads n/a (the JSON keeps null)."""
     if v is None:
         return "n/a"
     if isinstance(v, (list, dict)) and len(str(v)) > 40:   # e.g. per-ring tables: in status --json
         return f"[{len(v)} entries]"
+    if isinstance(v, dict):                                  # e.g. rejected_by: coverage:85,loss:2
+        return ",".join(f"{k}:{_fmt(x)}" for k, x in v.items()) or "none"
     if isinstance(v, str) and len(v) > 40:
         return repr(v[:37] + "...")
     return str(v)
@@ -325,7 +340,7 @@ def print_status(st: dict, out) -> None:
         if 0 < len(per) <= MAX_ITEM_LINES:
             width = max(len(str(r["item"])) for r in per)
             for r in per:
-                figs = " ".join(f"{k}={_fmt(v)}" for k, v in list(r.get("figures", {}).items())[:6])
+                figs = _line(name, r.get("figures", {}))
                 out.write(f"      {r['item']:<{width}} {r['state']:<11} {figs}\n")
 
 

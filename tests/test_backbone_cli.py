@@ -67,3 +67,17 @@ def test_run_until_stops_after_a_stage_group_and_resumes_from_there(tmp_path):
     states = {k: v["state"] for k, v in st2["stages"].items()}
     assert [states[k] for k in ("ingest", "develop", "rectify", "landmark")] == ["cached"] * 4
     assert states["graph"] == "done" and "monodepth" not in states
+
+
+def test_status_lines_lead_with_each_stage_s_headline_figures():
+    """A stage's terminal line shows HEADLINE's figures first (the loop's refined / rejected and why),
+    then the others in their order, six in all; short dicts read k:v."""
+    from flows.cli import _fmt, _line
+
+    ring = {"abandoned": 0, "added": 5, "cloned": 0, "frames": 86, "gaussians": 9, "refined": 24, "rejected": 62,
+            "rejected_by": {"coverage": 60, "gate": 2}, "resolved": False}
+    assert _line("splat.ring", ring) == ("frames=86 refined=24 rejected=62 rejected_by=coverage:60,gate:2 "
+                                         "resolved=False gaussians=9")
+    assert _line("graph", {"b": 1, "a": 2, "c": None}) == "b=1 a=2 c=n/a"          # no headline: as stored
+    assert _line("splat.ring", {"added": 1}) == "added=1"
+    assert _fmt({}) == "none" and _fmt({"x": list(range(30))}) == "[1 entries]"
