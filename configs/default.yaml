@@ -172,7 +172,7 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   track_lr_trans:         0.001     # [m] adam: lr of the translation part (MonoGS: 0.001)
   track_min_alpha:        0.95      # pixels whose rendered alpha is below this are ignored
   track_min_pixels:       500       # fewer opaque pixels than this: no refinement (rejected)
-  track_min_coverage:     0.5       # the map covers less of the frame than this fraction at the graph pose: rejected (tektite: 0.25 accepts 548 frames, not 407, loop ATE 0.1705 vs 0.1569 m)
+  track_min_coverage:     0.25      # the map covers less of the frame than this fraction at the graph pose: rejected (0.25 with sigma_3dgs tracked against 0.5 with fixed: loop ATE tektite 0.0783 vs 0.0869 m, demo 0.0230 vs 0.0273 m, demo-hard 0.0635 vs 0.0592 m)
   track_downscale:        2         # coarsest level (gauss_newton: then halved to full resolution; adam: the only one)
   track_converged:        0.0001    # stop when a step moves the pose by less than this [m, rad] (MonoGS)
   track_max_step_m:       0.5       # [m] a correction larger than this is implausible: rejected
@@ -201,7 +201,7 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   opacity_reset_min_visits: 10.0    # ...only while each mapped frame is still sampled this often after it (3DGS: 10-30)
   sigma_3dgs_rot_rad:     0.01      # [rad] Σ_3DGS rotation std of a refined-pose prior
   sigma_3dgs_m:           0.02      # [m] Σ_3DGS translation std of a refined-pose prior (loop ATE at 0.01 / 0.02 / 0.05: tektite 0.161 / 0.169 / 0.192 m, demo 0.0285 / 0.0273 / 0.0255 m)
-  sigma_3dgs:             fixed     # fixed (the σ's above for every prior, paper Eq. 1-2) | tracked (each prior's covariance from tracking's Hessian, scaled so a ring's median frame has the σ's above; tektite loop ATE 0.1531 vs 0.1569 m)
+  sigma_3dgs:             tracked   # tracked (each prior's covariance from tracking's Hessian, scaled so a ring's median frame has the σ's above; needs track_optimizer gauss_newton) | fixed (the σ's above for every prior, paper Eq. 1-2; use it with adam)
   reopt_factor:           2.0       # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
   reopt_sigma:            current   # σ_pos the rule compares: current (the latest solve's marginals) | initial (the graph's, before the loop; tektite: 0.1702 vs 0.1569 m)
   reopt_odom_scale:       true      # each re-solve also estimates the odometry's horizontal scale (DVL scale-factor / sound-speed error; stages/splat/odom_scale.py)

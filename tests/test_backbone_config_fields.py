@@ -79,8 +79,8 @@ def test_the_loop_s_factor_and_tracking_knobs_do_not_key_the_seed():
 
     base = SplatSection()
     k = splat_seed.key(base, {})
-    for change in ({"reopt": False}, {"sigma_3dgs": "tracked"}, {"sigma_3dgs_m": 0.05}, {"reopt_sigma": "initial"},
-                   {"map_poses": "refined"}, {"track_min_coverage": 0.25}, {"final_iterations_per_frame": 1},
+    for change in ({"reopt": False}, {"sigma_3dgs": "fixed"}, {"sigma_3dgs_m": 0.05}, {"reopt_sigma": "initial"},
+                   {"map_poses": "refined"}, {"track_min_coverage": 0.5}, {"final_iterations_per_frame": 1},
                    {"reopt_odom_scale": False}, {"odom_scale_sigma": 0.01}, {"odom_scale_range": 0.1},
                    {"odom_scale_min_chi2": 0.0}):
         assert splat_seed.key(base.model_copy(update=change), {}) == k, change

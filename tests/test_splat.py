@@ -365,7 +365,7 @@ def test_image_jacobian_needs_gauss_newton():
     from stages.splat.config import SplatSection
 
     with pytest.raises(ValidationError, match="track_jacobian=image is gauss_newton's linearisation"):
-        SplatSection(track_jacobian="image", track_optimizer="adam")
+        SplatSection(track_jacobian="image", track_optimizer="adam", sigma_3dgs="fixed")
     with pytest.raises(ValidationError):
         SplatSection(track_jacobian="analytic")
     assert SplatSection(track_jacobian="image").track_jacobian == "image"
@@ -376,8 +376,9 @@ def test_tracked_sigma_needs_gauss_newton():
 
     from stages.splat.config import SplatSection
 
-    assert SplatSection(sigma_3dgs="tracked").sigma_3dgs == "tracked"
-    with pytest.raises(ValidationError, match="sigma_3dgs=tracked needs track_optimizer=gauss_newton"):
+    assert SplatSection().sigma_3dgs == "tracked"                      # the default
+    assert SplatSection(sigma_3dgs="fixed", track_optimizer="adam").track_optimizer == "adam"
+    with pytest.raises(ValidationError, match=r"sigma_3dgs=tracked \(the default\) needs track_optimizer=gauss_newton"):
         SplatSection(sigma_3dgs="tracked", track_optimizer="adam")
 
 

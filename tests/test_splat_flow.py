@@ -289,7 +289,7 @@ def test_the_resolve_weighs_each_prior_by_its_own_covariance(uninterrupted):
     np.testing.assert_allclose(d[:, 0], 0.05, atol=1e-3)
     assert np.abs(d[:, 1]).max() < 0.2 * 0.05, d
     Tf, _, _, _ = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov[:0],
-                           SplatSection(sigma_3dgs_m=1e-4, reopt_odom_scale=False))
+                           SplatSection(sigma_3dgs="fixed", sigma_3dgs_m=1e-4, reopt_odom_scale=False))
     df = Tf[idx, :3, 3] - est[idx, :3, 3]
     np.testing.assert_allclose(df[:, :2], 0.05, atol=1e-3)
     with pytest.raises(StageError, match="2 pose priors but 0 covariances"):

@@ -55,7 +55,7 @@ class SplatSection(Section):
     track_lr_trans: float = Field(1e-3, gt=0)      # [m] adam: lr of the translation part (MonoGS: 0.001)
     track_min_alpha: float = Field(0.95, gt=0, lt=1)  # pixels whose rendered alpha is below this are ignored
     track_min_pixels: int = Field(500, ge=1)       # fewer opaque pixels than this: no refinement (rejected)
-    track_min_coverage: float = Field(0.5, ge=0, le=1)  # the map covers less of the frame than this fraction: rejected (tektite: 7-60 deg wrong corrections below ~0.35)
+    track_min_coverage: float = Field(0.25, ge=0, le=1)  # the map covers less of the frame than this fraction: rejected (with sigma_3dgs tracked, against 0.5 fixed, loop ATE vs truth: tektite 0.0783 vs 0.0869 m, demo 0.0230 vs 0.0273, demo-hard 0.0635 vs 0.0592; with fixed σ's 0.25 lets through wrong corrections: tektite 0.1705 vs 0.1569 m)
     track_downscale: int = Field(2, ge=1, le=8)    # coarsest level (gauss_newton: then halved to full resolution; adam: the only one)
     track_converged: float = Field(1e-4, gt=0)     # stop when a step moves the pose by less than this [m, rad] (MonoGS)
     track_max_step_m: float = Field(0.5, gt=0)     # [m] a correction larger than this is implausible: rejected
@@ -90,7 +90,7 @@ class SplatSection(Section):
     # -- 3DGS pose factors and the re-solve rule (paper Eq. 1-2, Sec. III-C)
     sigma_3dgs_rot_rad: float = Field(0.01, gt=0)  # [rad] Σ_3DGS rotation std of a refined-pose prior
     sigma_3dgs_m: float = Field(0.02, gt=0)        # [m] Σ_3DGS translation std of a refined-pose prior
-    sigma_3dgs: Literal["fixed", "tracked"] = "fixed"  # fixed = the σ's above for every prior (paper Eq. 1-2) | tracked = each prior's own covariance from tracking's Gauss-Newton Hessian, scaled so a ring's median frame has the σ's above (gauss_newton only; stages/splat/bridge.py)
+    sigma_3dgs: Literal["fixed", "tracked"] = "tracked"  # fixed = the σ's above for every prior (paper Eq. 1-2) | tracked = each prior's own covariance from tracking's Gauss-Newton Hessian, scaled so a ring's median frame has the σ's above (gauss_newton only; stages/splat/bridge.py)
     reopt_factor: float = Field(2.0, gt=0)         # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
     reopt_sigma: Literal["current", "initial"] = "current"  # the σ_pos the rule compares: current = the latest solve's marginals (the priors shrink the seed's) | initial = the graph's before the loop
     reopt_odom_scale: bool = True                  # each re-solve also estimates the odometry's horizontal scale (a DVL's scale-factor / sound-speed error; stages/splat/odom_scale.py)
@@ -106,8 +106,8 @@ class SplatSection(Section):
             raise ValueError(f"track_abort_factor {self.track_abort_factor:g} would abandon solves that can still be "
                              "accepted; use 0 (off) or a factor >= 1 (e.g. 2)")
         if self.sigma_3dgs == "tracked" and self.track_optimizer != "gauss_newton":
-            raise ValueError("sigma_3dgs=tracked needs track_optimizer=gauss_newton (the covariance is its "
-                             "Hessian; adam has none); use sigma_3dgs=fixed with adam")
+            raise ValueError("sigma_3dgs=tracked (the default) needs track_optimizer=gauss_newton (the covariance "
+                             "is its Hessian; adam has none); set splat.sigma_3dgs=fixed with adam")
         if self.track_jacobian != "render" and self.track_optimizer != "gauss_newton":
             raise ValueError(f"track_jacobian={self.track_jacobian} is gauss_newton's linearisation (adam takes the "
                              "renderer's gradient); use track_optimizer=gauss_newton or track_jacobian=render")
