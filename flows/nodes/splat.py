@@ -512,10 +512,10 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
     examples = _beta_examples(out, st.beta, [f for f in new_frames if not f.heldout],
                               ucfg.examples_per_ring if ucfg else 0, f"ring{ring:03d}")
     n_acc = int(tdf["accepted"].sum()) if len(tdf) else 0
+    rejected_by = rejection_counts(tdf.loc[~tdf["accepted"].astype(bool), "reason"]) if len(tdf) else {}
     figs = {"ring": ring, "frames": len(new_frames), "heldout": int(sum(f.heldout for f in new_frames)),
-            "refined": n_acc, "rejected": int(len(tdf) - n_acc),
-            "abandoned": int(tdf["reason"].str.startswith("abandoned").sum()) if len(tdf) else 0,
-            "rejected_by": rejection_counts(tdf.loc[~tdf["accepted"].astype(bool), "reason"]) if len(tdf) else {},
+            "refined": n_acc, "rejected": int(len(tdf) - n_acc), "abandoned": rejected_by.get("abandoned", 0),
+            "rejected_by": rejected_by,
             "mean_correction_m": round(float(acc["correction_m"].mean()), 5) if n_acc else None,
             "mean_correction_deg": round(float(acc["correction_deg"].mean()), 4) if n_acc else None,
             "added": res.added, "gaussians": st.gmap.num, "steps": res.report.steps,
