@@ -438,6 +438,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("reefmap: interrupted; rerun the same command to resume", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (`reefmap status | head`): stop quietly, as git does (128 + SIGPIPE);
+        # stdout goes to devnull so the interpreter's final flush does not raise again (Python docs, signal)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

@@ -44,6 +44,28 @@ def test_run_status_and_summary(tmp_path):
     assert "Traceback" not in r.stderr + r2.stderr
     human = _cli("status", "--workdir", str(wd)).stdout
     assert "ingest" in human and "cached" in human
+    # a reader that stops early (`reefmap status | head -1`) ends it quietly with 141, no traceback
+    from flows.cli import main
+
+    class ClosedPipe:
+        def __init__(self, f):
+            self.f = f
+
+        def write(self, text):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def fileno(self):
+            return self.f.fileno()
+
+        def flush(self):
+            pass
+
+    with open(tmp_path / "devnull-target", "w") as f:
+        saved, sys.stdout = sys.stdout, ClosedPipe(f)      # (the fix points this one's fd at devnull)
+        try:
+            assert main(["status", "--workdir", str(wd)]) == 141
+        finally:
+            sys.stdout = saved
 
 
 def test_run_until_stops_after_a_stage_group_and_resumes_from_there(tmp_path):
