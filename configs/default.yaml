@@ -213,6 +213,7 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
 evaluate_render:             # PSNR / SSIM / LPIPS of the final map
   lpips_weights:          null      # local folder with LPIPS-VGG weights (vgg16 features + lpips linear layers); null = n/a
   examples_per_ring:      2         # side-by-side PNGs (frame | render | error) per ring
+  track_heldout:          true      # also track held-out frames against the final map and render them there (*_heldout_tracked figures)
 
 uncertainty:                 # β: per-frame features -> MLP -> per-pixel uncertainty weighting the photometric term (paper Eq. 3-4)
   enabled:                true      # β on when features are available (DINOv2 weights, or the fallback)

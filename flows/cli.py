@@ -305,7 +305,7 @@ def stage_state(s: dict) -> str:
 # the figures a stage's terminal line shows first (the rest follow in their order; six in all)
 HEADLINE = {"splat": ("ate_truth_m", "ate_m", "frames_refined", "frames_rejected", "rejected_by", "gaussians"),
             "splat.ring": ("frames", "refined", "rejected", "rejected_by", "resolved", "gaussians"),
-            "evaluate_render": ("psnr_db", "ssim", "psnr_heldout_db", "ssim_heldout", "lpips", "frames")}
+            "evaluate_render": ("psnr_db", "ssim", "psnr_heldout_db", "psnr_heldout_tracked_db", "ssim_heldout", "lpips")}
 
 
 def _line(stage: str, figures: dict, n: int = 6) -> str:

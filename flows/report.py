@@ -360,6 +360,10 @@ def _rings(ctx: ReportContext) -> Section:
             g = f[f["heldout"] == held].groupby("ring")["psnr_db"].mean()
             if len(g):
                 axes[0].plot(g.index, g.to_numpy(), "o-", color=colour, label=label)
+        if "psnr_tracked_db" in f.columns:     # evaluate_render.track_heldout: after test-time tracking
+            g = f[f["heldout"].astype(bool)].groupby("ring")["psnr_tracked_db"].mean().dropna()
+            if len(g):
+                axes[0].plot(g.index, g.to_numpy(), "s--", color="tab:orange", label="held-out views, tracked")
         axes[0].legend(fontsize=8)
     else:
         psnr_note = f"PSNR per ring: n/a ({ctx.why_missing('evaluate_render')})"

@@ -107,7 +107,7 @@ def splat_group(ctx: RunContext, cfg, survey: Path, needs: dict[str, Any]) -> di
         results["evaluate_render"] = submit(
             nodes.evaluate_render, ctx, cfg.evaluate_render, splat=splat_m, rings=rings_m, rectify=a["rectify"],
             monodepth=a["monodepth"], background=list(cfg.splat.background), backend=cfg.splat.backend,
-            threads=threads, lpips_dir=lp, ingest=a["ingest"], **_beta_inputs(cfg, a))
+            threads=threads, lpips_dir=lp, ingest=a["ingest"], track=cfg.splat, **_beta_inputs(cfg, a))
     except UpstreamFailed as e:
         failed = next((s for s in STAGES if s not in results), STAGES[-1])
         results[failed] = Failed(failed, str(e.__cause__ or e))

@@ -334,12 +334,13 @@ def table2(src: Sources, spec: TablesSpec) -> Table:
             "psnr_heldout_db": src.figure(lab, er, "psnr_heldout_db", "high", 2),
             "ssim_heldout": src.figure(lab, er, "ssim_heldout", "high"),
             "lpips_heldout": src.figure(lab, er, "lpips_heldout", "low"),
+            "psnr_heldout_tracked_db": src.figure(lab, er, "psnr_heldout_tracked_db", "high", 2),
             "ate_m": Cell(None, "the poses are the reference (an oracle row)") if _poses(src, lab) == "reference"
             else src.figure(lab, "splat", "ate_m"),
             "ate_truth_m": src.figure(lab, "splat", "ate_truth_m")}))
     return Table("table2", "Reconstruction quality per configuration (train views as the paper; held-out beside)",
                  ["configuration", "psnr_db", "ssim", "lpips", "psnr_heldout_db", "ssim_heldout", "lpips_heldout",
-                  "ate_m", "ate_truth_m"], rows)
+                  "psnr_heldout_tracked_db", "ate_m", "ate_truth_m"], rows)
 
 
 # the stages each method of Table III needs (what a user who picks it runs)
@@ -409,7 +410,8 @@ def collect(workdir: Path, summaries: dict[str, dict], spec: TablesSpec, machine
 HEAD = {"method": "Method", "configuration": "Configuration", "item": "Method / stage",
         "path_length_m": "Path length [m]", "ate_m": "ATE vs reference [m]", "ate_truth_m": "ATE vs truth [m]",
         "psnr_db": "PSNR [dB]", "ssim": "SSIM", "lpips": "LPIPS", "psnr_heldout_db": "PSNR held-out [dB]",
-        "ssim_heldout": "SSIM held-out", "lpips_heldout": "LPIPS held-out", "wall_s": "Wall time [s]"}
+        "ssim_heldout": "SSIM held-out", "lpips_heldout": "LPIPS held-out",
+        "psnr_heldout_tracked_db": "PSNR held-out, tracked [dB]", "wall_s": "Wall time [s]"}
 
 
 def ranks(table: Table) -> dict[tuple[int, str], int]:

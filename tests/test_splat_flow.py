@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from survey_factory import make_survey
 
@@ -250,6 +251,69 @@ def test_no_heldout_frames_says_why(tmp_path):
     formats.write_json(tmp_path / "rings.json", {"rings": [], "heldout_every": 4})
     why = _no_heldout_reason(Rings(), rdf)
     assert "rings.heldout_every is 4" in why and "1 frame(s)" in why, why
+
+
+def test_held_out_frames_of_earlier_rings_follow_a_re_solve():
+    """A re-solve in ring 2 moves the earlier rings' mapped frames (map_poses: graph); their held-out
+    frames move with them, so evaluate_render renders them where the map now is. Frames the loop has
+    not reached, and ring 2's own (already at the re-solved poses), are left alone."""
+    import numpy as np
+    import pandas as pd
+
+    from flows.nodes.splat import _heldout_follow, _poses_of, _set_pose
+
+    n = 6
+    poses = pd.DataFrame({"index": np.arange(n), "ring": [0, 0, 1, 1, 2, 3],
+                          "heldout": [True, False, True, False, True, True],
+                          "status": ["seed", "seed", "refined", "rejected", "refined", "pending"],
+                          **{c: np.zeros(n) for c in ("x", "y", "z", "qx", "qy", "qz")}, "qw": np.ones(n)})
+    estimate = np.tile(np.eye(4), (n, 1, 1))
+    estimate[:, 0, 3] = 1.0 + np.arange(n)                 # every pose of the solve moved in x
+    _set_pose(poses, np.array([4]), estimate[[4]])         # ring 2's frames: set by the ring itself
+    _heldout_follow(poses, estimate, ring=2)
+    x = _poses_of(poses)[:, 0, 3]
+    # held-out and reached: rows 0 (ring 0) and 2 (ring 1) follow; 1 and 3 are mapped frames (moved by
+    # the ring's mapping, not here), 4 is ring 2's own, 5 is pending
+    np.testing.assert_array_equal(x, [1.0, 0.0, 3.0, 0.0, 5.0, 0.0])
+
+
+def test_test_time_tracking_recovers_a_held_out_frame_s_pose():
+    """evaluate_render's test-time tracking: a held-out frame whose final pose is 4 cm / 1.7 deg off
+    renders much better at the tracked pose, and the correction is the offset; with it off, the
+    figures say why."""
+    import numpy as np
+    import pandas as pd
+
+    import splat_synth as S
+    from flows.nodes.splat import _UNTRACKED, _heldout_track_params, _tracked_figures, _tracked_row
+    from stages.render import render
+    from stages.splat.config import EvaluateRenderSection, SplatSection
+    from stages.splat.losses import psnr
+    from stages.splat.track import _pose
+
+    torch.set_num_threads(2)
+    arr = S.floor(spacing=0.015, half=1.3, freq=20.0)
+    T = S.T_world_cam(0.1, 0.2, 1.5)
+    f = S.make_frame(arr, T, heldout=True, backend="cpu")
+    g = S.gaussians_of(arr)
+    T0 = _pose(T, np.array([0.03, -0.025, 0.0, 0.03]), "xyz_yaw")
+    on = EvaluateRenderSection()
+    tp = _heldout_track_params(on, SplatSection(track_min_pixels=100), "cpu")
+    row = _tracked_row(g, f, T0, torch.zeros(3), tp, "cpu", None)
+    with torch.no_grad():
+        before = psnr(render(g, f.camera, torch.as_tensor(T0, dtype=torch.float32), torch.zeros(3),
+                             backend="cpu").color.clamp(0, 1), f.rgb)
+    assert row["tracked"] and row["tracked_reason"] == ""
+    assert row["psnr_tracked_db"] > before + 10, (row["psnr_tracked_db"], before)
+    assert row["tracked_correction_m"] == pytest.approx(np.hypot(0.03, 0.025), rel=0.1)
+    ho = pd.DataFrame([{**_UNTRACKED, **row}])
+    figs = _tracked_figures(ho, tp, None, "n/a (no weights)", on)
+    assert figs["heldout_tracked"] == 1 and figs["psnr_heldout_tracked_db"] == round(row["psnr_tracked_db"], 4)
+    assert figs["lpips_heldout_tracked"] == "n/a (no weights)"
+    off = EvaluateRenderSection(track_heldout=False)
+    assert _heldout_track_params(off, SplatSection(), "cpu") is None
+    assert _tracked_figures(ho, None, None, "", off)["psnr_heldout_tracked_db"] == \
+        "n/a (evaluate_render.track_heldout is off)"
 
 
 

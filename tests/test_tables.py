@@ -90,7 +90,8 @@ def fake_runs(root: Path, splat_missing: bool = False) -> tuple[dict[str, dict],
         else:
             stages["splat"] = {"state": "failed", "error": "StageError: rings: none of the frames is usable"}
         add("evaluate_render", {"psnr_db": 20.0 + i, "ssim": 0.5 + 0.05 * (i % 3), "lpips": "n/a (no weights)",
-                                "psnr_heldout_db": 18.0 + i, "ssim_heldout": 0.4, "lpips_heldout": "n/a (no weights)"}, 5.0)
+                                "psnr_heldout_db": 18.0 + i, "ssim_heldout": 0.4, "lpips_heldout": "n/a (no weights)",
+                                "psnr_heldout_tracked_db": 18.5 + i}, 5.0)
         poses = next(o.split("=")[1] for o in row.set if o.startswith("splat.poses="))
         summaries[f"table2:{row.name}"] = {"run_id": run_id, "state": "done", "stages": stages,
                                            "config": {**cfg, "splat": {**cfg["splat"], "poses": poses}}}
@@ -162,6 +163,8 @@ def test_tables_values_na_reasons_ranks_and_provenance(tmp_path):
     t2 = _table(tabs, "table2")
     assert [r.cells["psnr_db"].value for r in t2.rows] == [20.0 + i for i in range(len(SPEC.table2))]
     assert all(r.cells["lpips"].value is None and "no weights" in r.cells["lpips"].why for r in t2.rows)
+    assert [r.cells["psnr_heldout_tracked_db"].value for r in t2.rows] == [18.5 + i for i in range(len(SPEC.table2))]
+    assert "PSNR held-out, tracked [dB]" in T.to_markdown(t2)
     assert r"\textbf{25.00}" in T.to_latex(t2)                            # PSNR: higher is better
     oracle = [r for r in t2.rows if "reference poses" in r.cells["configuration"]]
     assert oracle and all(r.cells["ate_m"].value is None and "oracle" in r.cells["ate_m"].why for r in oracle)

@@ -311,6 +311,17 @@ def _set_pose(df: pd.DataFrame, rows: np.ndarray, T: np.ndarray) -> None:
         df.loc[rows, c] = q[:, j]
 
 
+def _heldout_follow(poses: pd.DataFrame, estimate: np.ndarray, ring: int) -> None:
+    """After ring ``ring``'s re-solve (``map_poses: graph``): the earlier rings' held-out frames take the
+    re-solved poses, as the mapped frames around them do (this ring's own frames already have them). They
+    are rendered at these poses (evaluate_render), against a map that moved with the graph; left at the
+    pose of their own ring they had been off by every later re-solve's shift."""
+    held = poses.index[(poses["status"] != "pending") & poses["heldout"].to_numpy(bool)
+                       & (poses["ring"].to_numpy() != ring)].to_numpy()
+    if len(held):
+        _set_pose(poses, held, np.asarray(estimate)[held])
+
+
 def _progress_fn(p: Progress):
     return lambda k, **post: p.update(k, **post) if k else None
 
@@ -475,6 +486,8 @@ def splat_ring(out: Path, cfg: SplatSection, prev: Manifest, rings: Manifest, ri
     if mapped_frames:      # the earlier rings' frames, moved with the re-solve when map_poses is graph
         _set_pose(poses, np.array([f.index for f in mapped_frames], np.int64),
                   np.stack([res.T_world_cam_mapped[f.name] for f in mapped_frames]))
+    if solved["resolved"] and cfg.map_poses == "graph":
+        _heldout_follow(poses, solved["estimate"], ring)
     # each new prior's σ in the world frame (horizontal translation, yaw): what its covariance weighs
     new_cov = solved["prior_cov"][len(st.prior_cov):]
     prior_sig = {}
@@ -711,9 +724,18 @@ def ring_items(n: int) -> list[str]:
 def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, rings: Manifest, rectify: Manifest,
                     monodepth: Manifest, background: tuple, backend: str, threads: int,
                     lpips_dir: Optional[Path] = None, ingest: Optional[Manifest] = None,
-                    ucfg: Optional[UncertaintySection] = None, features: Optional[Manifest] = None) -> dict:
+                    ucfg: Optional[UncertaintySection] = None, features: Optional[Manifest] = None,
+                    track: Optional[SplatSection] = None) -> dict:
     """PSNR / SSIM (/ LPIPS) of the final map rendered at the final poses, on the frames the
     map was trained on (as the paper) and on the held-out frames (tracked only).
+
+    With ``cfg.track_heldout`` (and ``track``, the splat section whose tracking settings apply)
+    each held-out frame is also tracked against the final, frozen map from its final pose and
+    rendered there (``*_heldout_tracked`` figures): test-time pose refinement, the evaluation
+    protocol of pose-optimising radiance fields (BARF, Lin et al. 2021, Sec. 4; CF-3DGS, Fu et al.
+    2024), so that the figure measures the map and not the pose a schedule left the frame at. A
+    refinement that tracking rejects (loss not lower, step too large, too little coverage) leaves
+    the final pose.
 
     On a survey with distractor truth masks (``truth/distractors/<stem>.png``, the simulator's):
     PSNR on the static pixels only, and, with β on, the AUC of β against the masks (paper
@@ -740,6 +762,7 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
             if ucfg is not None and splat.path("beta.npz").is_file() else None)
     b_scores, b_labels = [], []
     bg = torch.tensor(background, dtype=torch.float32)
+    tp = _heldout_track_params(cfg, track, backend)
     (out / "examples").mkdir()
     shown: dict[int, int] = {}
     rows = []
@@ -759,6 +782,8 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
                     b = beta.beta_image(f.feats, tuple(f.rgb.shape[:2])).numpy()
                     b_scores.append(b.ravel())
                     b_labels.append({k: (v > 0.5).ravel() for k, v in mk.items()} | {"static": (m <= 0.01).ravel()})
+            row.update(_tracked_row(g, f, inv(T[f.index]), bg, tp, backend, lp) if tp is not None and f.heldout
+                       else dict(_UNTRACKED))
             rows.append(row)
             if shown.get(f.ring, 0) < cfg.examples_per_ring:
                 shown[f.ring] = shown.get(f.ring, 0) + 1
@@ -768,7 +793,7 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
                                   (img.numpy() * 255 + 0.5).astype(np.uint8))
             prog.update(1)
     df = pd.DataFrame(rows, columns=["name", "ring", "heldout", "psnr_db", "ssim", "lpips", "coverage",
-                                     "distractor_frac", "psnr_static_db"])
+                                     "distractor_frac", "psnr_static_db", *_UNTRACKED])
     formats.write_table(out / "frames.parquet", df)
     tr, ho = df[~df["heldout"]], df[df["heldout"]]
 
@@ -781,13 +806,65 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
             "psnr_heldout_db": mean(ho["psnr_db"]), "ssim_heldout": mean(ho["ssim"]),
             "lpips_heldout": mean(ho["lpips"]) if lp is not None else lp_reason,
             "coverage": mean(df["coverage"])}
+    figs.update(_tracked_figures(ho, tp, lp, lp_reason, cfg))
     if not len(ho):
         figs["psnr_heldout_db"] = figs["ssim_heldout"] = _no_heldout_reason(rings, rdf)
+        for k in ("psnr_heldout_tracked_db", "ssim_heldout_tracked"):
+            figs[k] = figs["psnr_heldout_db"]
     figs.update(_distractor_figures(df, masks, beta, b_scores, b_labels, auc))
     logger.info("evaluate_render: PSNR %s dB / SSIM %s on %d training frames, %s dB / %s on %d held-out",
                 figs["psnr_db"], figs["ssim"], figs["frames"], figs["psnr_heldout_db"], figs["ssim_heldout"],
                 figs["heldout_frames"])
     return figs
+
+
+# the per-frame columns of test-time tracking (NaN / False on training frames, or with it off)
+_UNTRACKED = {"psnr_tracked_db": np.nan, "ssim_tracked": np.nan, "lpips_tracked": np.nan, "tracked": False,
+              "tracked_correction_m": np.nan, "tracked_correction_deg": np.nan, "tracked_reason": ""}
+
+
+def _heldout_track_params(cfg: EvaluateRenderSection, track: Optional[SplatSection], backend: str):
+    """The tracking settings of test-time pose refinement: the loop's own (``track``), with its abort
+    limits and no innovation gate (the final map, not the graph, is what the frame is held against)."""
+    if not cfg.track_heldout or track is None:
+        return None
+    from stages.splat.loop import track_params
+    from stages.splat.track import abort_bounds
+
+    return abort_bounds(track_params(track, backend), track.track_abort_factor)
+
+
+def _tracked_row(g, f: Frame, T_cam_world: np.ndarray, bg: torch.Tensor, tp, backend: str, lp) -> dict:
+    """A held-out frame tracked against the frozen map ``g`` from ``T_cam_world`` and rendered at the
+    refined pose (the final pose where tracking rejects the refinement)."""
+    from stages.render import render
+    from stages.splat.losses import psnr, ssim
+    from stages.splat.track import track_frame
+
+    r = track_frame(g, f.camera, T_cam_world, f.rgb, bg, tp)
+    with torch.no_grad():
+        pred = render(g, f.camera, torch.as_tensor(r.T_cam_world, dtype=torch.float32), bg,
+                      backend=backend).color.clamp(0, 1)
+        return {"psnr_tracked_db": psnr(pred, f.rgb), "ssim_tracked": float(ssim(pred, f.rgb)),
+                "lpips_tracked": float(lp(pred, f.rgb)) if lp is not None else np.nan, "tracked": bool(r.accepted),
+                "tracked_correction_m": r.correction_m if r.accepted else 0.0,
+                "tracked_correction_deg": r.correction_deg if r.accepted else 0.0, "tracked_reason": r.reason}
+
+
+def _tracked_figures(ho: pd.DataFrame, tp, lp, lp_reason: str, cfg: EvaluateRenderSection) -> dict:
+    """``*_heldout_tracked``: the held-out frames' means after test-time tracking; n/a with the reason
+    when it is off."""
+    if tp is None:
+        why = ("n/a (evaluate_render.track_heldout is off)" if not cfg.track_heldout
+               else "n/a (no tracking settings given)")
+        return {"psnr_heldout_tracked_db": why, "ssim_heldout_tracked": why, "heldout_tracked": why}
+    ok = ho[ho["tracked"].astype(bool)]
+    return {"psnr_heldout_tracked_db": round(float(ho["psnr_tracked_db"].mean()), 4) if len(ho) else None,
+            "ssim_heldout_tracked": round(float(ho["ssim_tracked"].mean()), 4) if len(ho) else None,
+            "lpips_heldout_tracked": (round(float(ho["lpips_tracked"].mean()), 4) if len(ho) else None)
+            if lp is not None else lp_reason,
+            "heldout_tracked": int(len(ok)),
+            "heldout_tracked_correction_m": round(float(ok["tracked_correction_m"].mean()), 5) if len(ok) else None}
 
 
 def _no_heldout_reason(rings: Manifest, rdf: pd.DataFrame) -> str:

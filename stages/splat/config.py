@@ -119,6 +119,10 @@ class EvaluateRenderSection(Section):
 
     lpips_weights: str | None = None   # local folder with LPIPS-VGG weights (vgg16 features + lpips linear layers); null = n/a
     examples_per_ring: int = Field(2, ge=0)  # side-by-side PNGs (frame | render | error) per ring
+    # held-out frames are also tracked against the final map (the loop's track_* settings) and rendered at the
+    # refined pose: *_heldout_tracked figures, the map's quality apart from the pose error (test-time pose
+    # refinement, as BARF / CF-3DGS evaluate novel views)
+    track_heldout: bool = True
 
 
 class UncertaintySection(Section):
