@@ -100,7 +100,8 @@ def main(argv=None) -> int:
     print(f"ReefMapGS loop (rings .. evaluate_render): {f['loop_wall_s']} s; frames refined "
           f"{_fig(sp, 'frames_refined')}, rejected {_fig(sp, 'frames_rejected')}; ATE {_fig(sp, 'ate_m')} m "
           f"(reference), {_fig(sp, 'ate_truth_m')} m (truth); PSNR {_fig(ev, 'psnr_db')} dB train, "
-          f"{_fig(ev, 'psnr_heldout_db')} dB held-out; coverage {_fig(ev, 'coverage')}")
+          f"{_fig(ev, 'psnr_heldout_db')} dB held-out ({_fig(ev, 'psnr_heldout_tracked_db')} dB tracked); "
+          f"coverage {_fig(ev, 'coverage')}")
     print(f"COLMAP / loop wall time: {f['colmap_over_loop'] if f['colmap_over_loop'] is not None else 'n/a'}"
           " (the loop's shared monodepth stages are listed above and not counted)")
     return 0
