@@ -782,8 +782,10 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
                     b = beta.beta_image(f.feats, tuple(f.rgb.shape[:2])).numpy()
                     b_scores.append(b.ravel())
                     b_labels.append({k: (v > 0.5).ravel() for k, v in mk.items()} | {"static": (m <= 0.01).ravel()})
-            row.update(_tracked_row(g, f, inv(T[f.index]), bg, tp, backend, lp) if tp is not None and f.heldout
-                       else dict(_UNTRACKED))
+            row.update(_tracked_row(g, f, inv(T[f.index]), bg, tp, backend, lp,
+                                    beta.weight(f.feats, tuple(f.rgb.shape[:2]))
+                                    if beta is not None and f.feats is not None else None)
+                       if tp is not None and f.heldout else dict(_UNTRACKED))
             rows.append(row)
             if shown.get(f.ring, 0) < cfg.examples_per_ring:
                 shown[f.ring] = shown.get(f.ring, 0) + 1
@@ -834,14 +836,16 @@ def _heldout_track_params(cfg: EvaluateRenderSection, track: Optional[SplatSecti
     return abort_bounds(track_params(track, backend), track.track_abort_factor)
 
 
-def _tracked_row(g, f: Frame, T_cam_world: np.ndarray, bg: torch.Tensor, tp, backend: str, lp) -> dict:
+def _tracked_row(g, f: Frame, T_cam_world: np.ndarray, bg: torch.Tensor, tp, backend: str, lp,
+                 weight: Optional[torch.Tensor] = None) -> dict:
     """A held-out frame tracked against the frozen map ``g`` from ``T_cam_world`` and rendered at the
-    refined pose (the final pose where tracking rejects the refinement)."""
+    refined pose (the final pose where tracking rejects the refinement). ``weight``: β's per-pixel
+    weights, as the loop tracks with them."""
     from stages.render import render
     from stages.splat.losses import psnr, ssim
     from stages.splat.track import track_frame
 
-    r = track_frame(g, f.camera, T_cam_world, f.rgb, bg, tp)
+    r = track_frame(g, f.camera, T_cam_world, f.rgb, bg, tp, weight=weight)
     with torch.no_grad():
         pred = render(g, f.camera, torch.as_tensor(r.T_cam_world, dtype=torch.float32), bg,
                       backend=backend).color.clamp(0, 1)
