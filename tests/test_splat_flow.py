@@ -299,13 +299,19 @@ def test_test_time_tracking_recovers_a_held_out_frame_s_pose():
     T0 = _pose(T, np.array([0.03, -0.025, 0.0, 0.03]), "xyz_yaw")
     on = EvaluateRenderSection()
     tp = _heldout_track_params(on, SplatSection(track_min_pixels=100), "cpu")
-    row = _tracked_row(g, f, T0, torch.zeros(3), tp, "cpu", None)
     with torch.no_grad():
         before = psnr(render(g, f.camera, torch.as_tensor(T0, dtype=torch.float32), torch.zeros(3),
                              backend="cpu").color.clamp(0, 1), f.rgb)
+    at_final = {"psnr_db": before, "ssim": 0.5, "lpips": np.nan}
+    row = _tracked_row(g, f, T0, torch.zeros(3), tp, "cpu", None, at_final)
     assert row["tracked"] and row["tracked_reason"] == ""
     assert row["psnr_tracked_db"] > before + 10, (row["psnr_tracked_db"], before)
     assert row["tracked_correction_m"] == pytest.approx(np.hypot(0.03, 0.025), rel=0.1)
+    # a refinement that renders the whole frame worse than the final pose did leaves the final pose
+    better = {"psnr_db": row["psnr_tracked_db"] + 1.0, "ssim": 0.9, "lpips": np.nan}
+    kept = _tracked_row(g, f, T0, torch.zeros(3), tp, "cpu", None, better)
+    assert not kept["tracked"] and "renders the frame worse" in kept["tracked_reason"]
+    assert (kept["psnr_tracked_db"], kept["ssim_tracked"], kept["tracked_correction_m"]) == (better["psnr_db"], 0.9, 0.0)
     ho = pd.DataFrame([{**_UNTRACKED, **row}])
     figs = _tracked_figures(ho, tp, None, "n/a (no weights)", on)
     assert figs["heldout_tracked"] == 1 and figs["psnr_heldout_tracked_db"] == round(row["psnr_tracked_db"], 4)

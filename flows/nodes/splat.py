@@ -782,7 +782,7 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
                     b = beta.beta_image(f.feats, tuple(f.rgb.shape[:2])).numpy()
                     b_scores.append(b.ravel())
                     b_labels.append({k: (v > 0.5).ravel() for k, v in mk.items()} | {"static": (m <= 0.01).ravel()})
-            row.update(_tracked_row(g, f, inv(T[f.index]), bg, tp, backend, lp,
+            row.update(_tracked_row(g, f, inv(T[f.index]), bg, tp, backend, lp, row,
                                     beta.weight(f.feats, tuple(f.rgb.shape[:2]))
                                     if beta is not None and f.feats is not None else None)
                        if tp is not None and f.heldout else dict(_UNTRACKED))
@@ -836,23 +836,34 @@ def _heldout_track_params(cfg: EvaluateRenderSection, track: Optional[SplatSecti
     return abort_bounds(track_params(track, backend), track.track_abort_factor)
 
 
-def _tracked_row(g, f: Frame, T_cam_world: np.ndarray, bg: torch.Tensor, tp, backend: str, lp,
+def _tracked_row(g, f: Frame, T_cam_world: np.ndarray, bg: torch.Tensor, tp, backend: str, lp, at_final: dict,
                  weight: Optional[torch.Tensor] = None) -> dict:
-    """A held-out frame tracked against the frozen map ``g`` from ``T_cam_world`` and rendered at the
-    refined pose (the final pose where tracking rejects the refinement). ``weight``: β's per-pixel
-    weights, as the loop tracks with them."""
+    """A held-out frame tracked against the frozen map ``g`` from its final pose ``T_cam_world`` and
+    rendered at the refined pose. The final pose stands (its figures ``at_final``: psnr_db, ssim,
+    lpips) where tracking rejects the refinement, or where the refined pose renders the whole frame
+    worse: tracking's loss counts only the pixels covered at both poses, and on tektite a few accepted
+    refinements slid to poses 5 dB worse over the frame. ``weight``: β's per-pixel weights, as the
+    loop tracks with them."""
     from stages.render import render
     from stages.splat.losses import psnr, ssim
     from stages.splat.track import track_frame
 
     r = track_frame(g, f.camera, T_cam_world, f.rgb, bg, tp, weight=weight)
-    with torch.no_grad():
-        pred = render(g, f.camera, torch.as_tensor(r.T_cam_world, dtype=torch.float32), bg,
-                      backend=backend).color.clamp(0, 1)
-        return {"psnr_tracked_db": psnr(pred, f.rgb), "ssim_tracked": float(ssim(pred, f.rgb)),
-                "lpips_tracked": float(lp(pred, f.rgb)) if lp is not None else np.nan, "tracked": bool(r.accepted),
-                "tracked_correction_m": r.correction_m if r.accepted else 0.0,
-                "tracked_correction_deg": r.correction_deg if r.accepted else 0.0, "tracked_reason": r.reason}
+    reason = r.reason
+    if r.accepted:
+        with torch.no_grad():
+            pred = render(g, f.camera, torch.as_tensor(r.T_cam_world, dtype=torch.float32), bg,
+                          backend=backend).color.clamp(0, 1)
+            p = psnr(pred, f.rgb)
+        if p >= at_final["psnr_db"]:
+            return {"psnr_tracked_db": p, "ssim_tracked": float(ssim(pred, f.rgb)),
+                    "lpips_tracked": float(lp(pred, f.rgb)) if lp is not None else np.nan, "tracked": True,
+                    "tracked_correction_m": r.correction_m, "tracked_correction_deg": r.correction_deg,
+                    "tracked_reason": ""}
+        reason = f"the refined pose renders the frame worse (PSNR {p:.2f} < {at_final['psnr_db']:.2f} dB)"
+    return {"psnr_tracked_db": at_final["psnr_db"], "ssim_tracked": at_final["ssim"],
+            "lpips_tracked": at_final["lpips"], "tracked": False, "tracked_correction_m": 0.0,
+            "tracked_correction_deg": 0.0, "tracked_reason": reason}
 
 
 def _tracked_figures(ho: pd.DataFrame, tp, lp, lp_reason: str, cfg: EvaluateRenderSection) -> dict:
