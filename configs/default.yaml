@@ -208,6 +208,9 @@ splat:                       # the ReefMapGS loop: seed, ring-by-ring track / de
   odom_scale_sigma:       0.02      # [fraction] prior std of that scale about 1
   odom_scale_range:       0.06      # [fraction] searched in [1 - r, 1 + r]
   odom_scale_min_chi2:    3.84      # taken only if the likelihood-ratio statistic 2 (f(1) - f(s)) reaches this (chi2_1 95 %); else 1
+  reopt_odom_heading:     true      # with the scale: also the odometry's heading misalignment (DVL yaw mount error), taken by the same test
+  odom_heading_sigma_deg: 2.0       # [deg] prior std of that misalignment about 0
+  odom_heading_range_deg: 5.0       # [deg] searched in [-r, r]
   map_poses:              graph     # after a re-solve, map at: graph (the re-solved poses, every ring moved) | refined (tracked poses)
 
 evaluate_render:             # PSNR / SSIM / LPIPS of the final map

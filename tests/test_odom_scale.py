@@ -50,3 +50,36 @@ def test_profile_rejects_bad_settings():
         profile_scale(lambda s: 0.0, 0.0, 0.06)
     with pytest.raises(ValueError, match="half_range"):
         profile_scale(lambda s: 0.0, 0.02, 1.5)
+
+
+def test_scale_horizontal_turns_the_displacements_by_the_heading():
+    T = _track()
+    a = np.radians(2.0)
+    S = scale_horizontal(T, 0.97, a)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    np.testing.assert_allclose(S[:, :2, 3] - S[0, :2, 3], 0.97 * (T[:, :2, 3] - T[0, :2, 3]) @ R.T, atol=1e-12)
+    np.testing.assert_allclose(S[:, :3, :3], T[:, :3, :3])        # the attitude (AHRS) is not turned
+    np.testing.assert_allclose(S[:, 2, 3], T[:, 2, 3])
+
+
+def test_the_heading_profile_finds_a_misalignment_and_keeps_0_without_evidence():
+    from stages.splat.odom_scale import _with_heading
+
+    sig_s, sig_a, rng_a = 0.02, np.radians(2.0), np.radians(5.0)
+
+    def error(s, a, a_true=np.radians(2.0), b=np.radians(0.3)):
+        return 0.5 * ((s - 0.975) / 0.004) ** 2 + 0.5 * ((a - a_true) / b) ** 2
+
+    base = profile_scale(lambda s: error(s, 0.0), sig_s, 0.06, 3.84)
+    fit = _with_heading(base, error, sig_s, 0.06, 3.84, sig_a, rng_a)
+    # the precision-weighted mean of the evidence (2 deg ± 0.3) and the prior (0 ± 2 deg)
+    w = 1 / np.radians(0.3) ** 2, 1 / sig_a ** 2
+    np.testing.assert_allclose(fit.heading_rad, np.radians(2.0) * w[0] / sum(w), atol=np.radians(0.02))
+    assert fit.heading_rad == fit.heading_minimum_rad and fit.heading_chi2 > 3.84
+    # the scale is searched again at the heading taken (here the same: the error is separable)
+    np.testing.assert_allclose(fit.scale, base.scale, atol=1e-4)
+    assert fit.evaluations > 2 * base.evaluations
+    # no evidence for a heading: its statistic stays below the test, the heading 0, the scale as before
+    flat = lambda s, a: 0.5 * ((s - 0.975) / 0.004) ** 2                                    # noqa: E731
+    kept = _with_heading(base, flat, sig_s, 0.06, 3.84, sig_a, rng_a)
+    assert kept.heading_rad == 0.0 and kept.heading_chi2 < 3.84 and kept.scale == base.scale

@@ -17,8 +17,10 @@ Artifacts:
   tracking was accepted, the graph's elsewhere), ``ate.parquet``.
   With ``splat.reopt_odom_scale`` each re-solve (a ring's, the final one) also estimates the
   odometry's horizontal scale: figures ``odom_scale`` (taken), ``odom_scale_minimum``,
-  ``odom_scale_chi2`` (its likelihood-ratio statistic against 1), ``odom_scale_solves``. It is
-  recomputed from the priors at every re-solve, so it needs no state of its own.
+  ``odom_scale_chi2`` (its likelihood-ratio statistic against 1), ``odom_scale_solves``; with
+  ``splat.reopt_odom_heading`` also the odometry's heading misalignment (``odom_heading_deg``,
+  ``odom_heading_minimum_deg``, ``odom_heading_chi2``). Both are recomputed from the priors at every
+  re-solve, so they need no state of their own.
 
 Each ring iteration is keyed on the previous ring's artifact, the rings artifact, the
 upstream artifacts and the config, and it rebuilds everything it needs (the map, the
@@ -331,7 +333,7 @@ def _progress_fn(p: Progress):
 # one (a Table II reopt run, splat.sigma_3dgs) reuses the seed; every other splat field keys it.
 SEED_UNREAD = ("reopt", "sigma_3dgs_rot_rad", "sigma_3dgs_m", "sigma_3dgs", "reopt_factor", "reopt_sigma", "map_poses",
                "final_iterations_per_frame", "reopt_odom_scale", "odom_scale_sigma", "odom_scale_range",
-               "odom_scale_min_chi2",
+               "odom_scale_min_chi2", "reopt_odom_heading", "odom_heading_sigma_deg", "odom_heading_range_deg",
                *(f for f in SplatSection.model_fields if f.startswith("track_")))
 SEED_FIELDS = tuple(f for f in SplatSection.model_fields if f not in SEED_UNREAD)
 
@@ -558,8 +560,12 @@ def _scale_figures(fit: Optional[ScaleFit], cfg: SplatSection) -> dict:
         why = ("splat.reopt_odom_scale is off" if not cfg.reopt_odom_scale
                else "no re-solve (reopt off, or no refined pose)")
         return {"odom_scale": f"n/a ({why})"}
+    heading = ({"odom_heading_deg": round(float(np.degrees(fit.heading_rad)), 4),
+                "odom_heading_minimum_deg": round(float(np.degrees(fit.heading_minimum_rad)), 4),
+                "odom_heading_chi2": round(fit.heading_chi2, 3)} if cfg.reopt_odom_heading
+               else {"odom_heading_deg": "n/a (splat.reopt_odom_heading is off)"})
     return {"odom_scale": round(fit.scale, 5), "odom_scale_minimum": round(fit.minimum, 5),
-            "odom_scale_chi2": round(fit.chi2, 3), "odom_scale_solves": fit.evaluations}
+            "odom_scale_chi2": round(fit.chi2, 3), "odom_scale_solves": fit.evaluations, **heading}
 
 
 def _r(x: float, nd: int = 5):
@@ -595,12 +601,17 @@ def _resolve(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, landmark:
     sol, fit = solve_scaled(lambda T: PoseGraph(graph_cfg, T, rel, pg1.T_body_cam, pg1.det, pg1.depth_m,
                                                 pg1.up_in_body, pg1.stamp_s, pg1.segment),
                             _poses(odo), estimate, add_priors, cfg.reopt_odom_scale, cfg.odom_scale_sigma,
-                            cfg.odom_scale_range, cfg.odom_scale_min_chi2)
+                            cfg.odom_scale_range, cfg.odom_scale_min_chi2,
+                            np.radians(cfg.odom_heading_sigma_deg) if cfg.reopt_odom_heading else 0.0,
+                            np.radians(cfg.odom_heading_range_deg))
     if fit is not None:
         logger.info("splat: odometry horizontal scale %.5f (profile minimum %.5f, χ² %.2f against 1, %s; "
                     "%d graph solves)", fit.scale, fit.minimum, fit.chi2,
                     "taken" if fit.scale == fit.minimum else
                     f"below splat.odom_scale_min_chi2 {cfg.odom_scale_min_chi2:g}, kept 1", fit.evaluations)
+        if cfg.reopt_odom_heading:
+            logger.info("splat: odometry heading %.3f deg (profile minimum %.3f deg, χ² %.2f against 0)",
+                        np.degrees(fit.heading_rad), np.degrees(fit.heading_minimum_rad), fit.heading_chi2)
     return sol.T_world_cam, sol.sigma_pos_m, sol.cov, fit
 
 

@@ -97,6 +97,9 @@ class SplatSection(Section):
     odom_scale_sigma: float = Field(0.02, gt=0)    # [fraction] prior std of that scale about 1 (DVL datasheet ±0.4 % + a sound-speed error up to ~3 %)
     odom_scale_range: float = Field(0.06, gt=0, lt=0.5)  # [fraction] the scale is searched in [1 − r, 1 + r]
     odom_scale_min_chi2: float = Field(3.84, ge=0)  # take the scale only if the likelihood-ratio statistic 2 (f(1) − f(s)) reaches this (χ²₁: 3.84 = 95 %)
+    reopt_odom_heading: bool = True                # with the scale: also the odometry's heading misalignment (a DVL's yaw mount error: Kinsey & Whitcomb 2007), taken by the same test
+    odom_heading_sigma_deg: float = Field(2.0, gt=0)   # [deg] prior std of that misalignment about 0 (uncalibrated DVL mounts: 0.5-2 deg)
+    odom_heading_range_deg: float = Field(5.0, gt=0, lt=45)  # [deg] searched in [−r, r]
     map_poses: Literal["refined", "graph"] = "graph"  # after a re-solve, map a ring at: graph = the re-solved graph's poses, every ring's frames moved with them (demo-hard: loop ATE 0.1274 vs 0.1327 m, held-out PSNR 27.51 vs 26.71 dB) | refined = its tracked poses
 
 

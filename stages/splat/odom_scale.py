@@ -35,14 +35,18 @@ if TYPE_CHECKING:
     from stages.graph import GraphSolution, PoseGraph
 
 
-def scale_horizontal(T_odom_body: np.ndarray, s: float) -> np.ndarray:
-    """[N, 4, 4] odometry poses with every horizontal displacement from the first pose times s
-    (odom frame z up: x, y scale, z and the rotations do not). The centre does not matter: the
-    graph's tag anchor absorbs a translation of the odometry frame."""
+def scale_horizontal(T_odom_body: np.ndarray, s: float, heading_rad: float = 0.0) -> np.ndarray:
+    """[N, 4, 4] odometry poses with every horizontal displacement from the first pose times s and
+    turned by ``heading_rad`` about z (odom frame z up: x, y change, z and the rotations do not). The
+    centre does not matter: the graph's tag anchor absorbs a translation of the odometry frame. The
+    turn is a DVL's yaw misalignment (Kinsey & Whitcomb 2007 calibrate it with the scale): the
+    velocities it measures are turned by it in the body frame, so, the vehicle near level, every
+    displacement is turned by it in the odometry frame while the attitude (from the AHRS) is not."""
     T = np.array(T_odom_body, np.float64, copy=True)
     if len(T):
         p0 = T[0, :2, 3].copy()
-        T[:, :2, 3] = p0 + s * (T[:, :2, 3] - p0)
+        c, si = np.cos(heading_rad), np.sin(heading_rad)
+        T[:, :2, 3] = p0 + s * (T[:, :2, 3] - p0) @ np.array([[c, si], [-si, c]])
     return T
 
 
@@ -53,6 +57,9 @@ class ScaleFit:
     objective: float        # f there
     objective_at_1: float   # f(1): the graph without the scale
     evaluations: int        # graph solves the search took
+    heading_rad: float = 0.0          # the heading taken (0: not estimated, or not significant)
+    heading_minimum_rad: float = 0.0  # the heading profile's minimum (at the scale taken)
+    heading_chi2: float = 0.0         # its likelihood-ratio statistic against 0
 
     @property
     def chi2(self) -> float:
@@ -90,16 +97,22 @@ def profile_scale(error_at: Callable[[float], float], sigma: float, half_range: 
 
 def solve_scaled(build: Callable[[np.ndarray], "PoseGraph"], T_odom_body: np.ndarray, estimate: np.ndarray,
                  add_priors: Callable[["PoseGraph"], None], estimate_scale: bool, sigma: float,
-                 half_range: float, min_chi2: float = 0.0) -> tuple["GraphSolution", ScaleFit | None]:
+                 half_range: float, min_chi2: float = 0.0, heading_sigma_rad: float = 0.0,
+                 heading_range_rad: float = 0.0) -> tuple["GraphSolution", ScaleFit | None]:
     """The pose graph with the loop's priors solved warm from ``estimate`` [N, 4, 4]
     (T_world_cam), with marginals; with ``estimate_scale`` at the profile's odometry scale
     (:func:`profile_scale`, each trial a fresh graph, ``build(scale_horizontal(T_odom_body, s))``,
-    solved from the same ``estimate``). ``add_priors(pg)`` adds the priors to a fresh graph."""
+    solved from the same ``estimate``). ``add_priors(pg)`` adds the priors to a fresh graph.
+
+    With ``heading_sigma_rad`` > 0 (and the scale on) the odometry's heading misalignment α is
+    profiled next, at the scale taken, in the same way: f(α) = error(s, α) + ½ (α / σ_α)² over
+    ± ``heading_range_rad``, taken when its statistic reaches ``min_chi2``; the scale is then
+    searched again at that α."""
     import gtsam
     from gtsam.symbol_shorthand import L, X
 
-    def graph_at(s: float):
-        pg = build(scale_horizontal(T_odom_body, s))
+    def graph_at(s: float, a: float = 0.0):
+        pg = build(scale_horizontal(T_odom_body, s, a))
         if pg.N != len(estimate):
             raise ValueError(f"solve_scaled: the graph has {pg.N} poses, the estimate {len(estimate)}")
         add_priors(pg)
@@ -110,8 +123,29 @@ def solve_scaled(build: Callable[[np.ndarray], "PoseGraph"], T_odom_body: np.nda
         pg.estimate = v
         return pg
 
+    def error(s: float, a: float = 0.0) -> float:
+        return graph_at(s, a).solve(warm_start=True, marginals=False).error_final
+
     fit = None
     if estimate_scale:
-        fit = profile_scale(lambda k: graph_at(k).solve(warm_start=True, marginals=False).error_final,
-                            sigma, half_range, min_chi2)
-    return graph_at(fit.scale if fit else 1.0).solve(warm_start=True, marginals=True), fit
+        fit = profile_scale(error, sigma, half_range, min_chi2)
+        if heading_sigma_rad > 0 and heading_range_rad > 0:
+            fit = _with_heading(fit, error, sigma, half_range, min_chi2, heading_sigma_rad, heading_range_rad)
+    return graph_at(fit.scale if fit else 1.0, fit.heading_rad if fit else 0.0).solve(
+        warm_start=True, marginals=True), fit
+
+
+def _with_heading(fit: ScaleFit, error: Callable[[float, float], float], sigma: float, half_range: float,
+                  min_chi2: float, heading_sigma: float, heading_range: float) -> ScaleFit:
+    """The heading profile at ``fit``'s scale (the same search as :func:`profile_scale`, on α / range
+    mapped to the scale's parametrisation), then the scale again at the heading taken."""
+    s0 = fit.scale
+    hf = profile_scale(lambda u: error(s0, (u - 1.0) * heading_range), heading_sigma / heading_range, 1.0 - 1e-9,
+                       min_chi2, xatol=1e-3)
+    a_min, a = (hf.minimum - 1.0) * heading_range, (hf.scale - 1.0) * heading_range
+    if a == 0.0:
+        return ScaleFit(fit.scale, fit.minimum, fit.objective, fit.objective_at_1, fit.evaluations + hf.evaluations,
+                        0.0, a_min, hf.chi2)
+    sf = profile_scale(lambda k: error(k, a), sigma, half_range, min_chi2)
+    return ScaleFit(sf.scale, sf.minimum, sf.objective, sf.objective_at_1,
+                    fit.evaluations + hf.evaluations + sf.evaluations, a, a_min, hf.chi2)
