@@ -26,7 +26,7 @@ and taking it moved the loop's ATE from 0.0273 to 0.0320 m.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Callable
 
 import numpy as np
@@ -144,8 +144,8 @@ def _with_heading(fit: ScaleFit, error: Callable[[float, float], float], sigma: 
                        min_chi2, xatol=1e-3)
     a_min, a = (hf.minimum - 1.0) * heading_range, (hf.scale - 1.0) * heading_range
     if a == 0.0:
-        return ScaleFit(fit.scale, fit.minimum, fit.objective, fit.objective_at_1, fit.evaluations + hf.evaluations,
-                        0.0, a_min, hf.chi2)
+        return replace(fit, evaluations=fit.evaluations + hf.evaluations, heading_minimum_rad=a_min,
+                       heading_chi2=hf.chi2)
     sf = profile_scale(lambda k: error(k, a), sigma, half_range, min_chi2)
-    return ScaleFit(sf.scale, sf.minimum, sf.objective, sf.objective_at_1,
-                    fit.evaluations + hf.evaluations + sf.evaluations, a, a_min, hf.chi2)
+    return replace(sf, evaluations=fit.evaluations + hf.evaluations + sf.evaluations, heading_rad=a,
+                   heading_minimum_rad=a_min, heading_chi2=hf.chi2)
