@@ -341,6 +341,27 @@ def test_the_loop_resolve_estimates_the_odometry_scale_the_priors_imply(nav):
         solve_scaled(build, T_long, est[:3], truth, False, 0.02, 0.06)
 
 
+def test_the_loop_resolve_estimates_the_odometry_heading_the_priors_imply(nav):
+    """splat.reopt_odom_heading: an odometry whose displacements are turned by 2 deg (a DVL's yaw mount
+    error) and 3 % long, priors at the truth on a third of the frames: the heading profile finds about
+    -2 deg (the turn undone), the scale stays near 1/1.03, and the solution is nearer the truth than with
+    the scale alone."""
+    from stages.splat.odom_scale import scale_horizontal, solve_scaled
+
+    d, _, r = nav
+    T_bad = scale_horizontal(r.T_odom_body, 1.03, np.radians(2.0))
+    build = lambda T: PoseGraph(GraphSection(), T, r.rel_cov, T_BODY_CAM, detections(d))
+    est = build(T_bad).solve().T_world_cam
+    idx = np.arange(0, len(est), 3)
+    truth = lambda pg: pg.add_pose_priors(idx, d.truth_T_world_cam[idx], [0.005] * 3 + [0.01] * 3)
+    sol, fit = solve_scaled(build, T_bad, est, truth, True, 0.02, 0.06, 3.84, np.radians(2.0), np.radians(5.0))
+    assert abs(np.degrees(fit.heading_rad) + 2.0) < 0.4 and fit.heading_chi2 > 3.84, fit
+    assert abs(fit.scale - 1 / 1.03) < 0.005, fit
+    sol_s, fit_s = solve_scaled(build, T_bad, est, truth, True, 0.02, 0.06, 3.84)
+    assert fit_s.heading_rad == 0.0 and fit_s.heading_chi2 == 0.0
+    assert rmse(sol.T_world_cam, d.truth_T_world_cam) < rmse(sol_s.T_world_cam, d.truth_T_world_cam)
+
+
 def test_depth_and_gravity_factors_run_and_do_not_hurt(nav):
     d, att, r = nav
     base = PoseGraph(GraphSection(), r.T_odom_body, r.rel_cov, T_BODY_CAM, detections(d)).solve()
