@@ -745,8 +745,8 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
     rendered there (``*_heldout_tracked`` figures): test-time pose refinement, the evaluation
     protocol of pose-optimising radiance fields (BARF, Lin et al. 2021, Sec. 4; CF-3DGS, Fu et al.
     2024), so that the figure measures the map and not the pose a schedule left the frame at. A
-    refinement that tracking rejects (loss not lower, step too large, too little coverage) leaves
-    the final pose.
+    refinement that tracking rejects (loss not lower, step too large, too little coverage), or one
+    that renders the whole frame worse (:func:`_tracked_row`), leaves the final pose.
 
     On a survey with distractor truth masks (``truth/distractors/<stem>.png``, the simulator's):
     PSNR on the static pixels only, and, with β on, the AUC of β against the masks (paper
