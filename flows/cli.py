@@ -302,8 +302,10 @@ def stage_state(s: dict) -> str:
     return f"skipped ({s['reason']})" if s["state"] == "skipped" and s.get("reason") else s["state"]
 
 
-# the figures a stage's terminal line shows first (the rest follow in their order; six in all)
-HEADLINE = {"splat": ("ate_truth_m", "ate_m", "frames_refined", "frames_rejected", "rejected_by", "gaussians"),
+# the figures a stage's terminal line shows first (the rest follow in their order; six in all, or
+# as many as the headline has)
+HEADLINE = {"splat": ("ate_truth_m", "ate_tag_frame_truth_m", "ate_m", "frames_refined", "frames_rejected",
+                      "rejected_by", "gaussians"),
             "splat.ring": ("frames", "refined", "rejected", "rejected_by", "resolved", "gaussians"),
             "evaluate_render": ("psnr_db", "ssim", "psnr_heldout_db", "psnr_heldout_tracked_db", "ssim_heldout", "lpips")}
 
@@ -311,7 +313,7 @@ HEADLINE = {"splat": ("ate_truth_m", "ate_m", "frames_refined", "frames_rejected
 def _line(stage: str, figures: dict, n: int = 6) -> str:
     """``k=v`` of a stage's (or one of its items') first ``n`` figures, HEADLINE's first."""
     first = [k for k in HEADLINE.get(stage, ()) if k in figures]
-    keys = (first + [k for k in figures if k not in first])[:n]
+    keys = (first + [k for k in figures if k not in first])[:max(n, len(first))]
     return " ".join(f"{k}={_fmt(figures[k])}" for k in keys)
 
 

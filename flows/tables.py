@@ -294,27 +294,34 @@ def table1(src: Sources, spec: TablesSpec) -> Table:
         _row(src, "gtsam-ours", [ev], {"method": "Reference",
              "path_length_m": src.figure("gtsam-ours", ev, "reference.path_length_m", "", 2),
              "ate_m": Cell(None, "the reference is what ATE is measured against"),
-             "ate_truth_m": Cell(None, "the reference is not evaluated against truth by any stage")}),
+             "ate_truth_m": Cell(None, "the reference is not evaluated against truth by any stage"),
+             "ate_tag_frame_truth_m": Cell(None, "the reference is in its own world frame")}),
         _row(src, "gtsam-ours", ["ekf", ev], {"method": "EKF dead reckoning",
              "path_length_m": src.figure("gtsam-ours", ev, "ekf.path_length_m", "", 2),
-             **_ates(src.trajectory_ate("gtsam-ours", "ekf"))}),
+             **_ates(src.trajectory_ate("gtsam-ours", "ekf")),
+             "ate_tag_frame_truth_m": Cell(None, "dead reckoning is in the odometry's frame, not the tag's")}),
         _row(src, "gtsam-paper", ["graph", ev], {"method": "GTSAM, the paper's factors only",
              "path_length_m": src.figure("gtsam-paper", ev, "graph.path_length_m", "", 2),
-             **_ates(src.trajectory_ate("gtsam-paper", "graph"))}),
+             **_ates(src.trajectory_ate("gtsam-paper", "graph")),
+             "ate_tag_frame_truth_m": src.figure("gtsam-paper", ev, "graph.ate_tag_frame_truth_m")}),
         _row(src, "gtsam-ours", ["graph", ev], {"method": "GTSAM with our additions",
              "path_length_m": src.figure("gtsam-ours", ev, "graph.path_length_m", "", 2),
-             **_ates(src.trajectory_ate("gtsam-ours", "graph"))}),
+             **_ates(src.trajectory_ate("gtsam-ours", "graph")),
+             "ate_tag_frame_truth_m": src.figure("gtsam-ours", ev, "graph.ate_tag_frame_truth_m")}),
         _row(src, main, ["baseline.colmap"], {"method": "COLMAP (Sim(3)-aligned)",
              "path_length_m": src.figure(main, "baseline.colmap", "path_length_m", "", 2),
              "ate_m": src.figure(main, "baseline.colmap", "ate_m"),
-             "ate_truth_m": src.figure(main, "baseline.colmap", "ate_truth_m")}),
+             "ate_truth_m": src.figure(main, "baseline.colmap", "ate_truth_m"),
+             "ate_tag_frame_truth_m": Cell(None, "SfM is in its own frame and scale")}),
         _row(src, main, ["splat"], {"method": "ReefMapGS",
              "path_length_m": src.path_length(main, "splat", "trajectory.parquet"),
              "ate_m": src.figure(main, "splat", "ate_m"),
-             "ate_truth_m": src.figure(main, "splat", "ate_truth_m")}),
+             "ate_truth_m": src.figure(main, "splat", "ate_truth_m"),
+             "ate_tag_frame_truth_m": src.figure(main, "splat", "ate_tag_frame_truth_m")}),
     ]
-    return Table("table1", "Trajectory accuracy: path length and ATE RMSE [m]",
-                 ["method", "path_length_m", "ate_m", "ate_truth_m"], rows)
+    return Table("table1", "Trajectory accuracy: path length and ATE RMSE [m] (SE(3)-aligned; in the tag "
+                 "frame: unaligned, what an alignment hides)",
+                 ["method", "path_length_m", "ate_m", "ate_truth_m", "ate_tag_frame_truth_m"], rows)
 
 
 def _poses(src: Sources, label: str) -> str | None:
@@ -409,6 +416,7 @@ def collect(workdir: Path, summaries: dict[str, dict], spec: TablesSpec, machine
 # -- writing ---------------------------------------------------------------------------------
 HEAD = {"method": "Method", "configuration": "Configuration", "item": "Method / stage",
         "path_length_m": "Path length [m]", "ate_m": "ATE vs reference [m]", "ate_truth_m": "ATE vs truth [m]",
+        "ate_tag_frame_truth_m": "Error in the tag frame vs truth [m]",
         "psnr_db": "PSNR [dB]", "ssim": "SSIM", "lpips": "LPIPS", "psnr_heldout_db": "PSNR held-out [dB]",
         "ssim_heldout": "SSIM held-out", "lpips_heldout": "LPIPS held-out",
         "psnr_heldout_tracked_db": "PSNR held-out, tracked [dB]", "wall_s": "Wall time [s]"}

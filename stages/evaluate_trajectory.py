@@ -5,6 +5,11 @@ Umeyama (1991) — SE(3) for metric methods, Sim(3) for scale-free ones — then
 the translation differences (Sturm et al. 2012, TUM RGB-D benchmark; evo's APE with
 PoseRelation.translation_part). Path length: sum of the distances between consecutive
 positions (evo ``path_length``).
+
+``align="none"`` is evo's APE without ``-a``: the error in the frame both trajectories are
+given in. With the truth moved into the tag's frame (:func:`in_frame`) it is the error a user
+of the map sees in the tag frame, which an SE(3) alignment hides where the whole trajectory is
+turned about the tag (an odometry heading misalignment: the tag cannot observe it).
 """
 from __future__ import annotations
 
@@ -110,8 +115,18 @@ def path_length_m(xyz: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(np.asarray(xyz), axis=0), axis=1).sum()) if len(xyz) > 1 else 0.0
 
 
-def ate(est: Traj, ref: Traj, align: Literal["se3", "sim3"] = "se3", max_diff_s: float = 0.02) -> AteResult:
-    """ATE RMSE [m] of ``est`` against ``ref`` after Umeyama alignment (evo)."""
+def in_frame(t: Traj, T_frame_world: np.ndarray) -> Traj:
+    """``t`` (T_world_cam rows) expressed in another frame: T_frame_cam = T_frame_world · T_world_cam."""
+    from stages.geometry import T_from_xyz_quat, matrix_to_quat_wxyz
+
+    T = np.asarray(T_frame_world, np.float64) @ T_from_xyz_quat(np.asarray(t.xyz, np.float64),
+                                                               np.asarray(t.q_wxyz, np.float64))
+    return Traj(t.stamp_s, T[:, :3, 3], matrix_to_quat_wxyz(T[:, :3, :3]))
+
+
+def ate(est: Traj, ref: Traj, align: Literal["se3", "sim3", "none"] = "se3", max_diff_s: float = 0.02) -> AteResult:
+    """ATE RMSE [m] of ``est`` against ``ref`` after Umeyama alignment (evo), or, with
+    ``align="none"``, in the frame both are given in."""
     from evo.core import metrics, sync
     from evo.core.sync import SyncException
 
@@ -125,7 +140,7 @@ def ate(est: Traj, ref: Traj, align: Literal["se3", "sim3"] = "se3", max_diff_s:
         raise StageError(f"evaluate: only {r.num_poses} stamps match the reference within {max_diff_s} s; "
                          "check clock offsets or raise evaluate_trajectory.max_time_diff_s")
     e = copy.deepcopy(e)
-    _, _, s = e.align(r, correct_scale=(align == "sim3"))
+    s = e.align(r, correct_scale=(align == "sim3"))[2] if align != "none" else 1.0
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((r, e))
     rmse = float(ape.get_statistic(metrics.StatisticsType.rmse))

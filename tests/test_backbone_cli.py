@@ -102,4 +102,9 @@ def test_status_lines_lead_with_each_stage_s_headline_figures():
                                          "resolved=False gaussians=9")
     assert _line("graph", {"b": 1, "a": 2, "c": None}) == "b=1 a=2 c=n/a"          # no headline: as stored
     assert _line("splat.ring", {"added": 1}) == "added=1"
+    # the loop's headline has seven: all shown, the error in the tag frame beside the aligned one
+    loop = {"wall_s": 1.0, "gaussians": 7, "rejected_by": {}, "frames_rejected": 3, "frames_refined": 4, "ate_m": 0.03,
+            "ate_tag_frame_truth_m": 0.12, "ate_truth_m": 0.02}
+    assert _line("splat", loop) == ("ate_truth_m=0.02 ate_tag_frame_truth_m=0.12 ate_m=0.03 frames_refined=4 "
+                                    "frames_rejected=3 rejected_by=none gaussians=7")
     assert _fmt({}) == "none" and _fmt({"x": list(range(30))}) == "[1 entries]"

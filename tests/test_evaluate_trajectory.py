@@ -99,7 +99,8 @@ def test_reference_on_the_camera_clock_with_a_nonzero_offset(offset_run):
     assert fig["graph.ate_m"] < fig["ekf.ate_m"] and fig["graph.ate_m"] < 0.1
     rows = formats.read_table(offset_run["m"]["evaluate_trajectory"].path("ate.parquet"))
     assert sorted(zip(rows["method"], rows["against"])) == [("ekf", "reference"), ("ekf", "truth"),
-                                                            ("graph", "reference"), ("graph", "truth")]
+                                                            ("graph", "reference"), ("graph", "truth"),
+                                                            ("graph", "truth_tag_frame")]
     assert (rows["matched"] == n).all()
 
 
@@ -188,3 +189,104 @@ def test_monodepth_reference_pose_by_image_then_camera_clock(tmp_path):
     T, _ = pose_for_frame(None, traj, "b.dng", 10.52, 0.1)
     assert np.allclose(np.linalg.inv(T)[:3, 3], [2, 0, 0])
     assert pose_for_frame(None, traj, "c.dng", 10.75, 0.1) == (None, "none")
+
+
+def _yaw_T(deg: float, t=(0.0, 0.0, 0.0)) -> np.ndarray:
+    a = np.radians(deg)
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    T[:3, 3] = t
+    return T
+
+
+def test_the_tag_frame_error_sees_the_turn_that_the_se3_alignment_hides():
+    """A trajectory turned by 2 deg about the tag is a perfect fit after SE(3) Umeyama, but sits
+    2·r·sin(1 deg) from the truth at distance r from the tag. The truth is given in a world frame
+    whose tag sits turned by 30 deg and shifted (truth/tag_pose.json); the estimate in the tag's."""
+    from flows.nodes.navigation import tag_frame_error
+    from stages.evaluate_trajectory import Traj, ate, in_frame
+    from stages.geometry import T_from_xyz_quat, invert_T, matrix_to_quat_wxyz
+
+    rng = np.random.default_rng(0)
+    n = 60
+    xyz_tag = np.c_[rng.uniform(-8, 8, (n, 2)), rng.uniform(-3, -1, n)]     # cameras in the tag frame
+    q = matrix_to_quat_wxyz(np.repeat(_yaw_T(10.0)[None, :3, :3], n, 0))
+    stamps = np.arange(n) * 0.5
+    truth_tag = Traj(stamps, xyz_tag, q)
+    T_world_tag = _yaw_T(30.0, (4.0, -2.0, 0.5))
+    truth_world = in_frame(truth_tag, T_world_tag)
+    est = in_frame(truth_tag, _yaw_T(2.0))                                  # turned about the tag
+    assert ate(est, truth_world, "se3").ate_rmse_m < 1e-9                   # the alignment hides the turn
+    r = np.linalg.norm(xyz_tag[:, :2], axis=1)
+    want = np.sqrt(np.mean((2 * r * np.sin(np.radians(1.0))) ** 2))
+    got = tag_frame_error(est, truth_world, invert_T(T_world_tag), 0.02)
+    assert got.ate_rmse_m == pytest.approx(want, rel=1e-9) and got.matched == n and got.scale == 1.0
+    # in_frame composes the poses: round trip, and the orientations follow
+    back = in_frame(truth_world, invert_T(T_world_tag))
+    np.testing.assert_allclose(T_from_xyz_quat(back.xyz, back.q_wxyz), T_from_xyz_quat(xyz_tag, q), atol=1e-12)
+
+
+def test_the_tag_frame_error_in_the_flow(offset_run, tmp_path):
+    """graph.ate_tag_frame_truth_m: world = tag frame without truth/tag_pose.json; with one, the
+    truth is moved into the tag's frame; it is never below the SE(3)-aligned ATE (the identity is
+    one of the alignments Umeyama minimises over); a broken tag_pose.json names the file and the fix."""
+    import json
+
+    from stages.evaluate_trajectory import Traj, in_frame
+
+    fig = offset_run["m"]["evaluate_trajectory"].figures
+    assert fig["graph.ate_tag_frame_truth_m"] >= fig["graph.ate_truth_m"] - 1e-9
+    assert fig["tag_frame.source"].startswith("world = tag frame")
+    assert "ekf.ate_tag_frame_truth_m" not in fig       # the EKF's frame is the odometry's
+    # the same truth in another world frame, with its tag pose: the same figure
+    T_world_tag = _yaw_T(-40.0, (1.5, 3.0, -0.2))
+    t = offset_run["truth"]
+    moved = in_frame(Traj(t["stamp_s"].to_numpy(), t[["x", "y", "z"]].to_numpy(), t[["qw", "qx", "qy", "qz"]].to_numpy()),
+                     T_world_tag)
+    truth2 = t.copy()
+    truth2[["x", "y", "z"]], truth2[["qw", "qx", "qy", "qz"]] = moved.xyz, moved.q_wxyz
+    ing = offset_run["ingest"]("tag_pose", None, with_truth=False)
+    root = Path(formats.read_json(ing.path("survey.json"))["root"])
+    _write_traj(root / "truth" / "trajectory.csv", truth2)
+    (root / "truth" / "tag_pose.json").write_text(json.dumps({"T_world_tag": T_world_tag.tolist(),
+                                                              "corners_world_m": np.zeros((4, 3)).tolist()}))
+    fig2 = offset_run["evaluate"](ing)
+    assert fig2["tag_frame.source"] == "truth/tag_pose.json"
+    assert fig2["graph.ate_tag_frame_truth_m"] == pytest.approx(fig["graph.ate_tag_frame_truth_m"], abs=1e-6)
+    assert fig2["graph.ate_m"] == pytest.approx(fig["graph.ate_truth_m"], abs=1e-6)   # aligned: any world frame
+    bad = offset_run["ingest"]("tag_pose_bad", None, with_truth=True)   # (the real ingest digests truth/)
+    broken = Path(formats.read_json(bad.path("survey.json"))["root"]) / "truth" / "tag_pose.json"
+    broken.write_text(json.dumps({"T_world_tag": [[1, 0], [0, 1]], "corners_world_m": []}))
+    with pytest.raises(StageError, match=r"tag_pose\.json.*T_world_tag"):
+        offset_run["evaluate"](bad)
+
+
+def test_the_loop_reports_the_tag_frame_error(tmp_path):
+    """flows.nodes.splat.trajectory_ate (the splat stage's ATE rows): against truth, each
+    estimate also gets its unaligned error in the tag frame (against ``truth_tag_frame``); a
+    trajectory turned 3 deg about the tag has an SE(3) ATE of ~0 and a tag-frame error of
+    2·r·sin(1.5 deg) RMS. No reference/: no reference rows."""
+    from flows.nodes.splat import trajectory_ate
+    from stages.evaluate_trajectory import Traj, in_frame
+    from stages.geometry import T_from_xyz_quat
+
+    rng = np.random.default_rng(1)
+    n = 40
+    xyz = np.c_[rng.uniform(-6, 6, (n, 2)), np.full(n, -2.0)]
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    stamps = 100.0 + np.arange(n) * 0.5
+    names = np.array([f"{int(s * 1e9)}.dng" for s in stamps])
+    _write_traj(tmp_path / "truth" / "trajectory.csv",
+                pd.DataFrame({"stamp_s": stamps, "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
+                              "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "image": names}))
+    turned = in_frame(Traj(stamps, xyz, q), _yaw_T(3.0))
+    T = T_from_xyz_quat(turned.xyz, turned.q_wxyz)
+    survey = {"root": str(tmp_path), "clock_offsets_s": {"camera": 0.0}, "landmark": {"size_m": 0.3}}
+    rows = pd.DataFrame(trajectory_ate(survey, names, stamps, {"splat": T, "splat_map": T_from_xyz_quat(xyz, q)}, 0.02))
+    got = rows.set_index(["method", "against"])["ate_m"]
+    assert sorted(got.index) == [("splat", "truth"), ("splat", "truth_tag_frame"),
+                                 ("splat_map", "truth"), ("splat_map", "truth_tag_frame")]
+    r = np.linalg.norm(xyz[:, :2], axis=1)
+    assert got["splat", "truth"] < 1e-9
+    assert got["splat", "truth_tag_frame"] == pytest.approx(np.sqrt(np.mean((2 * r * np.sin(np.radians(1.5))) ** 2)))
+    assert got["splat_map", "truth_tag_frame"] < 1e-9

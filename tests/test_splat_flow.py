@@ -73,8 +73,12 @@ def test_the_loop_runs_end_to_end_and_reports_its_figures(uninterrupted):
     assert s["rings"]["figures"]["rings"] >= 3
     f = s["splat"]["figures"]
     for k in ("rings_done", "reopt_count", "frames_refined", "frames_rejected", "mean_correction_m",
-              "mean_correction_deg", "gaussians", "ate_m", "ate_truth_m"):
+              "mean_correction_deg", "gaussians", "ate_m", "ate_truth_m", "ate_tag_frame_truth_m"):
         assert k in f
+    # this survey has no reference/ and no truth/: the figures against them say so (the rows themselves:
+    # tests/test_evaluate_trajectory.py::test_the_loop_reports_the_tag_frame_error)
+    assert f["ate_truth_m"] == f["ate_tag_frame_truth_m"] == "n/a (the survey has no truth/trajectory.csv)"
+    assert f["ate_m"] == f["ate_map_m"] == "n/a (the survey has no reference/trajectory.csv)"
     assert f["rings_done"] == s["rings"]["figures"]["rings"]
     assert f["frames_refined"] + f["frames_rejected"] > 0
     assert "wall_s" in s["splat"]
@@ -318,8 +322,9 @@ def test_test_time_tracking_recovers_a_held_out_frame_s_pose():
     assert figs["lpips_heldout_tracked"] == "n/a (no weights)"
     off = EvaluateRenderSection(track_heldout=False)
     assert _heldout_track_params(off, SplatSection(), "cpu") is None
-    assert _tracked_figures(ho, None, None, "", off)["psnr_heldout_tracked_db"] == \
-        "n/a (evaluate_render.track_heldout is off)"
+    offs = _tracked_figures(ho, None, None, "", off)
+    assert set(offs) == set(figs), "with it off, every figure of test-time tracking says why"
+    assert set(offs.values()) == {"n/a (evaluate_render.track_heldout is off)"}
 
 
 

@@ -52,7 +52,8 @@ def fake_runs(root: Path, splat_missing: bool = False) -> tuple[dict[str, dict],
     def ev(run, graph_ate):
         return w.artifact(run, "evaluate_trajectory", {
             "reference.path_length_m": 40.123, "reference.matched": 149, "truth.matched": 149, "ekf.path_length_m": 41.5, "graph.path_length_m": 40.2,
-            "ekf.ate_m": 0.31, "ekf.ate_truth_m": 0.3, "graph.ate_m": graph_ate, "graph.ate_truth_m": graph_ate + 0.01},
+            "ekf.ate_m": 0.31, "ekf.ate_truth_m": 0.3, "graph.ate_m": graph_ate, "graph.ate_truth_m": graph_ate + 0.01,
+            "graph.ate_tag_frame_truth_m": graph_ate + 0.2},
             0.5)
 
     summaries = {}
@@ -85,7 +86,8 @@ def fake_runs(root: Path, splat_missing: bool = False) -> tuple[dict[str, dict],
                                     "path_length_m": 39.0}, 100.0, {"extract_s": 20.0, "match_s": 60.0, "map_s": 20.0})
         xyz = np.c_[np.arange(5.0), np.zeros(5), np.zeros(5)]
         if not (splat_missing and row.name == SPEC.reefmapgs):
-            add("splat", {"ate_m": 0.02 + 0.01 * i, "ate_truth_m": 0.03 + 0.01 * i}, 50.0,
+            add("splat", {"ate_m": 0.02 + 0.01 * i, "ate_truth_m": 0.03 + 0.01 * i, "ate_tag_frame_truth_m": 0.1 + 0.01 * i},
+                50.0,
                 files={"trajectory.parquet": pd.DataFrame(xyz, columns=["x", "y", "z"])})
         else:
             stages["splat"] = {"state": "failed", "error": "StageError: rings: none of the frames is usable"}
@@ -153,6 +155,11 @@ def test_tables_values_na_reasons_ranks_and_provenance(tmp_path):
     assert rows["ReefMapGS"].cells["ate_m"].value == pytest.approx(0.07)   # the ReefMapGS row is the 6th of Table II
     colmap = rows["COLMAP (Sim(3)-aligned)"]
     assert colmap.cells["ate_truth_m"].value is None and "registered 2 of 149" in colmap.cells["ate_truth_m"].why
+    # the error in the tag frame: the graph rows and the loop's; the others say why they have none
+    assert rows["GTSAM with our additions"].cells["ate_tag_frame_truth_m"].value == pytest.approx(0.247)
+    assert rows["ReefMapGS"].cells["ate_tag_frame_truth_m"].value == pytest.approx(0.15)
+    assert "odometry's frame" in rows["EKF dead reckoning"].cells["ate_tag_frame_truth_m"].why
+    assert colmap.cells["ate_tag_frame_truth_m"].value is None and colmap.cells["ate_tag_frame_truth_m"].why
     assert colmap.run_id == "r8" and colmap.config_digest == T.config_digest(summaries[MAIN]["config"])
     md = T.to_markdown(t1)
     # ATE vs reference, lower is better: GTSAM ours 0.047 best, ReefMapGS 0.07 second, COLMAP 0.09 third

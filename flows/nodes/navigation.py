@@ -11,7 +11,8 @@ Artifacts (docs/CONTRIBUTING-stages.md "Trajectories"):
   ``segments.json`` per IMU segment: frames, fitted heading drift, anchoring sightings, rejected
   sightings with their squared Mahalanobis distances
 - evaluate_trajectory: ``ate.parquet`` (method, against, align, ate_m, matched, path_length_m,
-  ref_path_length_m), ``metrics.json``, ``topdown.png`` (paper Fig. 4)
+  ref_path_length_m; against ``truth_tag_frame``: the graph against truth moved into the tag's
+  frame, unaligned), ``metrics.json``, ``topdown.png`` (paper Fig. 4)
 """
 from __future__ import annotations
 
@@ -197,6 +198,36 @@ def reference_trajectories(survey: dict) -> dict[str, tuple[Path, pd.DataFrame, 
     return out
 
 
+TAG_FRAME = "truth_tag_frame"   # ``against`` of the unaligned error in the tag frame (ate.parquet)
+
+
+def truth_T_tag_world(survey: dict) -> tuple[np.ndarray, str]:
+    """T_tag_world of the survey's truth (truth/tag_pose.json; a survey whose truth/ holds only
+    trajectory.csv has world = tag frame, DESIGN.md "Conventions"), and where it came from."""
+    import json
+
+    from stages.evaluate_landmark import tag_truth
+    from stages.geometry import invert_T
+
+    p = Path(survey.get("root") or "/nonexistent") / "truth" / "tag_pose.json"
+    try:
+        pose = json.loads(p.read_text()) if p.is_file() else None
+        t = tag_truth(pose, float((survey.get("landmark") or {}).get("size_m", 0.0)))
+        if t.T_world_tag.shape != (4, 4) or not np.isfinite(t.T_world_tag).all():
+            raise ValueError(f"T_world_tag has shape {t.T_world_tag.shape}, not a finite 4x4")
+    except (ValueError, KeyError, TypeError) as ex:
+        raise StageError(f"evaluate: {p}: cannot read T_world_tag ({ex}); it must hold a 4x4 'T_world_tag' "
+                         "and 'corners_world_m', or be removed (world = tag frame)") from ex
+    return invert_T(t.T_world_tag), t.source
+
+
+def tag_frame_error(est: ev_alg.Traj, truth: ev_alg.Traj, T_tag_world: np.ndarray, max_diff_s: float) -> ev_alg.AteResult:
+    """RMS position error [m] of ``est`` (tag frame, as every trajectory here) against the truth
+    moved into the tag's frame, without alignment (evo APE without -a): what an SE(3) alignment
+    hides where the whole trajectory is turned about the tag."""
+    return ev_alg.ate(est, ev_alg.in_frame(truth, T_tag_world), "none", max_diff_s)
+
+
 def associate_reference(against: str, path: Path, ref_df: pd.DataFrame, offset_s: float, frames: pd.DataFrame,
                max_diff_s: float) -> ev_alg.Association:
     st = ref_df["stamp_s"].to_numpy(float) + offset_s
@@ -253,8 +284,16 @@ def evaluate_trajectory(out: Path, cfg: ev_alg.EvaluateTrajectorySection, ingest
                          "ref_path_length_m": r.ref_path_length_m, "scale": r.scale})
             figures[f"{method}.ate{suffix}_m"] = round(r.ate_rmse_m, 4)
             aligned.setdefault(against, {"ref": r.ref_xyz})[method] = r.aligned_xyz
+            if against == "truth" and method == "graph":   # the EKF's frame is the odometry's, not the tag's
+                T_tag_world, figures["tag_frame.source"] = truth_T_tag_world(survey)
+                u = tag_frame_error(ev_alg.Traj(fst[fi], X[fi], Q[fi]), ref, T_tag_world, cfg.max_time_diff_s)
+                rows.append({"method": method, "against": TAG_FRAME, "align": "none", "ate_m": u.ate_rmse_m,
+                             "matched": u.matched, "path_length_m": u.path_length_m,
+                             "ref_path_length_m": u.ref_path_length_m, "scale": 1.0})
+                figures["graph.ate_tag_frame_truth_m"] = round(u.ate_rmse_m, 4)
+        g = next(r for r in reversed(rows) if r["method"] == "graph" and r["against"] == against)
         figures[f"graph.path_length_error{suffix}_pct"] = round(
-            100 * (rows[-1]["path_length_m"] - rows[-1]["ref_path_length_m"]) / max(rows[-1]["ref_path_length_m"], 1e-9), 3)
+            100 * (g["path_length_m"] - g["ref_path_length_m"]) / max(g["ref_path_length_m"], 1e-9), 3)
     if not refs:
         logger.warning("evaluate_trajectory: no reference/trajectory.csv and no truth/trajectory.csv: no ATE")
     figures["graph.sigma_distance_spearman"] = round(ev_alg.uncertainty_distance_spearman(

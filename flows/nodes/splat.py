@@ -679,11 +679,13 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
             "uncertainty": (features.figures.get("source") if features is not None and st.beta is not None
                             else (beta_off or "n/a (no features)")), **_beta_figures(weighting)}
     for r in ate_rows:
-        suffix = "" if r["against"] == "reference" else "_truth"
+        suffix = {"reference": "", "truth": "_truth"}.get(r["against"], "_tag_frame_truth")
         key = "ate" if r["method"] == "splat" else "ate_map"
         figs[f"{key}{suffix}_m"] = round(r["ate_m"], 4)
-    for k in ("ate_m", "ate_truth_m"):
-        figs.setdefault(k, None)
+    for k, f in (("ate", "reference/trajectory.csv"), ("ate_truth", "truth/trajectory.csv"),
+                 ("ate_tag_frame_truth", "truth/trajectory.csv")):
+        for m in (k, k.replace("ate", "ate_map", 1)):
+            figs.setdefault(f"{m}_m", f"n/a (the survey has no {f})")
     # where the time went (timings: never keyed): the rings' phases and this final pass
     tot: dict = {}
     for m in ring_artifacts:
@@ -709,7 +711,8 @@ def trajectory_ate(survey: dict, names: np.ndarray, stamps: np.ndarray, estimate
                    max_diff_s: float) -> list[dict]:
     """ATE RMSE (SE(3) Umeyama, evo; as graph.ate_m) of each estimate [N, 4, 4] against the
     survey's reference and truth trajectories (the evaluate_trajectory association)."""
-    from flows.nodes.navigation import associate_reference, reference_trajectories
+    from flows.nodes.navigation import (TAG_FRAME, associate_reference, reference_trajectories, tag_frame_error,
+                                        truth_T_tag_world)
 
     frames = pd.DataFrame({"name": names, "stamp_s": stamps})
     rows = []
@@ -717,11 +720,15 @@ def trajectory_ate(survey: dict, names: np.ndarray, stamps: np.ndarray, estimate
         a = associate_reference(against, path, df, offset, frames, max_diff_s)
         ref = ev_alg.Traj(stamps[a.frame_index], df[["x", "y", "z"]].to_numpy(float)[a.ref_index],
                           df[["qw", "qx", "qy", "qz"]].to_numpy(float)[a.ref_index])
+        T_tag_world = truth_T_tag_world(survey)[0] if against == "truth" else None
         for method, T in estimates.items():
             Tm = T[a.frame_index]
-            r = ev_alg.ate(ev_alg.Traj(stamps[a.frame_index], Tm[:, :3, 3], matrix_to_quat_wxyz(Tm[:, :3, :3])),
-                           ref, "se3", max_diff_s)
+            est = ev_alg.Traj(stamps[a.frame_index], Tm[:, :3, 3], matrix_to_quat_wxyz(Tm[:, :3, :3]))
+            r = ev_alg.ate(est, ref, "se3", max_diff_s)
             rows.append({"method": method, "against": against, "ate_m": r.ate_rmse_m, "matched": r.matched})
+            if T_tag_world is not None:   # unaligned, in the tag frame (as graph.ate_tag_frame_truth_m)
+                u = tag_frame_error(est, ref, T_tag_world, max_diff_s)
+                rows.append({"method": method, "against": TAG_FRAME, "ate_m": u.ate_rmse_m, "matched": u.matched})
     return rows
 
 
@@ -883,7 +890,8 @@ def _tracked_figures(ho: pd.DataFrame, tp, lp, lp_reason: str, cfg: EvaluateRend
     if tp is None:
         why = ("n/a (evaluate_render.track_heldout is off)" if not cfg.track_heldout
                else "n/a (no tracking settings given)")
-        return {"psnr_heldout_tracked_db": why, "ssim_heldout_tracked": why, "heldout_tracked": why}
+        return dict.fromkeys(("psnr_heldout_tracked_db", "ssim_heldout_tracked", "lpips_heldout_tracked",
+                              "heldout_tracked", "heldout_tracked_correction_m"), why)
     ok = ho[ho["tracked"].astype(bool)]
     return {"psnr_heldout_tracked_db": round(float(ho["psnr_tracked_db"].mean()), 4) if len(ho) else None,
             "ssim_heldout_tracked": round(float(ho["ssim_tracked"].mean()), 4) if len(ho) else None,
