@@ -10,6 +10,7 @@ import numpy as np
 from flows.stage import stage, submit
 from stages import evaluate_landmark as alg
 from storage import formats
+from storage.errors import StageError
 from storage.store import Manifest
 
 logger = logging.getLogger(__name__)
@@ -18,6 +19,22 @@ MIN_TAG_PX = 40.0  # issue 4: recall over frames where the whole tag is visible 
 # [s] a truth row without an ``image`` is the frame nearest in stamp within this (common clock;
 # the default of evaluate_trajectory.max_time_diff_s)
 MAX_TIME_DIFF_S = 0.02
+
+
+def read_tag_truth(survey: dict) -> alg.TagTruth:
+    """The tag's true pose: truth/tag_pose.json, or, without it, world = tag frame
+    (:func:`stages.evaluate_landmark.tag_truth`); a file that is not a finite 4x4 T_world_tag with
+    its corners names itself and the fix."""
+    p = Path(survey.get("root") or "/nonexistent") / "truth" / "tag_pose.json"
+    try:
+        pose = json.loads(p.read_text()) if p.is_file() else None
+        t = alg.tag_truth(pose, float((survey.get("landmark") or {}).get("size_m", 0.0)))
+        if t.T_world_tag.shape != (4, 4) or not np.isfinite(t.T_world_tag).all():
+            raise ValueError(f"T_world_tag has shape {t.T_world_tag.shape}, not a finite 4x4")
+    except (ValueError, KeyError, TypeError) as ex:
+        raise StageError(f"evaluate: {p}: cannot read T_world_tag ({ex}); it must hold a 4x4 'T_world_tag' "
+                         "and 'corners_world_m', or be removed (world = tag frame)") from ex
+    return t
 
 
 @stage("evaluate_landmark", version="2")
@@ -29,8 +46,7 @@ def evaluate_landmark(out: Path, cfg, ingest: Manifest, landmark: Manifest, rect
         why = "n/a (the survey has no truth/trajectory.csv; only simulated surveys do)"
         logger.info("evaluate_landmark: %s", why)
         return {"recall": None, "why": why}
-    tag_pose = json.loads((truth / "tag_pose.json").read_text()) if (truth / "tag_pose.json").is_file() else None
-    tag = alg.tag_truth(tag_pose, float(survey["landmark"]["size_m"]))
+    tag = read_tag_truth(survey)
     frames = formats.read_table(rectify.path("frames.parquet"))
     ok = frames[frames["ok"]]
     if ok.empty:

@@ -202,22 +202,11 @@ TAG_FRAME = "truth_tag_frame"   # ``against`` of the unaligned error in the tag 
 
 
 def truth_T_tag_world(survey: dict) -> tuple[np.ndarray, str]:
-    """T_tag_world of the survey's truth (truth/tag_pose.json; a survey whose truth/ holds only
-    trajectory.csv has world = tag frame, DESIGN.md "Conventions"), and where it came from."""
-    import json
-
-    from stages.evaluate_landmark import tag_truth
+    """T_tag_world of the survey's truth (flows.nodes.evaluate.read_tag_truth), and where it came from."""
+    from flows.nodes.evaluate import read_tag_truth
     from stages.geometry import invert_T
 
-    p = Path(survey.get("root") or "/nonexistent") / "truth" / "tag_pose.json"
-    try:
-        pose = json.loads(p.read_text()) if p.is_file() else None
-        t = tag_truth(pose, float((survey.get("landmark") or {}).get("size_m", 0.0)))
-        if t.T_world_tag.shape != (4, 4) or not np.isfinite(t.T_world_tag).all():
-            raise ValueError(f"T_world_tag has shape {t.T_world_tag.shape}, not a finite 4x4")
-    except (ValueError, KeyError, TypeError) as ex:
-        raise StageError(f"evaluate: {p}: cannot read T_world_tag ({ex}); it must hold a 4x4 'T_world_tag' "
-                         "and 'corners_world_m', or be removed (world = tag frame)") from ex
+    t = read_tag_truth(survey)
     return invert_T(t.T_world_tag), t.source
 
 
