@@ -1,5 +1,5 @@
 # survey.yaml template for a real expedition: copy it to <survey>/survey.yaml and fill it in.
-# Units in brackets. Contract: DESIGN.md "The survey folder".
+# Units in brackets. Contract: docs/ARCHITECTURE.md "Survey folder".
 name: my-site-2026-01              # free text, used in reports
 camera:
   model: opencv                    # opencv (k1 k2 p1 p2 [k3]) | fisheye (k1..k4) | pinhole

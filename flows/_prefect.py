@@ -1,4 +1,4 @@
-"""Prefect, offline and quiet (DESIGN.md "Prefect, as measured here").
+"""Prefect, offline and quiet (docs/ARCHITECTURE.md "Prefect notes").
 
 Must run before ``prefect`` is imported: settings are read from the environment.
 PREFECT_HOME goes under the workdir (or ~/.cache/reefmap/prefect), never ~/.prefect;
@@ -61,7 +61,7 @@ def find_orphaned_servers(home: str | os.PathLike | None = None) -> list[int]:
 
     A run killed with ``kill -9`` cannot stop the temporary server it started: the
     server is re-parented (to init, or to a sub-reaper that is not Python) and keeps a
-    core busy (DESIGN.md "Prefect, as measured here"). Linux /proc only; elsewhere [].
+    core busy (docs/ARCHITECTURE.md "Prefect notes"). Linux /proc only; elsewhere [].
     """
     home = str(Path(home or os.environ.get("PREFECT_HOME", "")).resolve())
     proc = Path("/proc")

@@ -1,5 +1,5 @@
 """Run records: the journal every stage appends to, the per-run summary, and the
-status view that ``reefmap status`` prints (DESIGN.md "Caching and resume").
+status view that ``reefmap status`` prints (docs/ARCHITECTURE.md "Artifacts, caching and resume").
 
 Layout::
 

@@ -10,7 +10,7 @@ the returned dict, ``{"poses": 10, "timings": {"solve_s": 0.4}}``, which is take
 must be deterministic too (no wall times, dates or host names in them).
 
 ``@stage("name", version="1")`` wraps it into a Prefect task ``(ctx, cfg, **inputs)
--> Manifest``. The cache key (DESIGN.md "Caching and resume") is
+-> Manifest``. The cache key (docs/ARCHITECTURE.md "Artifacts, caching and resume") is
 
     sha256(stage name, stage version, code fingerprint of the stage's module and every
            project module it reaches, the config section as JSON,
@@ -299,7 +299,7 @@ def stage(name: str, *, version: str = "1", extra_roots: tuple[str, ...] = (), r
 # task never holds a worker of the task runner while it waits for another (with bounded
 # max_workers that wait could deadlock the pool). An input that failed, or was skipped,
 # makes the stage :class:`Skipped` without running it: a failed stage stops only what
-# depends on it (DESIGN.md "Caching and resume").
+# depends on it (docs/ARCHITECTURE.md "Artifacts, caching and resume").
 class UpstreamFailed(StageError):
     """A stage (or a wiring function) needed an artifact whose stage failed or was skipped."""
 

@@ -16,7 +16,7 @@ Matching without any download (COLMAP's loop detection needs a vocabulary-tree f
 - ``auto``: exhaustive up to ``exhaustive_max_frames`` frames, else sequential.
 
 COLMAP's multi-threaded mapper is not bit-reproducible from run to run; the cache holds the
-artifact of the first computation under its key (DESIGN.md "Caching and resume").
+artifact of the first computation under its key (docs/ARCHITECTURE.md "Artifacts, caching and resume").
 """
 from __future__ import annotations
 
@@ -242,7 +242,7 @@ def _run(pycolmap, images: list[Path], names: list[str], K: np.ndarray, cfg: Bas
 
 
 def _T_world_cam(image) -> np.ndarray:
-    """pycolmap's cam_from_world (Rigid3d) -> T_world_cam [4, 4] (DESIGN.md conventions)."""
+    """pycolmap's cam_from_world (Rigid3d) -> T_world_cam [4, 4] (docs/ARCHITECTURE.md "Conventions")."""
     M = np.eye(4)
     M[:3, :4] = np.asarray(image.cam_from_world().matrix(), float)
     return np.linalg.inv(M)

@@ -1,4 +1,4 @@
-"""develop: RAW frame -> white-balanced sRGB (DESIGN.md "The stages and their artifacts").
+"""develop: RAW frame -> white-balanced sRGB (docs/ARCHITECTURE.md "Stage graph").
 
 Pipeline (the paper: "The RAW linear imagery is white-balanced and converted to sRGB"):
 

@@ -6,7 +6,7 @@ the camera, with a mean edge of at least ``min_size_px`` (issue 4: "recall over 
 where the whole tag is visible and ≥ 40 px across").
 
 Truth is truth/trajectory.csv (common clock, an ``image`` column naming each row's frame) and,
-when present, truth/tag_pose.json; without it world = tag frame (DESIGN.md "Conventions").
+when present, truth/tag_pose.json; without it world = tag frame (docs/ARCHITECTURE.md "Conventions").
 """
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def pose_errors(T_cam_tag_est: np.ndarray, T_cam_tag_true: np.ndarray) -> tuple[
 
 
 
-# -- truth association and the figures (DESIGN.md "The survey folder") -----------------------
+# -- truth association and the figures (docs/ARCHITECTURE.md "Survey folder") ----------------
 @dataclass(frozen=True)
 class TagTruth:
     T_world_tag: np.ndarray     # [4, 4] the tag's pose in the world
@@ -61,7 +61,7 @@ class TagTruth:
 
 def tag_truth(tag_pose: dict | None, size_m: float) -> TagTruth:
     """truth/tag_pose.json's ``T_world_tag`` / ``corners_world_m``, or, for a survey whose truth/
-    holds only trajectory.csv, the convention world = tag frame (DESIGN.md "Conventions"):
+    holds only trajectory.csv, the convention world = tag frame (docs/ARCHITECTURE.md "Conventions"):
     T_world_tag = I and the corners of survey.yaml's ``landmark.size_m`` square
     (stages.landmark.object_points, the order the detector's PnP uses)."""
     from stages.landmark import object_points

@@ -33,7 +33,7 @@ class EvaluateTrajectorySection(Section):
     """Trajectory metrics against reference/ and truth/ trajectories."""
 
     max_time_diff_s: float = Field(0.02, gt=0)   # [s] a reference row without a matching ``image`` is the frame
-    #                                              whose stamp is closer than this (one clock: see DESIGN.md)
+    #                                              whose stamp is closer than this (one clock: docs/ARCHITECTURE.md "Survey folder")
     align_ekf: Literal["se3", "sim3"] = "se3"    # Umeyama alignment of the EKF dead reckoning (metric: se3)
     align_graph: Literal["se3", "sim3"] = "se3"  # Umeyama alignment of the graph trajectory (metric: se3)
     plot: bool = True                            # write the top-down plot (paper Fig. 4)
@@ -59,7 +59,7 @@ class AteResult:
 
 @dataclass(frozen=True)
 class Association:
-    """Which reference row belongs to which frame (DESIGN.md "The survey folder")."""
+    """Which reference row belongs to which frame (docs/ARCHITECTURE.md "Survey folder")."""
     frame_index: np.ndarray   # [M] int, into the frames
     ref_index: np.ndarray     # [M] int, into the reference rows
     by_image: int             # pairs matched by the reference's ``image`` column

@@ -1,6 +1,6 @@
 """SO(3) / SE(3) helpers shared by the navigation stages (numpy, float64).
 
-Conventions (DESIGN.md "Conventions"): quaternions are w, x, y, z; ``T_a_b`` is a 4x4
+Conventions (docs/ARCHITECTURE.md "Conventions"): quaternions are w, x, y, z; ``T_a_b`` is a 4x4
 homogeneous matrix mapping points in frame b to frame a. Pose tangent vectors and
 covariances are in GTSAM's order ``[rot (3), trans (3)]`` with the *right* perturbation
 ``T = T_hat · Exp(xi)`` (GTSAM Pose3 local coordinates).

@@ -1,7 +1,7 @@
 """ingest: survey folder -> sensor tables on the common clock (pure functions).
 
 Stamps in the files are each sensor's own clock; survey.yaml ``clock_offsets_s`` is
-added to bring every stream onto the common clock (DESIGN.md "survey.yaml").
+added to bring every stream onto the common clock (docs/ARCHITECTURE.md "Survey folder").
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Base class of every typed, frozen config section (STYLE.md rule 5).
+"""Base class of every typed, frozen config section (docs/ARCHITECTURE.md "Conventions", rule 5).
 
 Each stage module defines its own section as a subclass of :class:`Section`;
 ``flows/config.py`` assembles them into the run config. Unknown keys and bad values

@@ -1,4 +1,4 @@
-"""One error base for the product, one subclass per area (STYLE.md rule 6).
+"""One error base for the product, one subclass per area (docs/ARCHITECTURE.md "Conventions", rule 6).
 
 Messages name the offending file / key / value and what the user can do.
 """
@@ -14,7 +14,7 @@ class ConfigError(ReefMapError):
 
 
 class SurveyError(ReefMapError):
-    """A survey folder breaks the input contract (DESIGN.md "The survey folder")."""
+    """A survey folder breaks the input contract (docs/ARCHITECTURE.md "Survey folder")."""
 
     def __init__(self, root, problems):
         self.root = str(root)

@@ -1,5 +1,5 @@
 """File formats of the artifact store: Parquet tables, EXR (float depth, half linear
-RGB), PNG, JSON, PLY. Conventions are converted here and nowhere else (STYLE.md rule 3).
+RGB), PNG, JSON, PLY. Conventions are converted here and nowhere else (docs/ARCHITECTURE.md "Conventions", rule 3).
 """
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ TRAJECTORY_COLUMNS = ("stamp_s", "x", "y", "z", "qw", "qx", "qy", "qz")
 
 
 def read_trajectory_csv(path: str | os.PathLike):
-    """reference/trajectory.csv or truth/trajectory.csv (DESIGN.md "The survey folder") ->
+    """reference/trajectory.csv or truth/trajectory.csv (docs/ARCHITECTURE.md "Survey folder") ->
     DataFrame with float64 ``stamp_s, x, y, z, qw, qx, qy, qz`` (T_world_cam, quaternion
     w x y z) and, when the file has one, a str ``image`` column (file name of the frame).
     Header names may carry spaces (``stamp_s, x, …`` as Metashape writes them)."""

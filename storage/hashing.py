@@ -1,4 +1,4 @@
-"""Content digests and code fingerprints for cache keys (DESIGN.md "Caching and resume").
+"""Content digests and code fingerprints for cache keys (docs/ARCHITECTURE.md "Artifacts, caching and resume").
 
 A stage's key = stage name + stage version + code fingerprint + config section + the
 content digests of its inputs. Paths are never hashed as strings: a file is hashed by
@@ -195,13 +195,13 @@ def _json_default(o: Any):
 # Code fingerprints: the source of a stage and of every project module it reaches,
 # plus the non-Python sources those modules declare (C++ kernels).
 # Prefect's TASK_SOURCE hashes only the task body and misses helper changes
-# (DESIGN.md "Prefect, as measured here"); this walks the module graph instead.
+# (docs/ARCHITECTURE.md "Prefect notes"); this walks the module graph instead.
 #
 # The walk is static: each module file is parsed and every import statement in it counts,
 # including the lazy ones inside function bodies (``from .cpu import rasterize_cpu`` in
 # ``render()``); an imported name is resolved to its file with importlib's finders
 # without importing it. Nothing is read from ``sys.modules``, so the fingerprint is the
-# same whatever the process happened to import before (DESIGN.md "Caching and resume").
+# same whatever the process happened to import before (docs/ARCHITECTURE.md "Artifacts, caching and resume").
 # ---------------------------------------------------------------------------
 
 FINGERPRINT_FILES = "__fingerprint_files__"

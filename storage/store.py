@@ -1,4 +1,4 @@
-"""Content-addressed artifact store with atomic publish (DESIGN.md "Caching and resume").
+"""Content-addressed artifact store with atomic publish (docs/ARCHITECTURE.md "Artifacts, caching and resume").
 
 Layout under the workdir::
 

@@ -1,4 +1,4 @@
-"""Reader and validator of a survey folder (DESIGN.md "The survey folder").
+"""Reader and validator of a survey folder (docs/ARCHITECTURE.md "Survey folder").
 
 :func:`read_survey` checks the whole folder and raises one :class:`SurveyError` that
 lists every problem at once (file, line, field, fix) — like a compiler, not like a
@@ -28,7 +28,7 @@ logger = logging.getLogger(__name__)
 # decided by their bytes (probe_image): whatever LibRaw opens, or what an OpenCV reader takes.
 RAW_EXTENSIONS = {".dng", ".nef", ".cr2", ".cr3", ".arw", ".orf", ".rw2", ".raf", ".pef", ".srw", ".raw", ".3fr", ".iiq", ".erf", ".mos", ".kdc"}
 
-# stream -> (required columns, optional columns); units in DESIGN.md
+# stream -> (required columns, optional columns); units in docs/ARCHITECTURE.md "Survey folder"
 SENSOR_COLUMNS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "imu": (("stamp_s", "gyro_x", "gyro_y", "gyro_z", "acc_x", "acc_y", "acc_z"), ()),
     "dvl": (("stamp_s", "vel_x", "vel_y", "vel_z", "valid"), ("altitude_m",)),

@@ -1,4 +1,4 @@
-"""Sensors from a ROS 2 bag (rosbags) instead of sensors/*.csv (DESIGN.md survey contract)."""
+"""Sensors from a ROS 2 bag (rosbags) instead of sensors/*.csv (docs/ARCHITECTURE.md "Survey folder")."""
 from __future__ import annotations
 
 import numpy as np

@@ -47,7 +47,7 @@ CAMS = np.stack([_cam(0.1 * k, 0.0, 1.0) for k in range(4)] + [_cam(3.0, 0.0, 1.
 
 
 def _truth(residual_s=0.05, image=True):
-    """truth/trajectory.csv rows: true time = frame stamp + a residual clock error (DESIGN.md)."""
+    """truth/trajectory.csv rows: true time = frame stamp + a residual clock error (docs/ARCHITECTURE.md "Survey folder")."""
     q = matrix_to_quat_wxyz(CAMS[:, :3, :3])
     df = pd.DataFrame({"stamp_s": FRAME_STAMP + residual_s, "x": CAMS[:, 0, 3], "y": CAMS[:, 1, 3], "z": CAMS[:, 2, 3],
                        "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3]})

@@ -1,4 +1,4 @@
-"""evaluate_trajectory follows the survey contract (DESIGN.md "The survey folder"): reference
+"""evaluate_trajectory follows the survey contract (docs/ARCHITECTURE.md "Survey folder"): reference
 stamps are on the camera clock and clock_offsets_s.camera applies to them as to the frames; an
 ``image`` column is matched first; truth/trajectory.csv is on the common clock and may be the
 only file of truth/. A survey made by another tool (camera offset +0.12 s, reference keyed on

@@ -1,4 +1,4 @@
-"""Evaluation nodes: the only stages that read the survey's truth/ (DESIGN.md "The survey folder")."""
+"""Evaluation nodes: the only stages that read the survey's truth/ (docs/ARCHITECTURE.md "Survey folder")."""
 from __future__ import annotations
 
 import json

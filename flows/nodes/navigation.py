@@ -185,7 +185,7 @@ def _per_frame(df: pd.DataFrame, frames: pd.DataFrame, xyz: np.ndarray, q_wxyz: 
 def reference_trajectories(survey: dict) -> dict[str, tuple[Path, pd.DataFrame, float]]:
     """against -> (file, table, offset [s] that puts its stamps on the common clock).
 
-    DESIGN.md "The survey folder": reference/trajectory.csv is on the camera clock (the image
+    docs/ARCHITECTURE.md "Survey folder": reference/trajectory.csv is on the camera clock (the image
     names' stamps), so clock_offsets_s.camera applies to it as to the frames; truth/trajectory.csv
     is on the common clock, and a survey may carry that file alone of truth/."""
     out = {}

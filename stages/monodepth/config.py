@@ -1,4 +1,4 @@
-"""Config section of the monodepth stage (metric monocular depth, DESIGN.md table row "monodepth")."""
+"""Config section of the monodepth stage (metric monocular depth; docs/ARCHITECTURE.md "Stage graph")."""
 from __future__ import annotations
 
 from typing import Literal
@@ -11,7 +11,7 @@ from storage.config_base import Cores, Section, machine_cores
 class MonodepthSection(Section):
     """Metric depth: pseudo ground truth from the reference cloud, fine-tuning, inference."""
 
-    # -- models (never downloaded: local folders only, DESIGN.md "Models without a hub")
+    # -- models (never downloaded: local folders only, docs/ARCHITECTURE.md "Models without a hub")
     relative_weights: str | None = None  # local Depth Anything V2 *relative* folder (save_pretrained layout); null = none
     weights: str | None = None  # local *metric* checkpoint folder (an earlier run's model/); null = start from relative_weights or random init
     finetune: bool = True  # fine-tune on this survey's pseudo-GT; false = inference only (needs weights)

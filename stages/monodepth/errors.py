@@ -1,4 +1,4 @@
-"""The monodepth stage's error (STYLE.md rule 6: one subclass per area)."""
+"""The monodepth stage's error (docs/ARCHITECTURE.md "Conventions", rule 6: one subclass per area)."""
 from __future__ import annotations
 
 from storage.errors import ReefMapError

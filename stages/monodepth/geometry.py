@@ -1,7 +1,7 @@
 """Camera geometry of the monodepth stage: sparse depth from a posed point cloud, back-projection,
 resampling a depth map between pinhole intrinsics, and the DVL-altitude plane.
 
-Conventions (DESIGN.md): OpenCV camera (x right, y down, z forward); ``T_a_b`` maps b to a;
+Conventions (docs/ARCHITECTURE.md "Conventions"): OpenCV camera (x right, y down, z forward); ``T_a_b`` maps b to a;
 pixel centres at integer coordinates; depth = z in the camera frame [m].
 """
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Depth Anything V2 through transformers: load from a local folder, or build a small model of
-the same class with random weights (DESIGN.md "Models without a hub"); preprocessing and
+the same class with random weights (docs/ARCHITECTURE.md "Models without a hub"); preprocessing and
 batched prediction at the working resolution.
 
 Metric head (DA-V2 metric_depth, Yang et al. 2024): depth = sigmoid(conv(features)) × max_depth,

@@ -67,7 +67,7 @@ def load_sparse(sparse_dir: str | Path) -> ReferenceModel:
 
 
 class ReferenceTrajectory(NamedTuple):
-    stamp_s: np.ndarray       # [T] s, camera clock (the image names' stamps; DESIGN.md "The survey folder")
+    stamp_s: np.ndarray       # [T] s, camera clock (the image names' stamps; docs/ARCHITECTURE.md "Survey folder")
     T_world_cam: np.ndarray   # [T, 4, 4]
     image: np.ndarray         # [T] str image file name, "" where the file has none
 

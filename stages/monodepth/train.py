@@ -13,7 +13,8 @@ The time budget is a guard, not a stop: when training has not finished (max_epoc
 stopping) within ``budget_s``, :func:`finetune` raises :class:`TrainingBudgetExceeded` naming
 the epochs done, and nothing is published. Stopping there and publishing the best weights so
 far would put a model that depends on the machine's speed and load under a key that names
-only the config and data (DESIGN.md "a result depends only on its key"); keying on what was
+only the config and data (docs/ARCHITECTURE.md "Artifacts, caching and resume":
+"a result depends only on its key"); keying on what was
 actually trained instead would make the key known only after training, so a resume could never
 find the artifact without training again. The result therefore never depends on the budget.
 """

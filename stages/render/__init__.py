@@ -1,5 +1,5 @@
-"""Differentiable rasteriser for isotropic 3D Gaussians (DESIGN.md "Rendering on a
-machine without a GPU").
+"""Differentiable rasteriser for isotropic 3D Gaussians (docs/ARCHITECTURE.md
+"Rendering without a GPU").
 
 Backends behind one function, :func:`render`:
 

@@ -21,7 +21,7 @@ FOV_CLAMP = 0.3  # gsplat persp_proj: |x/z| clamped to the FOV plus 0.3 tan(fov/
 
 
 class Gaussians(NamedTuple):
-    """Isotropic Gaussians, SH degree 0 (DESIGN.md "Conventions").
+    """Isotropic Gaussians, SH degree 0 (docs/ARCHITECTURE.md "Conventions").
 
     ``colors`` are used as they are (linear RGB, no activation; keep them in [0, 1]
     or apply a sigmoid before calling). Opacity = sigmoid(opacity_logits).

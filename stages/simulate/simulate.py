@@ -296,7 +296,7 @@ def _save_checkpoint(root: Path, state: dict) -> None:
 def simulate(cfg: SimulateConfig, out_dir: Path, seed: int,
              progress: Callable[[int, int], None] | None = None,
              checkpoint_every: int = 100) -> SimulationSummary:
-    """Write one survey folder (see DESIGN.md "The survey folder") plus truth/ to ``out_dir``.
+    """Write one survey folder (see docs/ARCHITECTURE.md "Survey folder") plus truth/ to ``out_dir``.
 
     Resumes a killed run's ``.<name>.partial`` folder when config, seed and code match (module doc)."""
     wall0 = time.perf_counter()
@@ -523,13 +523,13 @@ def _write_all(cfg, seed, root: Path, intr, intr_true, rays_raw, scene, traj, fr
     T_ref = noisy_poses(T_wc_all, cfg.reference, rngs["reference"])
     pose_hdr = ["stamp_s", "x", "y", "z", "qw", "qx", "qy", "qz"]
     pose_fmt = [f9] + ["%.6f"] * 3 + ["%.9f"] * 4
-    # reference stamps are the images' own (camera clock; DESIGN.md "The survey folder"), truth's are true time
+    # reference stamps are the images' own (camera clock; docs/ARCHITECTURE.md "Survey folder"), truth's are true time
     _write_csv(root / "reference" / "trajectory.csv", pose_hdr, [_ns_to_s_text(stamp_ns), *_pose_rows(T_ref)],
                ["%s"] + pose_fmt[1:])
     n_pts, n_obs = sparse.write(root / "reference" / "sparse", intr, names, T_ref)
     tr = root / "truth"
     # truth: common clock (true time); the optional `image` column names each row's frame exactly,
-    # whatever the camera's residual clock error (DESIGN.md "The survey folder")
+    # whatever the camera's residual clock error (docs/ARCHITECTURE.md "Survey folder")
     _write_csv(tr / "trajectory.csv", pose_hdr + ["image"], [true_stamp, *_pose_rows(T_wc_all), np.array(names, object)],
                pose_fmt + ["%s"])
     _write_csv(tr / "frames.csv", ["stamp_ns", "stamp_s", "tag_visible", "tag_range_m"],
