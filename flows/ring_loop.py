@@ -18,6 +18,8 @@ _prefect.configure()
 from prefect import flow  # noqa: E402
 
 from flows.nodes import splat as nodes  # noqa: E402
+from flows.nodes import splat_io  # noqa: E402
+from flows.nodes.evaluate_render import evaluate_render  # noqa: E402
 from flows.runs import RunContext  # noqa: E402
 from flows.stage import Failed, Opaque, UpstreamFailed, _unwrapped, in_flow, outcome, resolve, skip, submit  # noqa: E402
 from storage.errors import StageError  # noqa: E402
@@ -79,9 +81,9 @@ def splat_group(ctx: RunContext, cfg, survey: Path, needs: dict[str, Any]) -> di
             raise StageError(f"the splat group needs {missing}, which this run does not plan")
     except UpstreamFailed as e:
         return {s: skip(ctx, s, e.upstream) for s in STAGES}
-    threads = nodes.resolve_threads(cfg.splat)
+    threads = splat_io.resolve_threads(cfg.splat)
     try:
-        numerics = nodes.resolve_numerics(cfg.splat)   # keys the training stages (float rounding)
+        numerics = splat_io.resolve_numerics(cfg.splat)   # keys the training stages (float rounding)
         results["rings"] = rings_m = resolve(submit(
             nodes.rings, ctx, cfg.rings, ingest=a["ingest"], graph=a["graph"], rectify=a["rectify"],
             monodepth=a["monodepth"], poses=cfg.splat.poses, max_time_diff_s=cfg.evaluate_trajectory.max_time_diff_s))
@@ -105,7 +107,7 @@ def splat_group(ctx: RunContext, cfg, survey: Path, needs: dict[str, Any]) -> di
             beta_off=None if a.get("features") is not None else cfg.uncertainty.off_reason()))
         lp = Path(cfg.evaluate_render.lpips_weights) if cfg.evaluate_render.lpips_weights else None
         results["evaluate_render"] = submit(
-            nodes.evaluate_render, ctx, cfg.evaluate_render, splat=splat_m, rings=rings_m, rectify=a["rectify"],
+            evaluate_render, ctx, cfg.evaluate_render, splat=splat_m, rings=rings_m, rectify=a["rectify"],
             monodepth=a["monodepth"], background=list(cfg.splat.background), backend=cfg.splat.backend,
             threads=threads, lpips_dir=lp, ingest=a["ingest"], track=cfg.splat, **_beta_inputs(cfg, a))
     except UpstreamFailed as e:

@@ -262,11 +262,11 @@ def test_the_tag_frame_error_in_the_flow(offset_run, tmp_path):
 
 
 def test_the_loop_reports_the_tag_frame_error(tmp_path):
-    """flows.nodes.splat.trajectory_ate (the splat stage's ATE rows): against truth, each
+    """flows.nodes.splat_io.trajectory_ate (the splat stage's ATE rows): against truth, each
     estimate also gets its unaligned error in the tag frame (against ``truth_tag_frame``); a
     trajectory turned 3 deg about the tag has an SE(3) ATE of ~0 and a tag-frame error of
     2·r·sin(1.5 deg) RMS. No reference/: no reference rows."""
-    from flows.nodes.splat import trajectory_ate
+    from flows.nodes.splat_io import trajectory_ate
     from stages.evaluate_trajectory import Traj, in_frame
     from stages.geometry import T_from_xyz_quat
 

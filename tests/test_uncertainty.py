@@ -226,7 +226,7 @@ def test_static_pixel_psnr_and_the_per_kind_beta_auc():
     all distractor pixels and per kind (each kind against the static pixels alone)."""
     import pandas as pd
 
-    from flows.nodes.splat import _distractor_figures, _psnr_where
+    from stages.splat.evaluate import distractor_figures, psnr_where
     from stages.splat.losses import psnr
 
     g = torch.Generator().manual_seed(0)
@@ -235,9 +235,9 @@ def test_static_pixel_psnr_and_the_per_kind_beta_auc():
     pred[:2] = 1.0 - pred[:2]                    # rows 0-1 are a "fish": badly rendered
     static = np.ones((8, 10), bool)
     static[:2] = False
-    assert _psnr_where(pred, target, static) == float("inf")
-    assert _psnr_where(pred, target, ~static) == pytest.approx(psnr(pred[:2], target[:2]))
-    assert np.isnan(_psnr_where(pred, target, np.zeros((8, 10), bool)))
+    assert psnr_where(pred, target, static) == float("inf")
+    assert psnr_where(pred, target, ~static) == pytest.approx(psnr(pred[:2], target[:2]))
+    assert np.isnan(psnr_where(pred, target, np.zeros((8, 10), bool)))
 
     fish, shadow = ~static, np.zeros((8, 10), bool)
     shadow[2:4] = True
@@ -245,9 +245,9 @@ def test_static_pixel_psnr_and_the_per_kind_beta_auc():
     st = static & ~shadow
     labels = [{"any": (fish | shadow).ravel(), "transient": fish.ravel(), "shadow": shadow.ravel(), "static": st.ravel()}]
     df = pd.DataFrame({"heldout": [False], "psnr_static_db": [30.0], "distractor_frac": [0.4]})
-    f = _distractor_figures(df, {"x": {}}, object(), [beta.ravel()], labels, auc)
+    f = distractor_figures(df, {"x": {}}, object(), [beta.ravel()], labels)
     assert f["beta_auc_transient"] == pytest.approx(1.0) and f["beta_auc_shadow"] == pytest.approx(0.5)
     assert f["psnr_static_db"] == 30.0 and f["psnr_static_heldout_db"] is None
     assert f["beta_mean_distractor"] == pytest.approx((0.9 * 20 + 0.1 * 20) / 40)
-    none = _distractor_figures(df, {}, None, [], [], auc)
+    none = distractor_figures(df, {}, None, [], [])
     assert none["beta_auc"].startswith("n/a (the survey has no truth/distractors")

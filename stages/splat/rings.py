@@ -112,3 +112,40 @@ def rule_sigmas(sigma_current: np.ndarray, sigma_initial: np.ndarray, ring_of: n
         return float(v.mean()) if len(v) else float("nan")
     return mean(ring_of == 0), mean(ring_of == ring)
 
+
+
+@dataclass(frozen=True)
+class RingPlan:
+    """The rings stage's result: which frames enter the loop, in which ring, and why the others do not."""
+
+    rings: Rings
+    usable: np.ndarray       # [N] bool
+    reason: list[str]        # [N] why a frame is not usable ("" when it is)
+    table: list[dict]        # :func:`ring_table`
+    non_keyframes: int       # frames left out by keyframe_every (a choice, not a fault)
+    unusable: int            # frames left out for a fault (no crop, no depth, no pose)
+
+
+def plan_rings(T_world_cam: np.ndarray, rectified: np.ndarray, has_depth: np.ndarray, sigma_pos_m: np.ndarray,
+               width_m: float, min_ring_frames: int, seed_min_frames: int, heldout_every: int,
+               keyframe_every: int, no_pose: str = "no pose") -> RingPlan:
+    """Rings of the frames with poses ``T_world_cam`` [N, 4, 4] (NaN: none), a rectified crop and a
+    depth map, every ``keyframe_every``-th frame; ``no_pose``: the reason a frame without a pose gets."""
+    usable, reason = [], []
+    for i in range(len(T_world_cam)):
+        why = ""
+        if not rectified[i]:
+            why = "not rectified"
+        elif not has_depth[i]:
+            why = "no depth map"
+        elif not np.isfinite(T_world_cam[i]).all():
+            why = no_pose
+        elif keyframe_every > 1 and i % keyframe_every:
+            why = f"{NOT_KEYFRAME} (rings.keyframe_every {keyframe_every})"
+        usable.append(why == "")
+        reason.append(why)
+    usable = np.asarray(usable, bool)
+    r = assign_rings(np.where(np.isfinite(T_world_cam), T_world_cam, 0.0), usable, width_m, min_ring_frames,
+                     seed_min_frames, heldout_every)
+    non_key = int(sum(w.startswith(NOT_KEYFRAME) for w in reason))
+    return RingPlan(r, usable, reason, ring_table(r, sigma_pos_m), non_key, int((~usable).sum()) - non_key)
