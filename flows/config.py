@@ -1,4 +1,4 @@
-"""The run configuration: one typed, frozen section per stage (STYLE.md rule 5).
+"""The run configuration: one typed, frozen section per stage (docs/ARCHITECTURE.md "Conventions", rule 5).
 
 Sources, later wins: the section defaults (which ``configs/default.yaml`` repeats with
 comments), an optional ``--config FILE``, then ``--set section.key=value`` overrides.
@@ -24,45 +24,18 @@ from stages.splat.config import EvaluateRenderSection, RingsSection, SplatSectio
 from stages.ekf import EkfSection
 from stages.evaluate_trajectory import EvaluateTrajectorySection
 from stages.graph import GraphSection
+from flows import pipeline
 from storage.config_base import Cores, Section, format_validation_error, machine_cores, read_yaml_mapping
 from storage.errors import ConfigError
 from storage.paths import data_dir
 
 CONFIG_DIR = data_dir("configs")   # the checkout's configs/, or the wheel's copy (storage.paths)
 
-# The stages of the reconstruction flow in order, and the groups it runs them in (a group's
-# stages are mapped over frames together). ``run.until`` names the last stage of a group and
-# stops after it (and the groups before it). flows/reconstruct.py GROUPS says what each group
-# reads; independent groups run concurrently.
-STAGE_GROUPS = (
-    ("ingest",),
-    ("develop", "rectify", "landmark"),
-    ("evaluate_landmark",),
-    ("attitude", "ekf", "graph", "evaluate_trajectory"),
-    ("monodepth.pseudo_gt", "monodepth.train", "monodepth"),
-    ("evaluate_depth",),
-    ("features",),
-    ("rings", "splat.seed", "splat.ring", "splat", "evaluate_render"),
-    ("baseline.colmap",),
-)
-# Groups a config switch turns off (not planned, as if absent): the group's last stage -> the switch.
-GROUP_SWITCHES = {"baseline.colmap": lambda cfg: cfg.baseline.colmap,
-                  "features": lambda cfg: cfg.uncertainty.mode() is not None}
-STAGES = tuple(s for g in STAGE_GROUPS for s in g)
-STOP_POINTS = tuple(g[-1] for g in STAGE_GROUPS)
-UNTIL = Literal[STOP_POINTS]  # type: ignore[valid-type]  # read from STAGE_GROUPS, never re-spelled
-
-
-def planned_stages(until: str | None, cfg: "ReefMapConfig | None" = None) -> tuple[str, ...]:
-    """The stages a run with ``run.until = until`` executes, in order; with ``cfg``, without
-    the groups its switches turn off (GROUP_SWITCHES)."""
-    out: list[str] = []
-    for group in STAGE_GROUPS:
-        on = cfg is None or GROUP_SWITCHES.get(group[-1], lambda c: True)(cfg)
-        out.extend(group if on else ())
-        if group[-1] == until:
-            break
-    return tuple(out)
+# The stage graph is declared once, in flows/pipeline.py; these names are its, re-exported for the
+# readers of the config (run.until's choices are its groups' last stages).
+STAGE_GROUPS, STAGES, STOP_POINTS = pipeline.STAGE_GROUPS, pipeline.STAGES, pipeline.STOP_POINTS
+GROUP_SWITCHES, planned_stages = pipeline.GROUP_SWITCHES, pipeline.planned_stages
+UNTIL = Literal[STOP_POINTS]  # type: ignore[valid-type]  # read from flows.pipeline, never re-spelled
 
 
 DASK_ADDRESS = r"^(tcp|tls|ucx)://[^\s/:]+(:\d{1,5})?$"   # a Dask scheduler address (distributed.Client's)

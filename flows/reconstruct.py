@@ -1,4 +1,4 @@
-"""The reconstruction DAG (DESIGN.md "The stages and their artifacts").
+"""The reconstruction DAG (docs/ARCHITECTURE.md "Stage graph"), wired from its one declaration in flows/pipeline.py.
 
 Flows only wire nodes; each stage plugs in here as its issue lands. Stages not yet
 built are absent, not stubbed.
@@ -21,7 +21,8 @@ _prefect.configure()
 from prefect import flow  # noqa: E402
 from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 
-from flows.config import STAGE_GROUPS, ReefMapConfig, dump_config, planned_stages  # noqa: E402
+from flows import pipeline  # noqa: E402
+from flows.config import ReefMapConfig, dump_config  # noqa: E402
 from flows.nodes.baseline import baseline  # noqa: E402
 from flows.nodes.evaluate import evaluate_landmark, evaluation_depth  # noqa: E402
 from flows.nodes.features import features_stages  # noqa: E402
@@ -29,7 +30,7 @@ from flows.nodes.imaging import imaging  # noqa: E402
 from flows.nodes.ingest import ingest  # noqa: E402
 from flows.nodes.monodepth import monodepth_stages  # noqa: E402
 from flows.nodes.navigation import navigation  # noqa: E402
-from flows.ring_loop import NEEDS as SPLAT_NEEDS, splat_group  # noqa: E402
+from flows.ring_loop import splat_group  # noqa: E402
 from flows.runs import RunContext, finish_run, mark_pid, new_run, run_status  # noqa: E402
 from flows.stage import (Failed, Skipped, UpstreamFailed, changed_sources, freeze_code_versions, outcome,  # noqa: E402
                          skip, submit)
@@ -42,43 +43,48 @@ logger = logging.getLogger("reefmap.flow")
 Arts = dict[str, Any]   # stage name -> Manifest | Prefect future | Skipped | Failed
 
 
+Wire = Callable[[RunContext, ReefMapConfig, Path, Arts], Arts]
+
+
 @dataclass(frozen=True)
 class Group:
-    """How one group of STAGE_GROUPS is wired: the artifacts of other groups it reads
-    (``needs``) and ``wire(ctx, cfg, survey, arts) -> {stage: result}`` for each of its
-    stages, where ``arts`` holds the needed results (futures until they finish; pass them
-    to flows.stage.submit, which waits for them and skips the stage if one failed; a wiring
-    that reads one in Python calls flows.stage.resolve first, before submitting anything)."""
+    """How one group of the stage graph (flows.pipeline) is wired: ``wire(ctx, cfg, survey, arts) ->
+    {stage: result}`` for each of its stages, where ``arts`` holds the results of the stages the group
+    needs (``needs``, read from flows.pipeline.group_needs; futures until they finish: pass them to
+    flows.stage.submit, which waits for them and skips the stage if one failed; a wiring that reads
+    one in Python calls flows.stage.resolve first, before submitting anything)."""
 
     needs: tuple[str, ...]
-    wire: Callable[[RunContext, ReefMapConfig, Path, Arts], Arts]
+    wire: Wire
 
 
-# One entry per group of flows.config.STAGE_GROUPS, keyed by its last stage (run.until's
-# names). A new group (e.g. rings -> splat -> evaluate_render, needing "graph" and
-# "monodepth") is one line in STAGE_GROUPS and one entry here; it starts as soon as the
-# groups it needs are wired, runs beside the others, and is skipped if a stage it reads failed.
+def _group(name: str, wire: Wire) -> Group:
+    return Group(pipeline.group_needs(name), wire)
+
+
+# One wiring per group of flows.pipeline.GRAPH, keyed by the group's name (its last stage, run.until's
+# names). What a group reads is declared there, not here; a new group is one entry there and one here.
 GROUPS: dict[str, Group] = {
-    "ingest": Group((), lambda ctx, cfg, survey, a: {
+    "ingest": _group("ingest", lambda ctx, cfg, survey, a: {
         "ingest": submit(ingest, ctx, cfg.ingest, survey=survey)}),
-    "landmark": Group(("ingest",), lambda ctx, cfg, survey, a: imaging(
+    "landmark": _group("landmark", lambda ctx, cfg, survey, a: imaging(
         ctx, cfg.develop, cfg.rectify, cfg.landmark, a["ingest"], on_bad_frame=cfg.run.on_bad_frame)),
-    "evaluate_landmark": Group(("ingest", "landmark", "rectify"), lambda ctx, cfg, survey, a: {
+    "evaluate_landmark": _group("evaluate_landmark", lambda ctx, cfg, survey, a: {
         "evaluate_landmark": submit(evaluate_landmark, ctx, None, ingest=a["ingest"], landmark=a["landmark"],
                                     rectify=a["rectify"])}),
-    "evaluate_trajectory": Group(("ingest", "landmark"), lambda ctx, cfg, survey, a: navigation(
+    "evaluate_trajectory": _group("evaluate_trajectory", lambda ctx, cfg, survey, a: navigation(
         ctx, cfg.attitude, cfg.ekf, cfg.graph, cfg.evaluate_trajectory, ingest=a["ingest"], landmark=a["landmark"])),
-    "monodepth": Group(("ingest", "rectify"), lambda ctx, cfg, survey, a: monodepth_stages(
+    "monodepth": _group("monodepth", lambda ctx, cfg, survey, a: monodepth_stages(
         ctx, cfg.monodepth, ingest=a["ingest"], rectify=a["rectify"])),
-    "evaluate_depth": Group(("ingest", "rectify", "monodepth.pseudo_gt", "monodepth.train", "monodepth"),
-                            lambda ctx, cfg, survey, a: evaluation_depth(ctx, a["ingest"], a["rectify"], a)),
-    "features": Group(("rectify",), lambda ctx, cfg, survey, a: features_stages(ctx, cfg.uncertainty, a["rectify"])),
-    "evaluate_render": Group(SPLAT_NEEDS, splat_group),
-    "baseline.colmap": Group(("ingest", "rectify"), lambda ctx, cfg, survey, a: baseline(
+    "evaluate_depth": _group("evaluate_depth",
+                             lambda ctx, cfg, survey, a: evaluation_depth(ctx, a["ingest"], a["rectify"], a)),
+    "features": _group("features", lambda ctx, cfg, survey, a: features_stages(ctx, cfg.uncertainty, a["rectify"])),
+    "evaluate_render": _group("evaluate_render", splat_group),
+    "baseline.colmap": _group("baseline.colmap", lambda ctx, cfg, survey, a: baseline(
         ctx, cfg.baseline, cfg.evaluate_trajectory.max_time_diff_s, ingest=a["ingest"], rectify=a["rectify"])),
 }
-_unwired = [g[-1] for g in STAGE_GROUPS if g[-1] not in GROUPS]
-assert not _unwired, f"STAGE_GROUPS groups without an entry in flows.reconstruct.GROUPS: {_unwired}"  # noqa: S101
+_unwired = [g for g in pipeline.STOP_POINTS if g not in GROUPS]
+assert not _unwired, f"flows.pipeline groups without a wiring in flows.reconstruct.GROUPS: {_unwired}"  # noqa: S101
 
 
 def task_runner(cfg: ReefMapConfig):
@@ -89,8 +95,8 @@ def task_runner(cfg: ReefMapConfig):
     other machines) or on a LocalCluster of run.max_workers processes (one thread each).
     Worker processes report to Prefect's API, so they need a persistent server
     (``reefmap server start``; run.prefect_api or $PREFECT_API_URL): without one each
-    worker starts its own temporary server and fails (DESIGN.md "Prefect, as measured
-    here"). The workdir must be a path every worker sees (a shared filesystem); a worker
+    worker starts its own temporary server and fails (docs/ARCHITECTURE.md
+    "Prefect notes"). The workdir must be a path every worker sees (a shared filesystem); a worker
     that dies mid-stage leaves only its staging folder (ArtifactStore.staging: nothing is
     published before the one rename), and Dask reruns the task on another worker."""
     import os
@@ -159,7 +165,7 @@ def _run_group(ctx: RunContext, cfg: ReefMapConfig, survey: Path, stages: tuple[
 def _wire_group(ctx: RunContext, cfg: ReefMapConfig, survey: Path, stages: tuple[str, ...], group: Group,
                 slots: _Slots) -> Arts:
     # a need whose group is not planned (switched off, e.g. features with β off) is absent
-    plan = set(planned_stages(cfg.run.until, cfg))
+    plan = set(pipeline.planned_stages(cfg.run.until, cfg))
     needs = slots.wait(tuple(n for n in group.needs if n in plan))
     failed = sorted({u for v in needs.values() for u in (_upstream_of(v) or [])})
     if failed:   # an input is known to be lost: none of this group can run
@@ -207,8 +213,8 @@ def reconstruct_flow(ctx: RunContext, cfg: ReefMapConfig, survey: str) -> dict[s
     so independent branches (evaluate_landmark, navigation, monodepth) run concurrently; a
     failed stage skips only what reads it. Raises StageError naming the failed and skipped
     stages once every branch has finished."""
-    plan = set(planned_stages(cfg.run.until, cfg))
-    groups = [g for g in STAGE_GROUPS if g[-1] in plan]
+    plan = set(pipeline.planned_stages(cfg.run.until, cfg))
+    groups = [tuple(d.name for d in g) for grp, g in pipeline.GRAPH if grp in plan]
     slots = _Slots()
     threads = []
     for stages in groups:
@@ -246,7 +252,7 @@ def run_reconstruction(survey: Path, workdir: Path, cfg: ReefMapConfig, command:
     workdir.mkdir(parents=True, exist_ok=True)
     _prefect.reap_orphaned_servers()
     ArtifactStore(workdir).clean_stale_tmp()
-    ctx = new_run(workdir, dump_config(cfg), planned_stages(cfg.run.until, cfg), command,
+    ctx = new_run(workdir, dump_config(cfg), pipeline.planned_stages(cfg.run.until, cfg), command,
                   cfg.run.verify_artifacts)
     mark_pid(ctx)
     logger.info("run %s: survey %s, workdir %s", ctx.run_id, survey, workdir)

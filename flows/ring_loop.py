@@ -12,7 +12,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from flows import _prefect
+from flows import _prefect, pipeline
 
 _prefect.configure()
 from prefect import flow  # noqa: E402
@@ -21,15 +21,20 @@ from flows.nodes import splat as nodes  # noqa: E402
 from flows.nodes import splat_io  # noqa: E402
 from flows.nodes.evaluate_render import evaluate_render  # noqa: E402
 from flows.runs import RunContext  # noqa: E402
-from flows.stage import Failed, Opaque, UpstreamFailed, _unwrapped, in_flow, outcome, resolve, skip, submit  # noqa: E402
+from flows.stage import Failed, Opaque, UpstreamFailed, unwrapped, in_flow, outcome, resolve, skip, submit  # noqa: E402
 from storage.errors import StageError  # noqa: E402
 from storage.store import Manifest  # noqa: E402
 
 logger = logging.getLogger("reefmap.flow")
 
-STAGES = ("rings", "splat.seed", "splat.ring", "splat", "evaluate_render")
-NEEDS = ("ingest", "rectify", "monodepth", "graph", "ekf", "landmark", "attitude", "features")
-OPTIONAL = ("features",)   # planned only when β is on (flows.config.GROUP_SWITCHES)
+GROUP = "evaluate_render"                  # this group of flows.pipeline.GRAPH
+STAGES = pipeline.group_stages(GROUP)     # rings, splat.seed, splat.ring, splat, evaluate_render
+NEEDS = pipeline.group_needs(GROUP)
+OPTIONAL = pipeline.group_optional(GROUP)  # features: planned only when β is on (flows.pipeline.GROUP_SWITCHES)
+
+
+RING_STEP = nodes.splat_ring   # the stage flows.pipeline.RING_STAGE names, once per ring
+assert RING_STEP.name == pipeline.RING_STAGE  # noqa: S101
 
 
 def _ring_inputs(cfg, a: dict[str, Manifest], threads: int, numerics: str) -> dict[str, Any]:
@@ -55,7 +60,7 @@ def rings_loop_body(ctx: RunContext, cfg, a: dict[str, Manifest], rings_m: Manif
     n = int(rings_m.figures["rings"])
     inputs = _ring_inputs(cfg, a, threads, numerics)
     for k, item in enumerate(nodes.ring_items(n)[1:], start=1):
-        prev = resolve(submit(nodes.splat_ring, ctx, cfg.splat, item=item, prev=prev, rings=rings_m, ring=k,
+        prev = resolve(submit(RING_STEP, ctx, cfg.splat, item=item, prev=prev, rings=rings_m, ring=k,
                               **inputs))
         out.append(prev)
     return out
@@ -67,11 +72,11 @@ def rings_subflow(ctx: RunContext, cfg, a: Opaque, rings_m: Manifest, seed_m: Ma
     """``a``, the upstream manifests, comes wrapped: Prefect stores a flow run's parameters through the API
     (at most 512 KB serialised), and the per-frame stages' manifests list one input digest per frame (1.9 MB
     on a 4,794-frame survey). Prefect records an unencodable parameter as a placeholder ("<Opaque>")."""
-    return rings_loop_body(ctx, cfg, _unwrapped(a), rings_m, seed_m, threads, numerics)
+    return rings_loop_body(ctx, cfg, unwrapped(a), rings_m, seed_m, threads, numerics)
 
 
 def splat_group(ctx: RunContext, cfg, survey: Path, needs: dict[str, Any]) -> dict[str, Any]:
-    """The wiring of the group (flows.reconstruct.GROUPS). A failed stage fails itself and
+    """The wiring of the group (flows.reconstruct.GROUPS; its stages and needs: flows.pipeline). A failed stage fails itself and
     skips the stages after it; the ones before keep their artifacts."""
     results: dict[str, Any] = {}
     try:

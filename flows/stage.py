@@ -42,7 +42,7 @@ from storage.errors import StageError
 from storage.hashing import canonical_json, code_fingerprint, digest_path, sha256_bytes
 from storage.store import ArtifactStore, Manifest
 
-from flows import _prefect
+from flows import _prefect, pipeline
 
 _prefect.configure()
 from prefect import task  # noqa: E402
@@ -146,7 +146,7 @@ class StageSpec:
 
         def run_stage(ctx: RunContext, cfg: Any = None, item: str | None = None, **inputs: Any) -> Manifest:
             # a long list input travels wrapped (_untracked): unwrap it here, where the stage runs
-            return spec.run(ctx, cfg, item=item, **{k: _unwrapped(v) for k, v in inputs.items()})
+            return spec.run(ctx, cfg, item=item, **{k: unwrapped(v) for k, v in inputs.items()})
 
         run_stage.__name__ = run_stage.__qualname__ = f"stage_{name.replace('.', '_')}"
         self.task = task(
@@ -238,6 +238,9 @@ class StageSpec:
 
     def run(self, ctx: RunContext, cfg: Any = None, item: str | None = None, **inputs: Any) -> Manifest:
         """Look up the artifact; compute and publish it on a miss. Usable without Prefect."""
+        why = pipeline.check_reads(self.name, stages_read(inputs))
+        if why:   # the wiring and flows/pipeline.py disagree: a bug of the flow, caught before any work
+            raise StageError(why)
         store = ArtifactStore(ctx.workdir)
         keyed = self.keyed_config(cfg)
         key, digests = cache_key(self.name, self.version, self.code_version, keyed, inputs)
@@ -386,7 +389,7 @@ class Opaque:
     """A long list input in a wrapper Prefect does not look into: no edge per element (copies
     would not do: Prefect links a result's fields too, and a copy shares its strings). Not
     Prefect's own ``quote``: that is a NamedTuple, and on a Dask worker it arrived as a plain
-    1-tuple, the list inside it. The stage's task unwraps it (``_unwrapped``)."""
+    1-tuple, the list inside it. The stage's task unwraps it (``unwrapped``)."""
 
     __slots__ = ("items",)
 
@@ -406,7 +409,18 @@ def _untracked(value: Any) -> Any:
     return value
 
 
-def _unwrapped(value: Any) -> Any:
+def stages_read(inputs: dict[str, Any]) -> set[str]:
+    """The stages whose artifacts (Manifests, or lists of them) are among ``inputs``."""
+    out = set()
+    for v in inputs.values():
+        for m in (v if isinstance(v, (list, tuple)) else (v,)):
+            if isinstance(m, Manifest):
+                out.add(m.stage)
+    return out
+
+
+def unwrapped(value: Any) -> Any:
+    """A list input that travelled wrapped (:class:`Opaque`) as the list; anything else as it is."""
     return value.items if isinstance(value, Opaque) else value
 
 

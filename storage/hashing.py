@@ -29,7 +29,7 @@ PROJECT_PACKAGES = ("flows", "stages", "storage")
 # The caching and orchestration machinery: it decides *whether* a stage runs, never what
 # the stage computes, so a change in it must not invalidate every artifact of a survey.
 INFRASTRUCTURE = frozenset({
-    "flows", "flows.stage", "flows._prefect", "flows.runs", "flows.progress",
+    "flows", "flows.stage", "flows._prefect", "flows.runs", "flows.progress", "flows.pipeline",
     "storage", "storage.store", "storage.hashing", "storage.errors", "storage.config_base",
 })
 

@@ -8,7 +8,7 @@ fields of the ``uncertainty`` section and the DINOv2 folder's content: adding fr
 changing the MLP's settings recomputes nothing here.
 
 The group runs only when β is on (``uncertainty.mode()``: DINOv2 weights given, or the
-fallback chosen); flows.config.GROUP_SWITCHES plans it out otherwise.
+fallback chosen); flows.pipeline.GROUP_SWITCHES plans it out otherwise.
 """
 from __future__ import annotations
 
