@@ -5,7 +5,7 @@ vs a LocalCluster of worker processes, and the scheduling overhead per frame.
                                     [--workers 2] [--tasks 100] [--json]
     reefmap bench dask [...]
 
-Everything runs against one persistent Prefect server (flows.server, under a temporary
+Everything runs against one persistent Prefect server (flows.present.server, under a temporary
 folder), as run.task_runner=dask requires. Figures:
 
 - ``threads``: a run of run.max_workers=W threads, fresh workdir.
@@ -127,7 +127,7 @@ def main(argv=None) -> int:
 
     with tempfile.TemporaryDirectory(prefix="bench-dask-") as d:
         tmp = Path(d)
-        from flows import server
+        from flows.present import server
 
         info = server.start(tmp / "server", port=_free_port())
         os.environ["PREFECT_API_URL"] = info.api_url      # before prefect is imported; workers inherit it

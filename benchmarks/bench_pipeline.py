@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 def _cli(args, env):
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "flows.cli", *args], cwd=ROOT, env=env, capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "flows.present.cli", *args], cwd=ROOT, env=env, capture_output=True, text=True)
     if r.returncode:
         raise SystemExit(r.stderr[-2000:])
     return time.perf_counter() - t0

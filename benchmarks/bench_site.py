@@ -27,7 +27,7 @@ SHARED = ("monodepth.pseudo_gt", "monodepth.train", "monodepth")
 
 
 def site_figures(workdir: Path, run: str | None = None) -> dict:
-    from flows.report import _computed_wall_s
+    from flows.present.report import _computed_wall_s
     from flows.runs import run_status
     from storage.store import ArtifactStore
 

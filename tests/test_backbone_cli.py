@@ -12,7 +12,7 @@ from survey_factory import make_survey
 
 
 def _cli(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "flows.cli", *args], capture_output=True, text=True, cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "flows.present.cli", *args], capture_output=True, text=True, cwd=cwd,
                           env=dict(os.environ, PREFECT_HOME=""))
 
 
@@ -45,7 +45,7 @@ def test_run_status_and_summary(tmp_path):
     human = _cli("status", "--workdir", str(wd)).stdout
     assert "ingest" in human and "cached" in human
     # a reader that stops early (`reefmap status | head -1`) ends it quietly with 141, no traceback
-    from flows.cli import main
+    from flows.present.cli import main
 
     class ClosedPipe:
         def __init__(self, f):
@@ -94,7 +94,7 @@ def test_run_until_stops_after_a_stage_group_and_resumes_from_there(tmp_path):
 def test_status_lines_lead_with_each_stage_s_headline_figures():
     """A stage's terminal line shows HEADLINE's figures first (the loop's refined / rejected and why),
     then the others in their order, six in all; short dicts read k:v."""
-    from flows.cli import _fmt, _line
+    from flows.present.cli import _fmt, _line
 
     ring = {"abandoned": 0, "added": 5, "cloned": 0, "frames": 86, "gaussians": 9, "refined": 24, "rejected": 62,
             "rejected_by": {"coverage": 60, "gate": 2}, "resolved": False}

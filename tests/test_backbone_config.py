@@ -66,7 +66,7 @@ def test_cli_bad_config_fails_before_anything_is_written(tmp_path):
     survey = make_survey(tmp_path / "survey")
     wd = tmp_path / "work"
     for bad in ("ingest.bogus=1", "run.max_workers=zero"):
-        r = subprocess.run([sys.executable, "-m", "flows.cli", "run", "--survey", str(survey), "--workdir", str(wd),
+        r = subprocess.run([sys.executable, "-m", "flows.present.cli", "run", "--survey", str(survey), "--workdir", str(wd),
                             "--set", bad], capture_output=True, text=True, cwd=ROOT)
         assert r.returncode == 2, r.stderr
         assert bad.split("=")[0] in r.stderr

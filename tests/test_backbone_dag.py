@@ -15,7 +15,7 @@ from survey_factory import make_survey
 
 
 def _cli(argv, capsys):
-    from flows import cli
+    from flows.present import cli
 
     rc = cli.main(argv)
     out = capsys.readouterr()

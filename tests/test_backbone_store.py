@@ -85,7 +85,7 @@ def test_code_fingerprint_ignores_import_history():
 
     script = ("import sys\n"
               "if sys.argv[1] == 'more':\n"
-              "    import flows.config, flows.cli, storage.survey, storage.formats\n"
+              "    import flows.config, flows.present.cli, storage.survey, storage.formats\n"
               "from storage.hashing import code_fingerprint\n"
               "import toyflow\n"
               "print(code_fingerprint(toyflow.stage_a.fn))\n")

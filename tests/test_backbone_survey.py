@@ -62,7 +62,7 @@ def test_cli_rejects_bad_survey_and_writes_nothing(tmp_path):
     (root / "sensors" / "imu.csv").unlink()
     (root / "survey.yaml").write_text("name: x\n")
     wd = tmp_path / "work"
-    r = subprocess.run([sys.executable, "-m", "flows.cli", "run", "--survey", str(root), "--workdir", str(wd)],
+    r = subprocess.run([sys.executable, "-m", "flows.present.cli", "run", "--survey", str(root), "--workdir", str(wd)],
                        capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2
     assert "imu.csv: missing" in r.stderr and "key camera: Field required" in r.stderr

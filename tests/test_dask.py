@@ -33,13 +33,13 @@ def _free_port() -> int:
 
 
 class _Server:
-    """flows.server.start in a thread, so that a LocalCluster starts while the server does
+    """flows.present.server.start in a thread, so that a LocalCluster starts while the server does
     (its URL is known before it answers: the workers inherit it)."""
 
     def __init__(self, d: Path):
         import threading
 
-        from flows import server
+        from flows.present import server
 
         self.dir, self.port = d, _free_port()
         self.api_url = f"http://127.0.0.1:{self.port}/api"
@@ -63,7 +63,7 @@ class _Server:
 
 @pytest.fixture(scope="module")
 def prefect_server(tmp_path_factory):
-    from flows import server
+    from flows.present import server
 
     srv = _Server(tmp_path_factory.mktemp("prefect-server"))
     yield srv
@@ -73,7 +73,7 @@ def prefect_server(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def prefect_api(prefect_server):
-    """A persistent Prefect server (flows.server) for the module: worker processes report
+    """A persistent Prefect server (flows.present.server) for the module: worker processes report
     their task runs to it (a temporary per-process server cannot be shared)."""
     return prefect_server.wait()
 
@@ -135,7 +135,7 @@ def _events(work: Path) -> list[dict]:
 
 
 def _cli(survey: Path, work: Path, api: str, *sets: str) -> list[str]:
-    cmd = [sys.executable, "-m", "flows.cli", "run", "--survey", str(survey), "--workdir", str(work),
+    cmd = [sys.executable, "-m", "flows.present.cli", "run", "--survey", str(survey), "--workdir", str(work),
            "--set", "run.until=landmark", "--set", f"run.prefect_api={api}", "--set", "run.progress=log"]
     for s in sets:
         cmd += ["--set", s]

@@ -121,7 +121,7 @@ def build_workdir(tmp: Path, with_splat: bool = True) -> dict:
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    from flows.export import export_run
+    from flows.present.export import export_run
 
     tmp = tmp_path_factory.mktemp("export")
     w = build_workdir(tmp)
@@ -153,7 +153,7 @@ def test_evo_ape_on_tum_files_gives_evaluate_trajectory_ate(exported, tmp_path):
 
 
 def test_tum_files_share_the_frames_clock(exported):
-    from flows.export import read_tum
+    from flows.present.export import read_tum
 
     d, out = exported["data"], exported["out"]
     fst = d.frames["stamp_s"].to_numpy()
@@ -251,7 +251,7 @@ def test_parquet_tables(exported):
 def test_without_splat_exports_what_exists_and_says_what_is_missing(tmp_path):
     import pycolmap
 
-    from flows.cli import main
+    from flows.present.cli import main
 
     w = build_workdir(tmp_path, with_splat=False)
     out = tmp_path / "out"
@@ -261,7 +261,7 @@ def test_without_splat_exports_what_exists_and_says_what_is_missing(tmp_path):
     assert (out / "graph.tum").is_file() and (out / "reference.tum").is_file()
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))   # the graph's poses, no points
     assert rec.num_images() > 0 and rec.num_points3D() == 0
-    from flows.export import export_run
+    from flows.present.export import export_run
 
     rep = export_run(w["work"], "ply,colmap", tmp_path / "out2")
     text = "\n".join(rep.missing)
@@ -271,7 +271,7 @@ def test_without_splat_exports_what_exists_and_says_what_is_missing(tmp_path):
 
 
 def test_unknown_format_and_empty_workdir(tmp_path):
-    from flows.export import ExportError, export_run, parse_formats
+    from flows.present.export import ExportError, export_run, parse_formats
 
     assert parse_formats("TUM, colmap,tum") == ["tum", "colmap"]
     with pytest.raises(ExportError, match="obj.*ply, colmap, nerfstudio, tum, parquet"):
@@ -283,7 +283,7 @@ def test_unknown_format_and_empty_workdir(tmp_path):
 def test_a_run_of_one_group_takes_the_others_from_earlier_runs_when_they_are_what_it_read(tmp_path):
     """A later run that ran only the splat stage: ingest .. graph come from the earlier run,
     unless the splat artifact records another graph digest among its inputs."""
-    from flows.export import export_run
+    from flows.present.export import export_run
     from flows.runs import new_run
 
     w = build_workdir(tmp_path, with_splat=True)
@@ -311,7 +311,7 @@ def test_a_run_of_one_group_takes_the_others_from_earlier_runs_when_they_are_wha
 
 
 def test_per_frame_figures_of_mixed_types_still_make_a_table(tmp_path):
-    from flows.export import figure_tables
+    from flows.present.export import figure_tables
     from flows.runs import new_run
 
     ctx = new_run(tmp_path, "{}", ["develop"], ["test"])

@@ -80,7 +80,7 @@ SUMMARY = {"run_id": "20260101-000000-abcdef", "state": "failed", "wall_s": 1.5,
 
 
 def test_notify_command_gets_the_summary_path_and_state(tmp_path):
-    from flows.server import notify
+    from flows.present.server import notify
 
     out = tmp_path / "hook.txt"
     msg = notify(f'echo "$REEFMAP_STATE $REEFMAP_RUN_ID $REEFMAP_SUMMARY" > {out}', SUMMARY, tmp_path / "s.json")
@@ -90,14 +90,14 @@ def test_notify_command_gets_the_summary_path_and_state(tmp_path):
 
 
 def test_notify_failing_command_is_reported_not_raised(tmp_path):
-    from flows.server import notify
+    from flows.present.server import notify
 
     assert "exited 3" in notify("echo broken >&2; exit 3", SUMMARY, None)
     assert "broken" in notify("echo broken >&2; exit 3", SUMMARY, None)
 
 
 def test_notify_webhook_posts_the_summary_json():
-    from flows.server import notify
+    from flows.present.server import notify
 
     got = {}
 
@@ -124,7 +124,7 @@ def test_notify_webhook_posts_the_summary_json():
 
 
 def test_notify_unreachable_webhook_is_reported_not_raised():
-    from flows.server import notify
+    from flows.present.server import notify
 
     with socket.socket() as s:          # a loopback port nobody listens on
         s.bind(("127.0.0.1", 0))
@@ -134,14 +134,14 @@ def test_notify_unreachable_webhook_is_reported_not_raised():
 
 # -- the persistent server ---------------------------------------------------------------------------
 def test_server_status_and_stop_without_a_server(tmp_path):
-    from flows import server
+    from flows.present import server
 
     assert server.status(tmp_path)["state"] == "stopped"
     assert server.stop(tmp_path) is False
 
 
 def test_server_env_keeps_its_database_and_home_under_the_folder(tmp_path):
-    from flows.server import server_env
+    from flows.present.server import server_env
 
     env = server_env(tmp_path, "127.0.0.1", 4321)
     assert env["PREFECT_HOME"] == str(tmp_path.resolve() / "home")
@@ -161,7 +161,9 @@ def test_server_start_status_stop(tmp_path):
     workdir's temporary servers, and stops."""
     import httpx
 
-    from flows import _prefect, server
+    from flows import _prefect
+
+    from flows.present import server
 
     info = server.start(tmp_path / "srv", port=_free_port())
     try:
@@ -187,14 +189,14 @@ def test_run_against_the_persistent_server_shows_in_its_api(tmp_path):
     import httpx
 
     from conftest import ROOT
-    from flows import server
+    from flows.present import server
     from survey_factory import make_survey
 
     survey = make_survey(tmp_path / "survey", frames=3)
     info = server.start(tmp_path / "srv", port=_free_port())
     hook = tmp_path / "hook.txt"
     try:
-        r = subprocess.run([sys.executable, "-m", "flows.cli", "run", "--survey", str(survey), "--workdir",
+        r = subprocess.run([sys.executable, "-m", "flows.present.cli", "run", "--survey", str(survey), "--workdir",
                             str(tmp_path / "work"), "--set", "run.until=landmark", "--set", "run.progress=log",
                             "--set", f"run.prefect_api={info.api_url}",
                             "--set", f"run.notify=echo $REEFMAP_STATE > {hook}"],
@@ -222,21 +224,21 @@ def test_deployment_run_from_the_queue(tmp_path):
     import httpx
 
     from conftest import ROOT
-    from flows import server
+    from flows.present import server
     from survey_factory import make_survey
 
     survey = make_survey(tmp_path / "survey", frames=3)
     info = server.start(tmp_path / "srv", port=_free_port())
     env = dict(os.environ, PREFECT_HOME="", PREFECT_API_URL=info.api_url)
     env.pop("REEFMAP_PREFECT_HOME", None)
-    serve = subprocess.Popen([sys.executable, "-m", "flows.cli", "serve", "--name", "test"], cwd=ROOT, env=env,
+    serve = subprocess.Popen([sys.executable, "-m", "flows.present.cli", "serve", "--name", "test"], cwd=ROOT, env=env,
                              stdout=open(tmp_path / "serve.log", "w"), stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 120
         while not httpx.post(f"{info.api_url}/deployments/filter", json={}, timeout=30).json():
             assert serve.poll() is None and time.monotonic() < deadline, (tmp_path / "serve.log").read_text()
             time.sleep(1)
-        r = subprocess.run([sys.executable, "-m", "flows.cli", "submit", "--deployment", "reefmap-survey/test",
+        r = subprocess.run([sys.executable, "-m", "flows.present.cli", "submit", "--deployment", "reefmap-survey/test",
                             "--survey", str(survey), "--workdir", str(tmp_path / "work"),
                             "--set", "run.until=landmark", "--set", "run.progress=log"],
                            capture_output=True, text=True, cwd=ROOT, env=env, timeout=120)

@@ -91,7 +91,7 @@ from pathlib import Path
 site = Path(sys.argv[1]).resolve()
 import flows, storage.paths
 assert Path(flows.__file__).resolve().is_relative_to(site), flows.__file__
-import flows.cli as cli
+import flows.present.cli as cli
 from flows.config import CONFIG_DIR
 from stages.simulate import available_presets, load_preset, simulate
 """

@@ -67,7 +67,7 @@ def _na(section_html: str) -> str | None:
 @pytest.fixture(scope="module")
 def nav_only(tmp_path_factory):
     """A run stopped after navigation: no monodepth, rings, splat or evaluate_render."""
-    from flows.report import write_report
+    from flows.present.report import write_report
 
     w = build_workdir(tmp_path_factory.mktemp("report-nav"), with_splat=False)
     return {**w, "index": write_report(w["work"])}
@@ -76,7 +76,7 @@ def nav_only(tmp_path_factory):
 @pytest.fixture(scope="module")
 def full(tmp_path_factory):
     """The navigation run + splat + small ReefMapGS / monodepth artifacts, and some warnings."""
-    from flows.report import write_report
+    from flows.present.report import write_report
 
     w = build_workdir(tmp_path_factory.mktemp("report-full"), with_splat=True)
     work, ctx = w["work"], w["ctx"]
@@ -146,7 +146,7 @@ def test_trajectories_are_aligned_onto_the_graph_and_the_tag_is_the_origin(nav_o
 
 
 def test_umeyama_recovers_a_rigid_motion():
-    from flows.report import umeyama_se3
+    from flows.present.report import umeyama_se3
     from stages.geometry import se3_exp
 
     rng = np.random.default_rng(4)
@@ -193,7 +193,7 @@ def test_a_complete_run_shows_rings_renders_depth_and_every_warning(full):
 
 
 def test_rewriting_replaces_the_previous_report(full, tmp_path):
-    from flows.report import write_report
+    from flows.present.report import write_report
 
     index = full["index"]
     stale = index.parent / "img" / "stale.png"
@@ -204,7 +204,7 @@ def test_rewriting_replaces_the_previous_report(full, tmp_path):
 
 
 def test_a_section_that_cannot_be_drawn_says_so_and_the_page_is_still_written(nav_only, monkeypatch):
-    from flows import report
+    from flows.present import report
 
     def broken(ctx):
         raise ValueError("unreadable table x.parquet")
@@ -217,7 +217,7 @@ def test_a_section_that_cannot_be_drawn_says_so_and_the_page_is_still_written(na
 
 
 def test_errors_name_the_workdir_and_the_run(tmp_path, nav_only):
-    from flows.report import ReportError, write_report
+    from flows.present.report import ReportError, write_report
 
     with pytest.raises(ReportError, match=r"no run in workdir .*run `reefmap run` first"):
         write_report(tmp_path / "empty")
@@ -227,7 +227,7 @@ def test_errors_name_the_workdir_and_the_run(tmp_path, nav_only):
 
 # -- the command line ---------------------------------------------------------------------------
 def test_cli_report_writes_the_page(nav_only, capsys):
-    from flows.cli import main
+    from flows.present.cli import main
 
     assert main(["report", "--workdir", str(nav_only["work"]), "--run", nav_only["ctx"].run_id]) == 0
     assert "index.html" in capsys.readouterr().out
@@ -244,7 +244,8 @@ def _run_args(tmp_path: Path, work: Path):
 
 
 def test_reefmap_run_writes_the_report_also_when_a_stage_failed(nav_only, tmp_path, monkeypatch):
-    from flows import cli, reconstruct
+    from flows import reconstruct
+    from flows.present import cli
 
     work = nav_only["work"]
     shutil.rmtree(work / "report", ignore_errors=True)
@@ -255,7 +256,8 @@ def test_reefmap_run_writes_the_report_also_when_a_stage_failed(nav_only, tmp_pa
 
 
 def test_a_report_failure_does_not_change_the_runs_exit_code(nav_only, tmp_path, monkeypatch, caplog):
-    from flows import cli, reconstruct, report
+    from flows import reconstruct
+    from flows.present import cli, report
 
     summary = {"run_id": nav_only["ctx"].run_id, "state": "done", "stages": {}}
     monkeypatch.setattr(reconstruct, "run_reconstruction", lambda *a, **k: summary)
@@ -264,7 +266,7 @@ def test_a_report_failure_does_not_change_the_runs_exit_code(nav_only, tmp_path,
         raise OSError("disk full")
 
     monkeypatch.setattr(report, "write_report", fail)
-    with caplog.at_level(logging.WARNING, logger="flows.report"):
+    with caplog.at_level(logging.WARNING, logger="flows.present.report"):
         assert cli.cmd_run(_run_args(tmp_path, nav_only["work"])) == cli.EXIT_OK
     assert any("report: not written (OSError: disk full)" in r.getMessage() for r in caplog.records)
 
@@ -331,7 +333,7 @@ def test_reefmap_run_end_to_end_writes_a_complete_report(tmp_path):
 
     survey = make_survey(tmp_path / "survey", frames=8, seconds=4.0)
     work = tmp_path / "work"
-    args = [sys.executable, "-m", "flows.cli", "run", "--survey", str(survey), "--workdir", str(work)]
+    args = [sys.executable, "-m", "flows.present.cli", "run", "--survey", str(survey), "--workdir", str(work)]
     for s in SETS:
         args += ["--set", s]
     r = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, PREFECT_HOME=""),
@@ -344,7 +346,7 @@ def test_reefmap_run_end_to_end_writes_a_complete_report(tmp_path):
         assert _na(secs[sid]) is None, (sid, secs[sid][:400])
     # the tiny survey's random frames show no tag: the graph is unanchored (graph.on_no_tag=odometry)
     assert "the graph is not anchored on the tag" in _na(secs["uncertainty"])
-    st = json.loads(subprocess.run([sys.executable, "-m", "flows.cli", "status", "--workdir", str(work), "--json"],
+    st = json.loads(subprocess.run([sys.executable, "-m", "flows.present.cli", "status", "--workdir", str(work), "--json"],
                                    capture_output=True, text=True, cwd=ROOT).stdout)
     assert st["run_id"] in secs["run"]
     b = browser_check(index)

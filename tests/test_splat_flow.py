@@ -25,7 +25,7 @@ SETS = ["graph.on_no_tag=odometry", "run.progress=log", "monodepth.input_width=5
 
 
 def _cmd(survey: Path, wd: Path, extra: tuple[str, ...] = ()) -> list[str]:
-    args = [sys.executable, "-m", "flows.cli", "run", "--survey", str(survey), "--workdir", str(wd)]
+    args = [sys.executable, "-m", "flows.present.cli", "run", "--survey", str(survey), "--workdir", str(wd)]
     for s in [*SETS, *extra]:
         args += ["--set", s]
     return args
@@ -47,7 +47,7 @@ def _events(wd: Path) -> list[dict]:
 
 
 def _status(wd: Path) -> dict:
-    r = subprocess.run([sys.executable, "-m", "flows.cli", "status", "--workdir", str(wd), "--json"],
+    r = subprocess.run([sys.executable, "-m", "flows.present.cli", "status", "--workdir", str(wd), "--json"],
                        capture_output=True, text=True, cwd=ROOT, env=_env())
     return json.loads(r.stdout)
 

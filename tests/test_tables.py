@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from conftest import ROOT
-from flows import tables as T
+from flows.present import tables as T
 from flows.config import load_config
 from storage import formats
 from storage.errors import ConfigError
@@ -235,14 +235,14 @@ def test_execute_runs_every_planned_config_and_goes_on_after_a_failure(tmp_path)
 
 
 def test_cli_tables_is_wired():
-    from flows.cli import build_parser
+    from flows.present.cli import build_parser
 
     a = build_parser().parse_args(["tables", "--survey", "s", "--workdir", "w", "--set", "run.max_workers=1"])
     assert a.func.__name__ == "cmd_tables" and a.set == ["run.max_workers=1"]
 
 
 def test_make_tables_writes_the_report_of_the_reefmapgs_run(tmp_path, monkeypatch):
-    import flows.report as R
+    import flows.present.report as R
 
     calls = []
     monkeypatch.setattr(T, "execute", lambda survey, wd, runs, cmd: {

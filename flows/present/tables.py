@@ -543,7 +543,7 @@ def make_tables(survey: Path, workdir: Path, config: str | Path | None, override
     summaries = execute(Path(survey), Path(workdir), runs, command)
     files = write_tables(workdir, collect(Path(workdir), summaries, spec))
     # the HTML report of the ReefMapGS row's run (W/report/index.html); never fails the tables
-    from flows.report import write_report_after_run
+    from flows.present.report import write_report_after_run
 
     rid = (summaries.get(f"table2:{spec.reefmapgs}") or {}).get("run_id")
     if rid:

@@ -234,9 +234,9 @@ def notify(hook: str | None, summary: dict[str, Any], summary_path: Path | None)
 
 # -- the deployment ----------------------------------------------------------------------
 def survey_flow():
-    """The ``reefmap-survey`` flow (flows/deployment.py: a module-level flow, so that the
+    """The ``reefmap-survey`` flow (flows/present/deployment.py: a module-level flow, so that the
     runner that serves it can load it by entrypoint; imported here lazily, Prefect is slow)."""
-    from flows.deployment import survey_run
+    from flows.present.deployment import survey_run
 
     return survey_run
 

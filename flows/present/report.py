@@ -3,7 +3,7 @@
 It opens from disk with no server and no network: the CSS is inline, there is no script,
 and every image is a PNG written beside the page (``W/report/img/``, relative ``src``).
 What it shows comes from the run's journal (``runs/<id>/events.jsonl`` through
-:func:`flows.runs.run_status`) and its artifacts (:func:`flows.export.run_artifacts`,
+:func:`flows.runs.run_status`) and its artifacts (:func:`flows.present.export.run_artifacts`,
 which also finds the stages a partial run took from earlier runs):
 
 - the top-down trajectory plot (the paper's Fig. 4): reference, truth, EKF, GTSAM graph,
@@ -17,7 +17,7 @@ which also finds the stages a partial run took from earlier runs):
 A section whose artifacts are missing (a run stopped by ``run.until``, a failed stage)
 says ``n/a (reason)``. A section that cannot be drawn from what is there (a damaged file)
 says so with the error and the page is still written. Report code only: plots live here,
-never in the stages (STYLE.md rule 12).
+never in the stages (docs/ARCHITECTURE.md "Conventions", rule 12).
 """
 from __future__ import annotations
 
@@ -80,9 +80,9 @@ class ReportContext:
     workdir: Path
     run_id: str
     status: dict[str, Any]
-    arts: Any                        # flows.export.RunArtifacts
+    arts: Any                        # flows.present.export.RunArtifacts
     img_dir: Path                    # W/report.tmp-*/img while the report is written
-    trajs: dict[str, Any] = field(default_factory=dict)      # flows.export.Trajectory by name
+    trajs: dict[str, Any] = field(default_factory=dict)      # flows.present.export.Trajectory by name
     traj_missing: list[str] = field(default_factory=list)    # why a trajectory is not there
     images: list[str] = field(default_factory=list)          # relative paths written
 
@@ -90,7 +90,7 @@ class ReportContext:
         return self.status["stages"].get(name) or {}
 
     def why_missing(self, stage: str) -> str:
-        from flows.export import _why_missing
+        from flows.present.export import _why_missing
 
         return _why_missing(self.arts, stage)
 
@@ -107,7 +107,7 @@ def write_report(workdir: str | os.PathLike, run_id: str | None = None) -> Path:
 
     The page is built in a temporary folder and moved into place, so a reader never sees
     a half-written report; the previous report is replaced."""
-    from flows.export import ExportError, run_artifacts, trajectories, ExportReport
+    from flows.present.export import ExportError, run_artifacts, trajectories, ExportReport
     from flows.runs import latest_run_id, run_status
 
     t0 = time.perf_counter()
@@ -490,7 +490,7 @@ def _depth(ctx: ReportContext) -> Section:
     if not len(ok):
         return Section(sid, title, na=f"no frame of {md.path('frames.parquet')} has a depth map")
     pick = ok.iloc[np.unique(np.linspace(0, len(ok) - 1, min(DEPTH_FRAMES, len(ok))).round().astype(int))]
-    from flows.export import rectified_frames
+    from flows.present.export import rectified_frames
 
     _, crops, _ = rectified_frames(ctx.arts)
     maps = []
@@ -779,7 +779,7 @@ def _fmt_figure(v: Any) -> str:
 
 
 def _state(s: dict) -> str:
-    from flows.cli import stage_state
+    from flows.present.cli import stage_state
 
     return stage_state(s)
 

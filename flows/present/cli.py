@@ -65,7 +65,7 @@ def cmd_run(args) -> int:
 
     read_survey(args.survey)                                 # every survey problem at once
     workdir = Path(args.workdir)
-    from flows.server import notify, use_prefect_api
+    from flows.present.server import notify, use_prefect_api
 
     use_prefect_api(cfg.run.prefect_api)                     # a persistent server, if named
     _configure_prefect(workdir)
@@ -75,7 +75,7 @@ def cmd_run(args) -> int:
     progress.set_mode(cfg.run.progress)
     summary = run_reconstruction(Path(args.survey).resolve(), workdir, cfg, sys.argv[1:])
     print_summary(summary, sys.stdout)
-    from flows.report import write_report_after_run
+    from flows.present.report import write_report_after_run
 
     write_report_after_run(workdir, summary.get("run_id"))   # logs a warning on failure; the exit code is the run's
     notify(cfg.run.notify, summary, workdir.resolve() / "runs" / str(summary.get("run_id")) / "summary.json")
@@ -106,10 +106,10 @@ def cmd_status(args) -> int:
 
 
 def cmd_report(args) -> int:
-    """reefmap report: the run's HTML page (flows/report.py)."""
+    """reefmap report: the run's HTML page (flows/present/report.py)."""
     import time
 
-    from flows.report import write_report
+    from flows.present.report import write_report
 
     t0 = time.perf_counter()
     path = write_report(args.workdir, args.run)
@@ -169,8 +169,8 @@ def cmd_demo(args) -> int:
 
 
 def cmd_export(args) -> int:
-    """reefmap export: the latest run's map and poses (flows/export.py)."""
-    from flows.export import export_run, parse_formats
+    """reefmap export: the latest run's map and poses (flows/present/export.py)."""
+    from flows.present.export import export_run, parse_formats
 
     fmts = parse_formats(args.format)
     rep = export_run(args.workdir, fmts, args.out, run_id=args.run, copy_images=not args.no_images)
@@ -189,8 +189,8 @@ def cmd_export(args) -> int:
 
 
 def cmd_server(args) -> int:
-    """reefmap server start|stop|status: the persistent Prefect server (flows/server.py)."""
-    from flows import server
+    """reefmap server start|stop|status: the persistent Prefect server (flows/present/server.py)."""
+    from flows.present import server
 
     if args.action == "start":
         info = server.start(args.dir, args.host, args.port)
@@ -206,7 +206,7 @@ def cmd_server(args) -> int:
 
 
 def cmd_serve(args) -> int:
-    from flows import server
+    from flows.present import server
 
     server.use_prefect_api(args.api)
     params = {k: v for k, v in (("survey", args.survey), ("workdir", args.workdir), ("config", args.config)) if v}
@@ -215,7 +215,7 @@ def cmd_serve(args) -> int:
 
 
 def cmd_submit(args) -> int:
-    from flows import server
+    from flows.present import server
 
     server.use_prefect_api(args.api)
     print(server.submit(args.deployment, args.survey, args.workdir, args.config, args.set or []))
@@ -223,8 +223,8 @@ def cmd_submit(args) -> int:
 
 
 def cmd_tables(args) -> int:
-    """reefmap tables: the paper's Tables I-III from the runs of the tables matrix (flows/tables.py)."""
-    from flows.tables import make_tables, plan_runs
+    """reefmap tables: the paper's Tables I-III from the runs of the tables matrix (flows/present/tables.py)."""
+    from flows.present.tables import make_tables, plan_runs
 
     runs, _ = plan_runs(args.config, args.set or [])          # every config problem before anything runs
     _setup_logging(runs[0].cfg.run.log_level)

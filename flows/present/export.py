@@ -1,5 +1,5 @@
 """``reefmap export``: a run's map and poses in the formats the field's tools open
-(DESIGN.md, the stages table, row "export").
+(docs/ARCHITECTURE.md "Stage graph", row "export").
 
 What is exported comes from the artifacts of one run (the latest by default: the stage
 keys its journal recorded, ``runs/<id>/events.jsonl``, looked up in the artifact store):
@@ -13,7 +13,7 @@ keys its journal recorded, ``runs/<id>/events.jsonl``, looked up in the artifact
   ``stamp tx ty tz qx qy qz qw`` (Sturm et al. 2012, evo's ``tum`` format). One clock for
   all: the frames' stamps (the common clock, ``ingest/frames.parquet``). A reference or
   truth row is written at the stamp of the frame evaluate_trajectory associates it with
-  (its ``image`` column first, else its stamp on the common clock, DESIGN.md "The survey
+  (its ``image`` column first, else its stamp on the common clock, docs/ARCHITECTURE.md "Survey
   folder": reference stamps + clock_offsets_s.camera); rows that match no frame are left
   out of the TUM file (the Parquet table keeps them). So ``evo_ape tum DIR/reference.tum
   DIR/graph.tum -a`` pairs exactly the poses evaluate_trajectory pairs and gives its
