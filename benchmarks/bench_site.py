@@ -27,7 +27,7 @@ SHARED = ("monodepth.pseudo_gt", "monodepth.train", "monodepth")
 
 
 def site_figures(workdir: Path, run: str | None = None) -> dict:
-    from flows.present.report import _computed_wall_s
+    from flows.present.report import computed_wall_s
     from flows.runs import run_status
     from storage.store import ArtifactStore
 
@@ -39,7 +39,7 @@ def site_figures(workdir: Path, run: str | None = None) -> dict:
         s = stages.get(name)
         if s is None:
             return {"wall_s": None, "why": f"run {st.get('run_id')} has no {name} stage"}
-        return {"wall_s": _computed_wall_s(store, name, s), "timings": s.get("timings") or {},
+        return {"wall_s": computed_wall_s(store, name, s), "timings": s.get("timings") or {},
                 "figures": s.get("figures") or {}, "state": s.get("state")}
 
     out = {"run": st.get("run_id"), "machine": _machine(),

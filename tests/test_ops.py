@@ -80,7 +80,7 @@ SUMMARY = {"run_id": "20260101-000000-abcdef", "state": "failed", "wall_s": 1.5,
 
 
 def test_notify_command_gets_the_summary_path_and_state(tmp_path):
-    from flows.present.server import notify
+    from flows.present.notify import notify
 
     out = tmp_path / "hook.txt"
     msg = notify(f'echo "$REEFMAP_STATE $REEFMAP_RUN_ID $REEFMAP_SUMMARY" > {out}', SUMMARY, tmp_path / "s.json")
@@ -90,14 +90,14 @@ def test_notify_command_gets_the_summary_path_and_state(tmp_path):
 
 
 def test_notify_failing_command_is_reported_not_raised(tmp_path):
-    from flows.present.server import notify
+    from flows.present.notify import notify
 
     assert "exited 3" in notify("echo broken >&2; exit 3", SUMMARY, None)
     assert "broken" in notify("echo broken >&2; exit 3", SUMMARY, None)
 
 
 def test_notify_webhook_posts_the_summary_json():
-    from flows.present.server import notify
+    from flows.present.notify import notify
 
     got = {}
 
@@ -124,7 +124,7 @@ def test_notify_webhook_posts_the_summary_json():
 
 
 def test_notify_unreachable_webhook_is_reported_not_raised():
-    from flows.present.server import notify
+    from flows.present.notify import notify
 
     with socket.socket() as s:          # a loopback port nobody listens on
         s.bind(("127.0.0.1", 0))

@@ -20,6 +20,7 @@ import os
 import sys
 from pathlib import Path
 
+from flows.present.state import stage_state
 from storage.errors import ReefMapError
 
 logger = logging.getLogger("reefmap")
@@ -65,7 +66,8 @@ def cmd_run(args) -> int:
 
     read_survey(args.survey)                                 # every survey problem at once
     workdir = Path(args.workdir)
-    from flows.present.server import notify, use_prefect_api
+    from flows.present.notify import notify
+    from flows.present.server import use_prefect_api
 
     use_prefect_api(cfg.run.prefect_api)                     # a persistent server, if named
     _configure_prefect(workdir)
@@ -295,11 +297,6 @@ def print_summary(summary: dict, out) -> None:
         out.write(f"error: {summary['error']}\n")
     if any(s["state"] == "failed" for s in stages.values()) and summary.get("events"):
         out.write(f"tracebacks: {summary['events']}\n")
-
-
-def stage_state(s: dict) -> str:
-    """A stage's state for the terminal: ``skipped (upstream graph failed)`` names the cause."""
-    return f"skipped ({s['reason']})" if s["state"] == "skipped" and s.get("reason") else s["state"]
 
 
 # the figures a stage's terminal line shows first (the rest follow in their order; six in all, or

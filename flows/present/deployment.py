@@ -1,4 +1,5 @@
-"""The ``reefmap-survey`` flow that ``reefmap serve`` deploys (flows/present/server.py).
+"""The ``reefmap-survey`` flow that ``reefmap serve`` deploys (flows/present/server.py imports it;
+it imports nothing of server.py, so the two make no cycle).
 
 A module of its own, with the flow at module level: the runner that serves a deployment
 loads the flow by its entrypoint (``flows/present/deployment.py:survey_run``) in a fresh process.
@@ -21,7 +22,7 @@ def survey_run(survey: str, workdir: str, config: str | None = None, overrides: 
     resume, so only what failed reruns). Runs the run.notify hook at the end."""
     from flows.config import load_config
     from flows.reconstruct import run_reconstruction
-    from flows.present.server import notify
+    from flows.present.notify import notify
     from storage.errors import StageError
     from storage.survey import read_survey
 

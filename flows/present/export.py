@@ -222,7 +222,7 @@ def _consistent(name: str, m: Manifest, chosen: dict[str, Manifest]) -> bool:
     return all(c.inputs.get(name) in (None, m.digest) for c in chosen.values() if isinstance(c.inputs.get(name), str))
 
 
-def _why_missing(arts: RunArtifacts, stage: str) -> str:
+def why_missing(arts: RunArtifacts, stage: str) -> str:
     why = arts.missing.get(stage)
     if why == "not run" or not why:
         return f"run {arts.run_id} has no {stage} stage (nor an earlier run, nor an input of its artifacts)"
@@ -244,7 +244,7 @@ def trajectories(arts: RunArtifacts, report: ExportReport | None = None) -> dict
     out: dict[str, Trajectory] = {}
     ingest = arts.get("ingest")
     if ingest is None:
-        miss(f"every trajectory: {_why_missing(arts, 'ingest')} (its frames and survey.json give the clock)")
+        miss(f"every trajectory: {why_missing(arts, 'ingest')} (its frames and survey.json give the clock)")
         return out
     survey = formats.read_json(ingest.path("survey.json"))
     frames = formats.read_table(ingest.path("frames.parquet"))
@@ -287,20 +287,20 @@ def trajectories(arts: RunArtifacts, report: ExportReport | None = None) -> dict
                 tab[c] = odo[c].to_numpy()
         out["ekf"] = _estimate("ekf", tab, ekf.path("odometry_T_odom_body.parquet"))
     else:
-        miss(f"ekf.tum: {_why_missing(arts, 'ekf')}")
+        miss(f"ekf.tum: {why_missing(arts, 'ekf')}")
     graph = arts.get("graph")
     if graph is not None:
         out["graph"] = _estimate("graph", formats.read_table(graph.path("trajectory.parquet")),
                                  graph.path("trajectory.parquet"))
     else:
-        miss(f"graph.tum: {_why_missing(arts, 'graph')}")
+        miss(f"graph.tum: {why_missing(arts, 'graph')}")
     splat = arts.get("splat")
     if splat is not None:
         for name, file in (("splat", "trajectory.parquet"), ("splat_map", "trajectory_map.parquet")):
             if splat.path(file).is_file():
                 out[name] = _estimate(name, formats.read_table(splat.path(file)), splat.path(file))
     else:
-        miss(f"splat.tum: {_why_missing(arts, 'splat')}")
+        miss(f"splat.tum: {why_missing(arts, 'splat')}")
     return {k: out[k] for k in TRAJECTORY_ORDER if k in out}
 
 
@@ -385,7 +385,7 @@ def rectified_frames(arts: RunArtifacts) -> tuple[Pinhole | None, dict[str, Path
     """(the crop pinhole, frame name -> crop.png, why not) from the rectify artifacts."""
     rect = arts.get("rectify")
     if rect is None:
-        return None, {}, _why_missing(arts, "rectify")
+        return None, {}, why_missing(arts, "rectify")
     t = formats.read_table(rect.path("frames.parquet"))
     crops: dict[str, Path] = {}
     cam = None
@@ -540,7 +540,7 @@ def export_run(workdir: str | Path, fmts: str | Iterable[str], out: str | Path, 
     trajs = trajectories(arts, rep) if {"tum", "parquet", "colmap", "nerfstudio"} & set(fmts) else {}
     splat = arts.get("splat")
     map_ply = splat.path("map.ply") if splat is not None and splat.path("map.ply").is_file() else None
-    no_map = f"map: {_why_missing(arts, 'splat')}" if splat is None else f"map: {splat.root} has no map.ply"
+    no_map = f"map: {why_missing(arts, 'splat')}" if splat is None else f"map: {splat.root} has no map.ply"
     if "ply" in fmts:
         if map_ply is None:
             rep.missing.append(f"map.ply: {no_map}")

@@ -35,6 +35,7 @@ from typing import Any, Callable
 import numpy as np
 import pandas as pd
 
+from flows.present.state import stage_state
 from stages.splat.rings import NOT_KEYFRAME
 from storage import formats
 from storage.errors import ReefMapError
@@ -90,9 +91,9 @@ class ReportContext:
         return self.status["stages"].get(name) or {}
 
     def why_missing(self, stage: str) -> str:
-        from flows.present.export import _why_missing
+        from flows.present.export import why_missing
 
-        return _why_missing(self.arts, stage)
+        return why_missing(self.arts, stage)
 
     def image(self, rel: str) -> Path:
         p = self.img_dir / rel
@@ -539,9 +540,9 @@ def _walltimes(ctx: ReportContext) -> Section:
     store = ArtifactStore(ctx.workdir)
     rows = []
     for name, s in ctx.status["stages"].items():
-        computed = _computed_wall_s(store, name, s)
+        computed = computed_wall_s(store, name, s)
         timings = s.get("timings") or {}
-        rows.append({"stage": name, "state": _state(s), "this run [s]": s.get("wall_s"),
+        rows.append({"stage": name, "state": stage_state(s), "this run [s]": s.get("wall_s"),
                      "when computed [s]": computed if computed is not None else "n/a (no artifact)",
                      "timings [s]": ", ".join(f"{k}={_fmt(v)}" for k, v in timings.items()) or ""})
     if not rows:
@@ -648,7 +649,7 @@ def _figures(ctx: ReportContext) -> Section:
     for name, s in ctx.status["stages"].items():
         figs = s.get("figures") or {}
         rows = [(k, _fmt_figure(v)) for k, v in figs.items()]
-        inner = _kv_table(rows) if rows else "<p class='na'>n/a (no figure: " + _e(_state(s)) + ")</p>"
+        inner = _kv_table(rows) if rows else "<p class='na'>n/a (no figure: " + _e(stage_state(s)) + ")</p>"
         per = s.get("per_item") or []
         if per:
             inner += f"<p>{len(per)} items: {_e(json.dumps(s.get('items', {})))}</p>"
@@ -659,7 +660,7 @@ def _figures(ctx: ReportContext) -> Section:
             else:
                 inner += (f"<p>per-item figures of the {len(per)} items: <code>reefmap status --json --run "
                           f"{_e(ctx.run_id)}</code> or <code>reefmap export --format parquet</code></p>")
-        parts.append(_details(f"{name}: {_state(s)}", inner, open_=False))
+        parts.append(_details(f"{name}: {stage_state(s)}", inner, open_=False))
     if not parts:
         return Section("figures", "Figures of every stage", na=f"run {ctx.run_id} journalled no stage")
     return Section("figures", "Figures of every stage", "".join(parts))
@@ -685,7 +686,7 @@ def _tracking_rejections(ctx: ReportContext) -> list[dict]:
     return out
 
 
-def _computed_wall_s(store: ArtifactStore, name: str, s: dict) -> float | None:
+def computed_wall_s(store: ArtifactStore, name: str, s: dict) -> float | None:
     """The wall time the artifact(s) the run used took to compute (manifests' wall_s)."""
     total, found = 0.0, False
     keys = ([s["key"]] if s.get("key") else []) + [r["key"] for r in s.get("per_item") or [] if r.get("key")]
@@ -776,12 +777,6 @@ def _fmt_figure(v: Any) -> str:
     if isinstance(v, (list, dict)):
         return json.dumps(v, default=str)
     return _fmt(v)
-
-
-def _state(s: dict) -> str:
-    from flows.present.cli import stage_state
-
-    return stage_state(s)
 
 
 def _read_json(p: Path) -> dict | None:

@@ -1,5 +1,5 @@
-"""Overnight operations (issue 16): a persistent Prefect server, a deployment of the
-reconstruction that a worker serves, and the end-of-run notification hook.
+"""Overnight operations (issue 16): a persistent Prefect server and a deployment of the
+reconstruction that a worker serves.
 
 Server (``reefmap server start|stop|status --dir DIR``): ``prefect server start`` in its own
 session, detached from the shell, with everything under the folder the operator names::
@@ -17,12 +17,10 @@ Deployment (``reefmap serve`` / ``reefmap submit``): :func:`survey_run` is a flo
 parameters survey, workdir, config, overrides; ``serve`` registers it as the deployment
 ``reefmap-survey/<name>`` (optionally on a cron schedule) and executes the flow runs queued
 for it; ``submit`` queues one. A failed run is retried once (``run_retries``): a resume, so
-finished stages are cached and only what failed reruns.
+finished stages are cached and only what failed reruns. The flow lives in
+flows/present/deployment.py, which this module imports (lazily), never the reverse.
 
-Notification (``run.notify``): at the end of a run, an ``http(s)://`` URL gets the summary
-POSTed as JSON; anything else is a shell command run with ``$REEFMAP_SUMMARY`` (the
-summary.json path), ``$REEFMAP_STATE`` and ``$REEFMAP_RUN_ID`` set. A failing hook is logged,
-never fails the run.
+The end-of-run notification hook (``run.notify``) is flows/present/notify.py.
 """
 from __future__ import annotations
 
@@ -42,7 +40,6 @@ from storage.errors import ReefMapError
 logger = logging.getLogger(__name__)
 
 DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 4200
-FLOW_NAME = "reefmap-survey"
 
 
 class ServerError(ReefMapError):
@@ -205,31 +202,6 @@ def use_prefect_api(api_url: str | None) -> str | None:
     if api_url:
         os.environ["PREFECT_API_URL"] = api_url
     return os.environ.get("PREFECT_API_URL")
-
-
-def notify(hook: str | None, summary: dict[str, Any], summary_path: Path | None) -> str | None:
-    """Run the end-of-run hook; returns what happened (for the log), None without a hook."""
-    if not hook:
-        return None
-    state, run_id = str(summary.get("state")), str(summary.get("run_id"))
-    body = {k: v for k, v in summary.items() if k not in ("exception", "traceback")}
-    try:
-        if hook.startswith(("http://", "https://")):
-            import httpx
-
-            r = httpx.post(hook, json=json.loads(json.dumps(body, default=str)), timeout=30.0)
-            msg = f"notify: POST {hook} -> HTTP {r.status_code}"
-        else:
-            env = {**os.environ, "REEFMAP_SUMMARY": str(summary_path or ""), "REEFMAP_STATE": state,
-                   "REEFMAP_RUN_ID": run_id}
-            r = subprocess.run(hook, shell=True, env=env, timeout=300, capture_output=True, text=True)
-            msg = f"notify: `{hook}` exited {r.returncode}" + (f": {r.stderr.strip()[-300:]}" if r.returncode else "")
-    except Exception as e:  # noqa: BLE001 - a hook never fails the run
-        msg = f"notify: {hook} failed: {type(e).__name__}: {e}"
-        logger.warning(msg)
-        return msg
-    logger.info(msg)
-    return msg
 
 
 # -- the deployment ----------------------------------------------------------------------
