@@ -162,7 +162,6 @@ def test_server_start_status_stop(tmp_path):
     import httpx
 
     from flows import _prefect
-
     from flows.present import server
 
     info = server.start(tmp_path / "srv", port=_free_port())
