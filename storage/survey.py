@@ -5,6 +5,10 @@ lists every problem at once (file, line, field, fix) — like a compiler, not li
 first-failure assert. It returns a :class:`Survey` with typed calibration and the
 sensor tables as pandas DataFrames, stamps as float64 seconds in the sensor's own
 clock (``clock_offsets_s`` is added later, by the stages that fuse streams).
+
+:class:`IngestedSurvey` is the ingest artifact's ``survey.json`` typed (docs/ARCHITECTURE.md
+"Stage graph", ingest): what every later stage reads of the survey. :func:`read_ingested`
+reads it back and names the file, the field and the fix when it is broken.
 """
 from __future__ import annotations
 
@@ -14,13 +18,13 @@ import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
-from storage.errors import SurveyError
+from storage.errors import StoreError, SurveyError
 
 logger = logging.getLogger(__name__)
 
@@ -38,6 +42,9 @@ REFERENCE_COLUMNS = ("stamp_s", "x", "y", "z", "qw", "qx", "qy", "qz")
 
 
 # -- survey.yaml schema ---------------------------------------------------------
+_NORMALISED = "survey_json"   # validation context: the values come from survey.json, already normalised
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -73,11 +80,26 @@ class Extrinsic(_Strict):
 
     @field_validator("rotation_wxyz")
     @classmethod
-    def _unit(cls, q):
+    def _unit(cls, q, info: ValidationInfo):
         n = float(np.linalg.norm(q))
         if not 0.99 < n < 1.01:
             raise ValueError(f"quaternion must have unit norm, got norm {n:.4f}")
+        if (info.context or {}).get(_NORMALISED):
+            # survey.json holds the quaternion survey.yaml's reading normalised: dividing by its
+            # norm again would move the last bits of about one in three quaternions
+            return tuple(float(x) for x in q)
         return tuple(float(x) / n for x in q)
+
+    def T(self) -> np.ndarray:
+        """[4, 4] T_body_<sensor> (the numerics of stages.geometry.T_from_xyz_quat)."""
+        from scipy.spatial.transform import Rotation
+
+        q = np.asarray(self.rotation_wxyz, np.float64)
+        T = np.zeros((4, 4))
+        T[:3, :3] = Rotation.from_quat(q[[1, 2, 3, 0]]).as_matrix()
+        T[:3, 3] = np.asarray(self.translation, np.float64)
+        T[3, 3] = 1.0
+        return T
 
 
 class Extrinsics(_Strict):
@@ -136,6 +158,92 @@ class Survey:
     reference_trajectory: Path | None = None
     reference_sparse: Path | None = None
     warnings: list[str] = field(default_factory=list)
+
+
+# -- survey.json: the ingest artifact's record of the survey ---------------------------
+class _SurveyJson(SurveyMeta):
+    """survey.json's schema: survey.yaml's fields and what ingest adds (for validation only)."""
+    root: str
+    reference_trajectory: str | None = None
+    reference_sparse: str | None = None
+    digests: dict[str, str | None] = {}
+
+
+@dataclass(frozen=True)
+class IngestedSurvey:
+    """survey.json of the ingest artifact, typed: survey.yaml as validated, the survey folder
+    (absolute), its reference/ paths and the content digests of reference/ and truth/ that key
+    the stages reading them through these paths (flows/nodes/ingest.py)."""
+    meta: SurveyMeta
+    root: Path
+    reference_trajectory: Path | None = None
+    reference_sparse: Path | None = None
+    digests: dict[str, str | None] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return self.meta.name
+
+    @property
+    def truth_dir(self) -> Path:
+        """``<root>/truth`` (docs/ARCHITECTURE.md "Survey folder"); it may not exist."""
+        return self.root / "truth"
+
+    def extrinsic(self, sensor: Literal["camera", "imu", "dvl"]) -> np.ndarray:
+        """[4, 4] T_body_<sensor> of survey.yaml ``extrinsics`` (identity where survey.yaml has none)."""
+        return getattr(self.meta.extrinsics, sensor).T()
+
+    def clock_offset_s(self, stream: Literal["camera", "imu", "dvl", "pressure"]) -> float:
+        """[s] survey.yaml ``clock_offsets_s.<stream>``."""
+        return float(getattr(self.meta.clock_offsets_s, stream))
+
+    def to_json(self) -> dict:
+        """The survey.json object (storage.formats.write_json writes it)."""
+        return {
+            **self.meta.model_dump(mode="json"),
+            "root": str(self.root),
+            "reference_trajectory": str(self.reference_trajectory) if self.reference_trajectory else None,
+            "reference_sparse": str(self.reference_sparse) if self.reference_sparse else None,
+            "digests": dict(self.digests),
+        }
+
+    @classmethod
+    def from_json(cls, d: Any, source: str | Path = "survey.json") -> "IngestedSurvey":
+        """The record of a survey.json object; StoreError naming ``source``, each bad field and the fix."""
+        fix = (f"survey.json is written by the ingest stage: delete its artifact folder "
+               f"{Path(source).parent} and run again to re-ingest the survey")
+        if not isinstance(d, dict):
+            raise StoreError(f"{source}: not a JSON object of survey fields (got {type(d).__name__}); {fix}")
+        try:
+            j = _SurveyJson.model_validate(d, context={_NORMALISED: True})
+        except ValidationError as e:
+            problems = []
+            for err in e.errors():
+                key = ".".join(str(p) for p in err["loc"])
+                msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+                got = "" if err["type"] == "missing" else f" (got {err.get('input')!r})"
+                problems.append(f"key {key}: {msg}{got}")
+            raise StoreError(f"{source}: {len(problems)} bad field(s): {'; '.join(problems)}; {fix}") from None
+        meta = SurveyMeta.model_validate({k: getattr(j, k) for k in SurveyMeta.model_fields})
+        return cls(meta, Path(j.root), Path(j.reference_trajectory) if j.reference_trajectory else None,
+                   Path(j.reference_sparse) if j.reference_sparse else None, dict(j.digests))
+
+
+def read_ingested(path: str | Path) -> IngestedSurvey:
+    """survey.json of an ingest artifact (:class:`IngestedSurvey`); StoreError naming the file,
+    the field and the fix when it is missing, not JSON or not a survey record."""
+    import json
+
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except OSError as e:
+        raise StoreError(f"{path}: cannot be read ({e.strerror or e}); survey.json is written by the ingest "
+                         f"stage: delete its artifact folder {path.parent} and run again") from e
+    except ValueError as e:
+        raise StoreError(f"{path}: not valid JSON ({e}); survey.json is written by the ingest stage: delete "
+                         f"its artifact folder {path.parent} and run again to re-ingest the survey") from e
+    return IngestedSurvey.from_json(d, path)
 
 
 # -- reading --------------------------------------------------------------------

@@ -10,7 +10,7 @@ from flows.stage import stage
 from stages import ingest as alg
 from storage import formats
 from storage.hashing import digest_path
-from storage.survey import read_survey
+from storage.survey import IngestedSurvey, read_survey
 
 logger = logging.getLogger(__name__)
 
@@ -43,19 +43,13 @@ def ingest(out: Path, cfg, survey: Path) -> dict:
     })
     frames.insert(0, "stamp_s", frames["stamp_raw_s"] + off.camera)
     formats.write_table(out / "frames.parquet", frames)
-    formats.write_json(out / "survey.json", {
-        **s.meta.model_dump(mode="json"),
-        "root": str(s.root.resolve()),
-        "reference_trajectory": str(s.reference_trajectory) if s.reference_trajectory else None,
-        "reference_sparse": str(s.reference_sparse) if s.reference_sparse else None,
+    formats.write_json(out / "survey.json", IngestedSurvey(
+        s.meta, s.root.resolve(), s.reference_trajectory, s.reference_sparse,
         # Content digests of what later stages read through these paths, so that a changed
         # reference or truth changes ingest's artifact digest and with it their cache keys.
-        "digests": {
-            "reference_trajectory": digest_path(s.reference_trajectory) if s.reference_trajectory else None,
-            "reference_sparse": digest_path(s.reference_sparse) if s.reference_sparse else None,
-            "truth": digest_path(s.root / "truth") if (s.root / "truth").is_dir() else None,
-        },
-    })
+        {"reference_trajectory": digest_path(s.reference_trajectory) if s.reference_trajectory else None,
+         "reference_sparse": digest_path(s.reference_sparse) if s.reference_sparse else None,
+         "truth": digest_path(s.root / "truth") if (s.root / "truth").is_dir() else None}).to_json())
     figures["frames"] = len(frames)
     figures["duration_s"] = round(float(frames["stamp_s"].iloc[-1] - frames["stamp_s"].iloc[0]), 3)
     return figures
