@@ -26,7 +26,7 @@ def _cli(argv, capsys):
 def failed_graph_run(tmp_path_factory):
     """The tiny survey has no tag in view: graph (on_no_tag=error) fails. A toy group that
     reads graph and monodepth stands in for the ring loop; another reads monodepth only."""
-    from flows import config, reconstruct
+    from flows import config, pipeline, reconstruct
     from flows.config import load_config
     from flows.reconstruct import GROUPS, Group, run_reconstruction
     from flows.stage import stage, submit
@@ -44,7 +44,7 @@ def failed_graph_run(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setattr(config, "STAGE_GROUPS", groups)
     mp.setattr(config, "STAGES", tuple(s for g in groups for s in g))
-    mp.setattr(reconstruct, "STAGE_GROUPS", groups)
+    mp.setattr(pipeline, "GRAPH", (*pipeline.GRAPH, *((g[0], (pipeline.StageDecl(g[0], (), "a toy"),)) for g in groups[-2:])))
     mp.setitem(GROUPS, "toy_rings", Group(("graph", "monodepth"), lambda ctx, cfg, survey, a: {
         "toy_rings": submit(toy_rings, ctx, None, graph=a["graph"], monodepth=a["monodepth"])}))
     mp.setitem(GROUPS, "toy_depth_user", Group(("monodepth",), lambda ctx, cfg, survey, a: {

@@ -357,7 +357,7 @@ def test_long_list_inputs_carry_no_prefect_edge_per_element():
     from prefect import flow, task
     from prefect.utilities.engine import collect_task_run_inputs_sync
 
-    from flows.stage import MAX_TRACKED_LIST_INPUTS, Opaque, _untracked, _unwrapped
+    from flows.stage import MAX_TRACKED_LIST_INPUTS, Opaque, _untracked, unwrapped
 
     @task
     def one(i):
@@ -371,5 +371,5 @@ def test_long_list_inputs_carry_no_prefect_edge_per_element():
 
     plain, wrapped, w, xs = edges()
     assert plain == MAX_TRACKED_LIST_INPUTS + 44 and wrapped == 0
-    assert isinstance(w, Opaque) and _unwrapped(cloudpickle.loads(cloudpickle.dumps(w))) == xs
+    assert isinstance(w, Opaque) and unwrapped(cloudpickle.loads(cloudpickle.dumps(w))) == xs
     assert _untracked(xs[:3]) == xs[:3]   # short lists keep their edges
