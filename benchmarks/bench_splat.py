@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
-    ap.add_argument("--jacobian", default="render,image", help="splat.track_jacobian values to time tracking with")
+    ap.add_argument("--jacobian", default="render,image", help="splat.track.jacobian values to time tracking with")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)

@@ -13,7 +13,10 @@ monodepth:
 # The ReefMapGS loop, kept small for a demo of a few minutes on 2 cores (the defaults in
 # configs/default.yaml are the full recipe).
 splat:
-  map_iterations_per_frame: 5
-  map_min_iterations: 60
-  final_iterations_per_frame: 2
-  max_gaussians: 150000
+  map:
+    iterations_per_frame: 5
+    min_iterations: 60
+  final:
+    iterations_per_frame: 2
+  densify:
+    max_gaussians: 150000

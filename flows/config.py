@@ -127,3 +127,81 @@ def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str,
 
 def dump_config(cfg: ReefMapConfig) -> str:
     return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
+# -- configs/default.yaml is generated from the sections: every default is defined once, in its section
+DEFAULTS_HEADER = """\
+# ReefMapGS run configuration: every knob, with its meaning and unit.
+# One section per stage. Unknown keys and bad values are errors that name the key.
+# Override any value from the command line: reefmap run ... --set section.key=value
+# (a nested key too: --set splat.track.iterations=50).
+# Generated from the config sections (their defaults and comments) by `python -m flows.config`:
+# edit the sections in the code, not this file; a test checks the two agree.
+"""
+
+
+def _field_comments(cls: type) -> dict[str, str]:
+    """field name -> the trailing comment of its line in the class body (tokenised: a '#' inside
+    a string is not a comment)."""
+    import inspect
+    import io
+    import tokenize
+
+    src = inspect.getsource(cls)
+    out: dict[str, str] = {}
+    pending: str | None = None
+    for tok in tokenize.generate_tokens(io.StringIO(src).readline):
+        if tok.type == tokenize.NAME and tok.start[1] == 4 and tok.string in cls.model_fields:
+            pending = tok.string
+        elif tok.type == tokenize.COMMENT and pending is not None:
+            out[pending] = tok.string.lstrip("#").strip()
+            pending = None
+        elif tok.type == tokenize.NEWLINE:
+            pending = None
+    return out
+
+
+def _yaml_value(section: type, name: str) -> str:
+    import json
+
+    f = section.model_fields[name]
+    if f.default_factory is not None:   # the machine's cores (Cores): null means that
+        return "null"
+    v = f.default.model_dump(mode="json") if isinstance(f.default, Section) else f.default
+    return json.dumps(list(v) if isinstance(v, tuple) else v, ensure_ascii=False)
+
+
+def _doc(section: type) -> str:
+    """The first paragraph of a section's docstring, on one line."""
+    return " ".join((section.__doc__ or "").strip().split("\n\n")[0].split())
+
+
+def _section_yaml(section: type, indent: int) -> list[str]:
+    comments = _field_comments(section)
+    pad = " " * indent
+    lines = []
+    for name, f in section.model_fields.items():
+        sub = f.annotation if isinstance(f.annotation, type) and issubclass(f.annotation, Section) else None
+        if sub is not None:
+            doc = _doc(sub)
+            lines.append(f"{pad}{name}:".ljust(indent + 26) + (f"# {doc}" if doc else "").rstrip())
+            lines.extend(_section_yaml(sub, indent + 2))
+            continue
+        head = f"{pad}{name}: {_yaml_value(section, name)}"
+        c = comments.get(name)
+        lines.append((head.ljust(indent + 26) + f"  # {c}") if c else head)
+    return lines
+
+
+def defaults_yaml() -> str:
+    """configs/default.yaml: every section, field, default and comment of :class:`ReefMapConfig`."""
+    out = [DEFAULTS_HEADER]
+    for name, f in ReefMapConfig.model_fields.items():
+        out.append(f"{name}:".ljust(26) + f"# {_doc(f.annotation)}")
+        out.extend(_section_yaml(f.annotation, 2))
+        out.append("")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":   # python -m flows.config > configs/default.yaml
+    print(defaults_yaml(), end="")

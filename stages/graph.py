@@ -78,7 +78,7 @@ class GraphSection(Section):
     on_no_tag: Literal["error", "odometry"] = "error"  # no detection: fail | world := odom frame with a warning
     max_iterations: int = Field(100, ge=1)             # LM iterations
     relative_error_tol: float = Field(1e-7, gt=0)      # LM relative error decrease to stop
-    outlier_chi2: float = Field(CHI2_6_999, gt=0)      # tag factor counted rejected above this Mahalanobis²
+    outlier_chi2: float = Field(CHI2_6_999, gt=0)      # tag factor counted rejected above this Mahalanobis² (χ²(6) 99.9 %)
     depth_factors: bool = False                        # beyond the paper: absolute depth on every pose
     depth_sigma_m: float = Field(0.02, gt=0)           # [m] std of a depth factor
     gravity_factors: bool = False                      # beyond the paper: roll/pitch from gravity on every pose

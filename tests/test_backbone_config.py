@@ -15,12 +15,41 @@ from survey_factory import make_survey
 
 
 def test_default_yaml_matches_section_defaults():
-    data = yaml.safe_load((ROOT / "configs" / "default.yaml").read_text())
+    """configs/default.yaml is generated from the sections (each default defined once, in its section):
+    the committed file is exactly what `python -m flows.config` writes, and it loads to the defaults."""
+    from flows.config import defaults_yaml
+
+    text = (ROOT / "configs" / "default.yaml").read_text()
+    assert text == defaults_yaml(), "configs/default.yaml is stale: python -m flows.config > configs/default.yaml"
+    data = yaml.safe_load(text)
     assert ReefMapConfig.model_validate(data).model_dump() == ReefMapConfig().model_dump()
     # every knob is in the file: same keys as the model
     assert set(data) == set(ReefMapConfig().model_dump())
     for sec, fields in ReefMapConfig().model_dump().items():
         assert set(data[sec]) == set(fields), sec
+        for sub, v in fields.items():   # nested sections (splat.track, ...) in full too
+            if isinstance(v, dict):
+                assert set(data[sec][sub]) == set(v), f"{sec}.{sub}"
+
+
+def test_an_old_flat_splat_key_names_its_new_place(tmp_path):
+    """The splat section is nested (splat.track, splat.map, ...): a config file or --set that still names a
+    flat key stops with an error naming the new key, never a silent ignore."""
+    from stages.splat.config import RENAMED
+
+    with pytest.raises(ConfigError, match=r"splat\.track_iterations is now splat\.track\.iterations"):
+        load_config(None, ["splat.track_iterations=5"])
+    old = tmp_path / "old.yaml"
+    old.write_text("splat:\n  map_iterations_per_frame: 5\n  sigma_3dgs: fixed\n")
+    with pytest.raises(ConfigError, match=r"splat\.map_iterations_per_frame is now splat\.map\.iterations_per_frame.*"
+                                          r"splat\.sigma_3dgs is now splat\.factors\.sigma") as e:
+        load_config(old)
+    assert str(old) in str(e.value)
+    cfg = load_config(None, ["splat.track.iterations=5", "splat.factors.sigma=fixed"])
+    assert (cfg.splat.track.iterations, cfg.splat.factors.sigma) == (5, "fixed")
+    for flat, new in RENAMED.items():   # every old key has a place that exists
+        sub, name = new.split(".")
+        assert name in type(getattr(cfg.splat, sub)).model_fields, (flat, new)
 
 
 def test_demo_and_template_configs_load():

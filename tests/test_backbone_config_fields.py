@@ -79,11 +79,23 @@ def test_the_loop_s_factor_and_tracking_knobs_do_not_key_the_seed():
 
     base = SplatSection()
     k = splat_seed.key(base, {})
-    for change in ({"reopt": False}, {"sigma_3dgs": "fixed"}, {"sigma_3dgs_m": 0.05}, {"reopt_sigma": "initial"},
-                   {"map_poses": "refined"}, {"track_min_coverage": 0.5}, {"final_iterations_per_frame": 1},
-                   {"reopt_odom_scale": False}, {"odom_scale_sigma": 0.01}, {"odom_scale_range": 0.1},
-                   {"odom_scale_min_chi2": 0.0}):
-        assert splat_seed.key(base.model_copy(update=change), {}) == k, change
-    for change in ({"schedule": "batch"}, {"init": "sfm"}, {"poses": "reference"}, {"voxel_m": 0.03}, {"seed": 1},
-                   {"max_gaussians": 5000}, {"map_min_iterations": 50}, {"lr_means": 1e-4}):
-        assert splat_seed.key(base.model_copy(update=change), {}) != k, change
+
+    def changed(key: str, value) -> SplatSection:   # "track.min_coverage" -> a section with that one change
+        data = base.model_dump()
+        *path, last = key.split(".")
+        node = data
+        for p in path:
+            node = node[p]
+        node[last] = value
+        return SplatSection.model_validate(data)
+
+    for key, v in (("reopt", False), ("factors.sigma", "fixed"), ("factors.sigma_m", 0.05),
+                   ("resolve.sigma", "initial"), ("resolve.map_poses", "refined"), ("track.min_coverage", 0.5),
+                   ("final.iterations_per_frame", 1), ("resolve.odom_scale", False),
+                   ("resolve.odom_scale_sigma", 0.01), ("resolve.odom_scale_range", 0.1),
+                   ("resolve.odom_scale_min_chi2", 0.0)):
+        assert splat_seed.key(changed(key, v), {}) == k, key
+    for key, v in (("schedule", "batch"), ("init", "sfm"), ("poses", "reference"), ("grow.voxel_m", 0.03),
+                   ("seed", 1), ("densify.max_gaussians", 5000), ("map.min_iterations", 50),
+                   ("map.lr_means", 1e-4)):
+        assert splat_seed.key(changed(key, v), {}) != k, key

@@ -20,8 +20,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # many thin rings on the tiny survey (its frames lie millimetres apart), few steps
 SETS = ["graph.on_no_tag=odometry", "run.progress=log", "monodepth.input_width=56", "monodepth.max_epochs=2",
         "rings.ring_width_m=0.0005", "rings.min_ring_frames=1", "rings.seed_min_frames=2", "rings.heldout_every=4",
-        "splat.map_min_iterations=15", "splat.map_iterations_per_frame=2", "splat.final_iterations_per_frame=2",
-        "splat.track_min_pixels=50", "splat.threads=1"]
+        "splat.map.min_iterations=15", "splat.map.iterations_per_frame=2", "splat.final.iterations_per_frame=2",
+        "splat.track.min_pixels=50", "splat.threads=1"]
 
 
 def _cmd(survey: Path, wd: Path, extra: tuple[str, ...] = ()) -> list[str]:
@@ -242,18 +242,12 @@ def test_no_heldout_frames_says_why(tmp_path):
     """heldout_every 0, or a loop too small to hold one out: each says which."""
     import pandas as pd
 
-    from flows.nodes.splat import _no_heldout_reason
-    from storage import formats
-
-    class Rings:
-        def path(self, name):
-            return tmp_path / name
+    from stages.splat.evaluate import no_heldout_reason
 
     rdf = pd.DataFrame({"ring": [0, -1, -1]})
-    formats.write_json(tmp_path / "rings.json", {"rings": [], "heldout_every": 0})
-    assert _no_heldout_reason(Rings(), rdf) == "n/a (no held-out frames: rings.heldout_every is 0)"
-    formats.write_json(tmp_path / "rings.json", {"rings": [], "heldout_every": 4})
-    why = _no_heldout_reason(Rings(), rdf)
+    loop_frames = int((rdf["ring"] >= 0).sum())
+    assert no_heldout_reason(0, loop_frames) == "n/a (no held-out frames: rings.heldout_every is 0)"
+    why = no_heldout_reason(4, loop_frames)
     assert "rings.heldout_every is 4" in why and "1 frame(s)" in why, why
 
 
@@ -264,7 +258,7 @@ def test_held_out_frames_of_earlier_rings_follow_a_re_solve():
     import numpy as np
     import pandas as pd
 
-    from flows.nodes.splat import _heldout_follow, _poses_of, _set_pose
+    from stages.splat.state import heldout_follow, poses_of, set_pose
 
     n = 6
     poses = pd.DataFrame({"index": np.arange(n), "ring": [0, 0, 1, 1, 2, 3],
@@ -273,9 +267,9 @@ def test_held_out_frames_of_earlier_rings_follow_a_re_solve():
                           **{c: np.zeros(n) for c in ("x", "y", "z", "qx", "qy", "qz")}, "qw": np.ones(n)})
     estimate = np.tile(np.eye(4), (n, 1, 1))
     estimate[:, 0, 3] = 1.0 + np.arange(n)                 # every pose of the solve moved in x
-    _set_pose(poses, np.array([4]), estimate[[4]])         # ring 2's frames: set by the ring itself
-    _heldout_follow(poses, estimate, ring=2)
-    x = _poses_of(poses)[:, 0, 3]
+    set_pose(poses, np.array([4]), estimate[[4]])         # ring 2's frames: set by the ring itself
+    heldout_follow(poses, estimate, ring=2)
+    x = poses_of(poses)[:, 0, 3]
     # held-out and reached: rows 0 (ring 0) and 2 (ring 1) follow; 1 and 3 are mapped frames (moved by
     # the ring's mapping, not here), 4 is ring 2's own, 5 is pending
     np.testing.assert_array_equal(x, [1.0, 0.0, 3.0, 0.0, 5.0, 0.0])
@@ -289,7 +283,7 @@ def test_test_time_tracking_recovers_a_held_out_frame_s_pose():
     import pandas as pd
 
     import splat_synth as S
-    from flows.nodes.splat import _UNTRACKED, _heldout_track_params, _tracked_figures, _tracked_row
+    from stages.splat.evaluate import UNTRACKED, heldout_track_params, tracked_figures, tracked_row
     from stages.render import render
     from stages.splat.config import EvaluateRenderSection, SplatSection
     from stages.splat.losses import psnr
@@ -302,42 +296,43 @@ def test_test_time_tracking_recovers_a_held_out_frame_s_pose():
     g = S.gaussians_of(arr)
     T0 = _pose(T, np.array([0.03, -0.025, 0.0, 0.03]), "xyz_yaw")
     on = EvaluateRenderSection()
-    tp = _heldout_track_params(on, SplatSection(track_min_pixels=100), "cpu")
+    tp = heldout_track_params(on, SplatSection(track={"min_pixels": 100}), "cpu")
     with torch.no_grad():
         before = psnr(render(g, f.camera, torch.as_tensor(T0, dtype=torch.float32), torch.zeros(3),
                              backend="cpu").color.clamp(0, 1), f.rgb)
     at_final = {"psnr_db": before, "ssim": 0.5, "lpips": np.nan}
-    row = _tracked_row(g, f, T0, torch.zeros(3), tp, "cpu", None, at_final)
+    row = tracked_row(g, f, T0, torch.zeros(3), tp, "cpu", None, at_final)
     assert row["tracked"] and row["tracked_reason"] == ""
     assert row["psnr_tracked_db"] > before + 10, (row["psnr_tracked_db"], before)
     assert row["tracked_correction_m"] == pytest.approx(np.hypot(0.03, 0.025), rel=0.1)
     # a refinement that renders the whole frame worse than the final pose did leaves the final pose
     better = {"psnr_db": row["psnr_tracked_db"] + 1.0, "ssim": 0.9, "lpips": np.nan}
-    kept = _tracked_row(g, f, T0, torch.zeros(3), tp, "cpu", None, better)
+    kept = tracked_row(g, f, T0, torch.zeros(3), tp, "cpu", None, better)
     assert not kept["tracked"] and "renders the frame worse" in kept["tracked_reason"]
     assert (kept["psnr_tracked_db"], kept["ssim_tracked"], kept["tracked_correction_m"]) == (better["psnr_db"], 0.9, 0.0)
-    ho = pd.DataFrame([{**_UNTRACKED, **row}])
-    figs = _tracked_figures(ho, tp, None, "n/a (no weights)", on)
+    ho = pd.DataFrame([{**UNTRACKED, **row}])
+    figs = tracked_figures(ho, tp, False, "n/a (no weights)", on)
     assert figs["heldout_tracked"] == 1 and figs["psnr_heldout_tracked_db"] == round(row["psnr_tracked_db"], 4)
     assert figs["lpips_heldout_tracked"] == "n/a (no weights)"
     off = EvaluateRenderSection(track_heldout=False)
-    assert _heldout_track_params(off, SplatSection(), "cpu") is None
-    offs = _tracked_figures(ho, None, None, "", off)
+    assert heldout_track_params(off, SplatSection(), "cpu") is None
+    offs = tracked_figures(ho, None, False, "", off)
     assert set(offs) == set(figs), "with it off, every figure of test-time tracking says why"
     assert set(offs.values()) == {"n/a (evaluate_render.track_heldout is off)"}
 
 
 
 def test_the_resolve_weighs_each_prior_by_its_own_covariance(uninterrupted):
-    """The loop's graph re-solve (flows.nodes.splat._resolve) on the tiny survey's artifacts:
+    """The loop's graph re-solve (stages.splat.resolve.resolve_graph, with the graph read by flows.nodes.splat_io.graph_problem) on the tiny survey's artifacts:
     priors 5 cm off in world x and y, with a covariance tight in x and loose in y (as tracking's
     Hessian gives for a view textured along one axis), move the poses in x and not in y; with
-    splat.sigma_3dgs: fixed (the same σ in both) they move in both. A loop state without
+    splat.factors.sigma: fixed (the same σ in both) they move in both. A loop state without
     covariances says what to do. (The tiny survey's frames are too small for tracking to accept
     one, so the loop itself never adds a prior there.)"""
     import numpy as np
 
-    from flows.nodes.splat import _resolve
+    from flows.nodes.splat_io import graph_problem
+    from stages.splat.resolve import resolve_graph
     from stages.graph import GraphSection
     from stages.splat.config import SplatSection
     from storage.errors import StageError
@@ -357,19 +352,19 @@ def test_the_resolve_weighs_each_prior_by_its_own_covariance(uninterrupted):
         R = prior_T[k, :3, :3]
         cov[k, :3, :3] = np.eye(3) * 1e-8
         cov[k, 3:, 3:] = R.T @ np.diag([1e-8, 1.0, 1e-8]) @ R           # world x: 0.1 mm, world y: 1 m
-    T, sig, _, fit = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov,
-                              SplatSection(sigma_3dgs="tracked", reopt_odom_scale=False))
-    assert fit is None
+    problem = graph_problem(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"])()
+    r = resolve_graph(problem, est, idx, prior_T, cov, SplatSection(factors={"sigma": "tracked"}, resolve={"odom_scale": False}))
+    T = r.T_world_cam
+    assert r.scale is None
     d = T[idx, :3, 3] - est[idx, :3, 3]
     np.testing.assert_allclose(d[:, 0], 0.05, atol=1e-3)
     assert np.abs(d[:, 1]).max() < 0.2 * 0.05, d
-    Tf, _, _, _ = _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov[:0],
-                           SplatSection(sigma_3dgs="fixed", sigma_3dgs_m=1e-4, reopt_odom_scale=False))
+    Tf = resolve_graph(problem, est, idx, prior_T, cov[:0],
+                       SplatSection(factors={"sigma": "fixed", "sigma_m": 1e-4}, resolve={"odom_scale": False})).T_world_cam
     df = Tf[idx, :3, 3] - est[idx, :3, 3]
     np.testing.assert_allclose(df[:, :2], 0.05, atol=1e-3)
     with pytest.raises(StageError, match="2 pose priors but 0 covariances"):
-        _resolve(gcfg, m["ingest"], m["ekf"], m["landmark"], m["attitude"], est, idx, prior_T, cov[:0],
-                 SplatSection(sigma_3dgs="tracked"))
+        resolve_graph(problem, est, idx, prior_T, cov[:0], SplatSection(factors={"sigma": "tracked"}))
 
 
 def test_other_render_kernels_recompute_the_loop_and_nothing_before_it(survey, uninterrupted, tmp_path):
@@ -396,7 +391,7 @@ def test_the_numerics_key_names_the_backend_and_the_kernels(monkeypatch):
 
     import stages.render.cpu as cpu_render
     from flows.config import load_config
-    from flows.nodes import splat as nodes
+    from flows.nodes import splat_io as nodes
 
     cfg = load_config(None, []).splat
     cap = torch.backends.cpu.get_cpu_capability()

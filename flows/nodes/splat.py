@@ -15,10 +15,10 @@ and writes what it returns. Artifacts:
   graph re-solved with every 3DGS prior when ``reopt``, else the map's poses; with sigma_pos_m),
   ``trajectory_map.parquet`` + ``.tum`` (the poses the map is built and rendered with: refined where
   tracking was accepted, the graph's elsewhere), ``ate.parquet``.
-  With ``splat.reopt_odom_scale`` each re-solve (a ring's, the final one) also estimates the
+  With ``splat.resolve.odom_scale`` each re-solve (a ring's, the final one) also estimates the
   odometry's horizontal scale: figures ``odom_scale`` (taken), ``odom_scale_minimum``,
   ``odom_scale_chi2`` (its likelihood-ratio statistic against 1), ``odom_scale_solves``; with
-  ``splat.reopt_odom_heading`` also the odometry's heading misalignment (``odom_heading_deg``,
+  ``splat.resolve.odom_heading`` also the odometry's heading misalignment (``odom_heading_deg``,
   ``odom_heading_minimum_deg``, ``odom_heading_chi2``). Both are recomputed from the priors at every
   re-solve, so they need no state of their own.
 
@@ -109,11 +109,8 @@ def _rings_inputs(rings: Manifest) -> tuple[pd.DataFrame, float]:
 
 # -- splat.seed ------------------------------------------------------------------------------
 # What the seed does not read: tracking, the 3DGS pose factors and the re-solve, the final pass. Changing
-# one (a Table II reopt run, splat.sigma_3dgs) reuses the seed; every other splat field keys it.
-SEED_UNREAD = ("reopt", "sigma_3dgs_rot_rad", "sigma_3dgs_m", "sigma_3dgs", "reopt_factor", "reopt_sigma", "map_poses",
-               "final_iterations_per_frame", "reopt_odom_scale", "odom_scale_sigma", "odom_scale_range",
-               "odom_scale_min_chi2", "reopt_odom_heading", "odom_heading_sigma_deg", "odom_heading_range_deg",
-               *(f for f in SplatSection.model_fields if f.startswith("track_")))
+# one (a Table II reopt run, splat.factors.sigma) reuses the seed; every other splat field keys it.
+SEED_UNREAD = ("reopt", "track", "factors", "resolve", "final")
 SEED_FIELDS = tuple(f for f in SplatSection.model_fields if f not in SEED_UNREAD)
 
 
@@ -184,7 +181,7 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
     rdf, extent = _rings_inputs(rings)
     st = io.read_state(last, ucfg, cfg.seed)
     frames = io.load_frames(rdf, final_rows(st), rectify, monodepth, features)
-    with Progress(max(cfg.final_iterations_per_frame * len(frames), 1), "splat final pass", unit="steps") as prog:
+    with Progress(max(cfg.final.iterations_per_frame * len(frames), 1), "splat final pass", unit="steps") as prog:
         res = final_pass(st, frames, cfg, extent, io.graph_problem(graph_cfg, ingest, ekf, landmark, attitude),
                          ucfg, progress=_progress_fn(prog))
     io.write_map(out, res.state.gmap, res.step, res.state.beta)

@@ -12,7 +12,7 @@ exponentials are the same matrix exponential of the same hat,
 ``xi = −[phi, rho]``: the components swap and change sign. A covariance of delta maps to
 the graph's order by the same permutation (the sign does not change a covariance).
 A refined pose enters the graph as a PriorFactorPose3 on X(i) (paper Eq. 1-2) with the
-fixed Σ_3DGS given in the graph's order [σ_rot ×3, σ_trans ×3], or (``splat.sigma_3dgs:
+fixed Σ_3DGS given in the graph's order [σ_rot ×3, σ_trans ×3], or (``splat.factors.sigma:
 tracked``, beyond the paper) with a full covariance from what tracking measured:
 :func:`tracked_prior_covariances`.
 

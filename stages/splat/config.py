@@ -25,6 +25,127 @@ class RingsSection(Section):
     keyframe_every: int = Field(1, ge=1)           # only every k-th frame (by stamp) enters the loop; the others keep the graph's (re-solved) pose (keyframes, as SLAM systems select them)
 
 
+class GrowSection(Section):
+    """Gaussians made from metric depth: the seed's, and each ring's where the map is empty (3DGS init:
+    kNN scale, low opacity)."""
+
+    seed_pixel_stride: int = Field(4, ge=1)    # [px] the seed back-projects every k-th pixel of a depth map
+    pixel_stride: int = Field(4, ge=1)         # [px] a ring's candidate pixel grid where the map is empty
+    alpha: float = Field(0.5, gt=0, lt=1)      # a ring adds Gaussians at pixels whose rendered alpha is below this
+    voxel_m: float = Field(0.02, gt=0)         # [m] voxel-downsampling of the back-projected points
+    opacity: float = Field(0.1, gt=0, lt=1)    # initial opacity (3DGS: 0.1)
+    knn: int = Field(3, ge=1)                  # neighbours for the initial scale (3DGS distCUDA2: 3)
+
+
+class TrackSection(Section):
+    """Photometric alignment of each new frame against the map (stages/splat/track.py)."""
+
+    optimizer: Literal["gauss_newton", "adam"] = "gauss_newton"  # LM direct alignment | MonoGS' Adam
+    dof: Literal["xy_yaw", "xyz_yaw", "se3"] = "xy_yaw"  # refined directions (gauss_newton): xy_yaw = x y + yaw (z from the pressure sensor too) | xyz_yaw = x y z + yaw (roll/pitch from gravity) | se3 = all six
+    iterations: int = Field(100, ge=1)         # at most this many steps per frame and resolution level (MonoGS: 100)
+    lr_rot: float = Field(3e-3, gt=0)          # [rad] adam: lr of the rotation part (MonoGS: 0.003)
+    lr_trans: float = Field(1e-3, gt=0)        # [m] adam: lr of the translation part (MonoGS: 0.001)
+    min_alpha: float = Field(0.95, gt=0, lt=1)  # pixels whose rendered alpha is below this are ignored
+    min_pixels: int = Field(500, ge=1)         # fewer opaque pixels than this: no refinement (rejected)
+    min_coverage: float = Field(0.25, ge=0, le=1)  # the map covers less of the frame than this fraction: rejected (with factors.sigma tracked, against 0.5 fixed, loop ATE vs truth: tektite 0.0783 vs 0.0869 m, demo 0.0230 vs 0.0273, demo-hard 0.0635 vs 0.0592; with fixed σ's 0.25 lets through wrong corrections: tektite 0.1705 vs 0.1569 m)
+    downscale: int = Field(2, ge=1, le=8)      # coarsest level (gauss_newton: then halved to full resolution; adam: the only one)
+    converged: float = Field(1e-4, gt=0)       # stop when a step moves the pose by less than this [m, rad] (MonoGS)
+    max_step_m: float = Field(0.5, gt=0)       # [m] a correction larger than this is implausible: rejected
+    max_step_deg: float = Field(10.0, gt=0)    # [deg] a correction larger than this is implausible: rejected
+    gate_sigmas: float = Field(3.0, ge=0)      # a correction beyond this many graph σ_pos of the frame is rejected (innovation gate); 0 = off
+    jacobian: Literal["render", "image"] = "render"  # gauss_newton: render (forward differences of renders, n + 1 renders per linearisation) | image (image gradient x the rendered depth's pixel flow, no extra render: tektite ring 10 tracked in 30 s instead of 62 s, ending 5 mm farther from the truth)
+    abort_factor: float = Field(1.5, ge=0)     # gauss_newton: abandon (reject) a solve once its correction passes this × the largest one that can be accepted (max step, gate); 0 = off, else >= 1 (tektite ring 10: tracking 320 -> 189 s, no frame's outcome changed; 1.2 lost one accepted frame)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if 0 < self.abort_factor < 1:
+            raise ValueError(f"abort_factor {self.abort_factor:g} would abandon solves that can still be "
+                             "accepted; use 0 (off) or a factor >= 1 (e.g. 2)")
+        if self.jacobian != "render" and self.optimizer != "gauss_newton":
+            raise ValueError(f"jacobian={self.jacobian} is gauss_newton's linearisation (adam takes the "
+                             "renderer's gradient); use splat.track.optimizer=gauss_newton or splat.track.jacobian=render")
+        return self
+
+
+class MapSection(Section):
+    """Mapping: 3DGS's loss (paper Eq. 3) and learning rates, and how many steps a ring gets."""
+
+    iterations_per_frame: int = Field(10, ge=1)   # mapping steps per new frame of a ring
+    min_iterations: int = Field(100, ge=1)        # at least this many mapping steps per ring
+    new_ring_share: float = Field(0.5, ge=0, le=1)  # share of a ring's mapping steps on that ring's own frames; the rest sample every ring evenly
+    lr_means: float = Field(1.6e-4, gt=0)         # × scene extent [m] (3DGS position_lr_init × spatial_lr_scale)
+    lr_log_scales: float = Field(5e-3, gt=0)      # 3DGS scaling_lr
+    lr_opacity: float = Field(5e-2, gt=0)         # 3DGS opacity_lr (0.05; gsplat 5e-2)
+    lr_colors: float = Field(2.5e-3, gt=0)        # 3DGS feature_lr on the SH DC coefficients
+    lambda_ssim: float = Field(0.2, ge=0, le=1)   # λ1 of paper Eq. 3 (3DGS lambda_dssim = 0.2)
+    lambda_depth_tv: float = Field(0.1, ge=0)     # λ2 of paper Eq. 3, edge-aware depth smoothness (Godard et al. 2017: 0.1)
+
+
+class DensifySection(Section):
+    """3DGS adaptive density control during mapping: clone, split, prune, opacity reset."""
+
+    every: int = Field(100, ge=1)                 # clone / split / prune every k mapping steps (3DGS densification_interval)
+    grad: float = Field(2e-4, gt=0)               # NDC gradient threshold (3DGS densify_grad_threshold)
+    percent_dense: float = Field(0.01, gt=0)      # × extent: clone below, split above this scale (3DGS percent_dense)
+    prune_opacity: float = Field(0.005, gt=0)     # prune below this opacity (3DGS min_opacity 0.005)
+    prune_screen_frac: float = Field(0.15, gt=0)  # prune Gaussians larger than this fraction of the image (gsplat prune_scale2d)
+    opacity_reset_every: int = Field(3000, ge=1)  # reset opacities to 0.01 every k mapping steps (3DGS opacity_reset_interval)
+    opacity_reset_min_visits: float = Field(10.0, ge=0)  # ...but only if each mapped frame is still sampled this often after it (3DGS: 10-30; stages/splat/mapping.py)
+    max_gaussians: int = Field(2_000_000, ge=1000)  # clone / split stop at this many (growth from depth does not); reached, new rings cannot densify (tektite ring 3 at a 400k cap: coverage 0.34, L1 0.232; uncapped 0.95, 0.069)
+
+
+class FinalSection(Section):
+    """The final pass over every mapped frame (the splat stage)."""
+
+    iterations_per_frame: int = Field(3, ge=0)    # steps per mapped frame over all frames
+
+
+class FactorsSection(Section):
+    """The 3DGS pose factors handed to the graph (paper Eq. 1-2)."""
+
+    sigma_rot_rad: float = Field(0.01, gt=0)      # [rad] Σ_3DGS rotation std of a refined-pose prior
+    sigma_m: float = Field(0.02, gt=0)            # [m] Σ_3DGS translation std of a refined-pose prior (loop ATE at 0.01 / 0.02 / 0.05: tektite 0.161 / 0.169 / 0.192 m, demo 0.0285 / 0.0273 / 0.0255 m)
+    sigma: Literal["fixed", "tracked"] = "tracked"  # fixed = the σ's above for every prior (paper Eq. 1-2) | tracked = each prior's own covariance from tracking's Gauss-Newton Hessian, scaled so a ring's median frame has the σ's above (gauss_newton only; stages/splat/bridge.py)
+
+
+class ResolveSection(Section):
+    """When and how the loop re-solves the graph with the 3DGS pose factors (paper Sec. III-C)."""
+
+    factor: float = Field(2.0, gt=0)              # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
+    sigma: Literal["current", "initial"] = "current"  # the σ_pos the rule compares: current = the latest solve's marginals (the priors shrink the seed's) | initial = the graph's before the loop (tektite: 0.1702 vs 0.1569 m)
+    map_poses: Literal["refined", "graph"] = "graph"  # after a re-solve, map a ring at: graph = the re-solved graph's poses, every ring's frames moved with them (demo-hard: loop ATE 0.1274 vs 0.1327 m, held-out PSNR 27.51 vs 26.71 dB) | refined = its tracked poses
+    odom_scale: bool = True                       # each re-solve also estimates the odometry's horizontal scale (a DVL's scale-factor / sound-speed error; stages/splat/odom_scale.py)
+    odom_scale_sigma: float = Field(0.02, gt=0)   # [fraction] prior std of that scale about 1 (DVL datasheet ±0.4 % + a sound-speed error up to ~3 %)
+    odom_scale_range: float = Field(0.06, gt=0, lt=0.5)  # [fraction] the scale is searched in [1 − r, 1 + r]
+    odom_scale_min_chi2: float = Field(3.84, ge=0)  # take the scale only if the likelihood-ratio statistic 2 (f(1) − f(s)) reaches this (χ²₁: 3.84 = 95 %)
+    odom_heading: bool = True                     # with the scale: also the odometry's heading misalignment (a DVL's yaw mount error: Kinsey & Whitcomb 2007), taken by the same test
+    odom_heading_sigma_deg: float = Field(2.0, gt=0)   # [deg] prior std of that misalignment about 0 (uncalibrated DVL mounts: 0.5-2 deg)
+    odom_heading_range_deg: float = Field(5.0, gt=0, lt=45)  # [deg] searched in [−r, r]
+
+
+# the flat keys of the splat section before it was nested -> their place now: an old config file or
+# --set that names one gets an error naming the new key (never a silent ignore)
+RENAMED = {
+    "init_pixel_stride": "grow.seed_pixel_stride", "voxel_m": "grow.voxel_m", "init_opacity": "grow.opacity",
+    "knn": "grow.knn", "densify_alpha": "grow.alpha", "densify_pixel_stride": "grow.pixel_stride",
+    **{f"track_{k}": f"track.{k}" for k in TrackSection.model_fields},
+    "map_iterations_per_frame": "map.iterations_per_frame", "map_min_iterations": "map.min_iterations",
+    "map_new_ring_share": "map.new_ring_share",
+    **{k: f"map.{k}" for k in ("lr_means", "lr_log_scales", "lr_opacity", "lr_colors", "lambda_ssim",
+                               "lambda_depth_tv")},
+    "densify_every": "densify.every", "densify_grad": "densify.grad",
+    **{k: f"densify.{k}" for k in ("percent_dense", "prune_opacity", "prune_screen_frac", "opacity_reset_every",
+                                   "opacity_reset_min_visits", "max_gaussians")},
+    "final_iterations_per_frame": "final.iterations_per_frame",
+    "sigma_3dgs_rot_rad": "factors.sigma_rot_rad", "sigma_3dgs_m": "factors.sigma_m", "sigma_3dgs": "factors.sigma",
+    "reopt_factor": "resolve.factor", "reopt_sigma": "resolve.sigma", "map_poses": "resolve.map_poses",
+    "reopt_odom_scale": "resolve.odom_scale", "odom_scale_sigma": "resolve.odom_scale_sigma",
+    "odom_scale_range": "resolve.odom_scale_range", "odom_scale_min_chi2": "resolve.odom_scale_min_chi2",
+    "reopt_odom_heading": "resolve.odom_heading", "odom_heading_sigma_deg": "resolve.odom_heading_sigma_deg",
+    "odom_heading_range_deg": "resolve.odom_heading_range_deg",
+}
+
+
 class SplatSection(Section):
     """Incremental 3DGS with pose refinement and 3DGS pose factors (paper Sec. III-C)."""
 
@@ -40,80 +161,30 @@ class SplatSection(Section):
     seed: int = 0                                            # RNG seed of frame sampling and initialisation
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)  # render background colour (linear 0..1)
 
-    # -- initialisation from metric depth (3DGS init: kNN scale, low opacity)
-    init_pixel_stride: int = Field(4, ge=1)        # [px] back-project every k-th pixel of a depth map
-    voxel_m: float = Field(0.02, gt=0)             # [m] voxel-downsampling of the back-projected points
-    init_opacity: float = Field(0.1, gt=0, lt=1)   # initial opacity (3DGS: 0.1)
-    knn: int = Field(3, ge=1)                      # neighbours for the initial scale (3DGS distCUDA2: 3)
-    max_gaussians: int = Field(2_000_000, ge=1000)  # clone / split stop at this many (growth from depth does not); reached, new rings cannot densify (tektite ring 3 at a 400k cap: coverage 0.34, L1 0.232; uncapped 0.95, 0.069)
+    # -- the loop's parts, each its own section
+    grow: GrowSection = GrowSection()
+    track: TrackSection = TrackSection()
+    map: MapSection = MapSection()
+    densify: DensifySection = DensifySection()
+    final: FinalSection = FinalSection()
+    factors: FactorsSection = FactorsSection()
+    resolve: ResolveSection = ResolveSection()
 
-    # -- tracking: photometric alignment of each new frame against the map (stages/splat/track.py)
-    track_optimizer: Literal["gauss_newton", "adam"] = "gauss_newton"  # LM direct alignment | MonoGS' Adam
-    track_dof: Literal["xy_yaw", "xyz_yaw", "se3"] = "xy_yaw"  # refined directions (gauss_newton): x y + yaw (z from the pressure sensor too) | x y z + yaw (roll/pitch from gravity) | all six
-    track_iterations: int = Field(100, ge=1)       # at most this many steps per frame and resolution level (MonoGS: 100)
-    track_lr_rot: float = Field(3e-3, gt=0)        # [rad] adam: lr of the rotation part (MonoGS: 0.003)
-    track_lr_trans: float = Field(1e-3, gt=0)      # [m] adam: lr of the translation part (MonoGS: 0.001)
-    track_min_alpha: float = Field(0.95, gt=0, lt=1)  # pixels whose rendered alpha is below this are ignored
-    track_min_pixels: int = Field(500, ge=1)       # fewer opaque pixels than this: no refinement (rejected)
-    track_min_coverage: float = Field(0.25, ge=0, le=1)  # the map covers less of the frame than this fraction: rejected (with sigma_3dgs tracked, against 0.5 fixed, loop ATE vs truth: tektite 0.0783 vs 0.0869 m, demo 0.0230 vs 0.0273, demo-hard 0.0635 vs 0.0592; with fixed σ's 0.25 lets through wrong corrections: tektite 0.1705 vs 0.1569 m)
-    track_downscale: int = Field(2, ge=1, le=8)    # coarsest level (gauss_newton: then halved to full resolution; adam: the only one)
-    track_converged: float = Field(1e-4, gt=0)     # stop when a step moves the pose by less than this [m, rad] (MonoGS)
-    track_max_step_m: float = Field(0.5, gt=0)     # [m] a correction larger than this is implausible: rejected
-    track_max_step_deg: float = Field(10.0, gt=0)  # [deg] a correction larger than this is implausible: rejected
-    track_gate_sigmas: float = Field(3.0, ge=0)    # a correction beyond this many graph σ_pos of the frame is rejected (innovation gate); 0 = off
-    track_jacobian: Literal["render", "image"] = "render"  # gauss_newton: render (forward differences of renders, n + 1 renders per linearisation) | image (image gradient x the rendered depth's pixel flow, no extra render: tektite ring 10 tracked in 30 s instead of 62 s, ending 5 mm farther from the truth)
-    track_abort_factor: float = Field(1.5, ge=0)   # gauss_newton: abandon (reject) a solve once its correction passes this × the largest one that can be accepted (max step, gate); 0 = off, else >= 1 (tektite ring 10: tracking 320 -> 189 s, no frame's outcome changed; 1.2 lost one accepted frame)
-
-    # -- densification from depth where the map is empty
-    densify_alpha: float = Field(0.5, gt=0, lt=1)  # add Gaussians at pixels whose rendered alpha is below this
-    densify_pixel_stride: int = Field(4, ge=1)     # [px] candidate pixel grid
-
-    # -- mapping (3DGS learning rates and adaptive density control)
-    map_iterations_per_frame: int = Field(10, ge=1)   # mapping steps per new frame of a ring
-    map_min_iterations: int = Field(100, ge=1)        # at least this many mapping steps per ring
-    map_new_ring_share: float = Field(0.5, ge=0, le=1)  # share of a ring's mapping steps on that ring's own frames; the rest sample every ring evenly
-    final_iterations_per_frame: int = Field(3, ge=0)  # splat.final: steps per mapped frame over all frames
-    lr_means: float = Field(1.6e-4, gt=0)         # × scene extent [m] (3DGS position_lr_init × spatial_lr_scale)
-    lr_log_scales: float = Field(5e-3, gt=0)      # 3DGS scaling_lr
-    lr_opacity: float = Field(5e-2, gt=0)         # 3DGS opacity_lr (0.05; gsplat 5e-2)
-    lr_colors: float = Field(2.5e-3, gt=0)        # 3DGS feature_lr on the SH DC coefficients
-    lambda_ssim: float = Field(0.2, ge=0, le=1)   # λ1 of paper Eq. 3 (3DGS lambda_dssim = 0.2)
-    lambda_depth_tv: float = Field(0.1, ge=0)     # λ2 of paper Eq. 3, edge-aware depth smoothness (Godard et al. 2017: 0.1)
-    densify_every: int = Field(100, ge=1)         # clone / split / prune every k mapping steps (3DGS densification_interval)
-    densify_grad: float = Field(2e-4, gt=0)       # NDC gradient threshold (3DGS densify_grad_threshold)
-    percent_dense: float = Field(0.01, gt=0)      # × extent: clone below, split above this scale (3DGS percent_dense)
-    prune_opacity: float = Field(0.005, gt=0)     # prune below this opacity (3DGS min_opacity 0.005)
-    prune_screen_frac: float = Field(0.15, gt=0)  # prune Gaussians larger than this fraction of the image (gsplat prune_scale2d)
-    opacity_reset_every: int = Field(3000, ge=1)  # reset opacities to 0.01 every k mapping steps (3DGS opacity_reset_interval)
-    opacity_reset_min_visits: float = Field(10.0, ge=0)  # ...but only if each mapped frame is still sampled this often after it (3DGS: 10-30; stages/splat/mapping.py)
-
-    # -- 3DGS pose factors and the re-solve rule (paper Eq. 1-2, Sec. III-C)
-    sigma_3dgs_rot_rad: float = Field(0.01, gt=0)  # [rad] Σ_3DGS rotation std of a refined-pose prior
-    sigma_3dgs_m: float = Field(0.02, gt=0)        # [m] Σ_3DGS translation std of a refined-pose prior
-    sigma_3dgs: Literal["fixed", "tracked"] = "tracked"  # fixed = the σ's above for every prior (paper Eq. 1-2) | tracked = each prior's own covariance from tracking's Gauss-Newton Hessian, scaled so a ring's median frame has the σ's above (gauss_newton only; stages/splat/bridge.py)
-    reopt_factor: float = Field(2.0, gt=0)         # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
-    reopt_sigma: Literal["current", "initial"] = "current"  # the σ_pos the rule compares: current = the latest solve's marginals (the priors shrink the seed's) | initial = the graph's before the loop
-    reopt_odom_scale: bool = True                  # each re-solve also estimates the odometry's horizontal scale (a DVL's scale-factor / sound-speed error; stages/splat/odom_scale.py)
-    odom_scale_sigma: float = Field(0.02, gt=0)    # [fraction] prior std of that scale about 1 (DVL datasheet ±0.4 % + a sound-speed error up to ~3 %)
-    odom_scale_range: float = Field(0.06, gt=0, lt=0.5)  # [fraction] the scale is searched in [1 − r, 1 + r]
-    odom_scale_min_chi2: float = Field(3.84, ge=0)  # take the scale only if the likelihood-ratio statistic 2 (f(1) − f(s)) reaches this (χ²₁: 3.84 = 95 %)
-    reopt_odom_heading: bool = True                # with the scale: also the odometry's heading misalignment (a DVL's yaw mount error: Kinsey & Whitcomb 2007), taken by the same test
-    odom_heading_sigma_deg: float = Field(2.0, gt=0)   # [deg] prior std of that misalignment about 0 (uncalibrated DVL mounts: 0.5-2 deg)
-    odom_heading_range_deg: float = Field(5.0, gt=0, lt=45)  # [deg] searched in [−r, r]
-    map_poses: Literal["refined", "graph"] = "graph"  # after a re-solve, map a ring at: graph = the re-solved graph's poses, every ring's frames moved with them (demo-hard: loop ATE 0.1274 vs 0.1327 m, held-out PSNR 27.51 vs 26.71 dB) | refined = its tracked poses
-
+    @model_validator(mode="before")
+    @classmethod
+    def _renamed(cls, data):
+        if isinstance(data, dict):
+            old = [k for k in data if k in RENAMED]
+            if old:
+                raise ValueError("; ".join(f"splat.{k} is now splat.{RENAMED[k]}" for k in old)
+                                 + " (the splat section is nested: see configs/default.yaml)")
+        return data
 
     @model_validator(mode="after")
     def _check(self):
-        if 0 < self.track_abort_factor < 1:
-            raise ValueError(f"track_abort_factor {self.track_abort_factor:g} would abandon solves that can still be "
-                             "accepted; use 0 (off) or a factor >= 1 (e.g. 2)")
-        if self.sigma_3dgs == "tracked" and self.track_optimizer != "gauss_newton":
-            raise ValueError("sigma_3dgs=tracked (the default) needs track_optimizer=gauss_newton (the covariance "
-                             "is its Hessian; adam has none); set splat.sigma_3dgs=fixed with adam")
-        if self.track_jacobian != "render" and self.track_optimizer != "gauss_newton":
-            raise ValueError(f"track_jacobian={self.track_jacobian} is gauss_newton's linearisation (adam takes the "
-                             "renderer's gradient); use track_optimizer=gauss_newton or track_jacobian=render")
+        if self.factors.sigma == "tracked" and self.track.optimizer != "gauss_newton":
+            raise ValueError("factors.sigma=tracked (the default) needs track.optimizer=gauss_newton (the covariance "
+                             "is its Hessian; adam has none); set splat.factors.sigma=fixed with adam")
         return self
 
 

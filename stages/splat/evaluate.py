@@ -42,7 +42,7 @@ def heldout_track_params(cfg: EvaluateRenderSection, track: Optional[SplatSectio
     limits and no innovation gate (the final map, not the graph, is what the frame is held against)."""
     if not cfg.track_heldout or track is None:
         return None
-    return abort_bounds(track_params(track, backend), track.track_abort_factor)
+    return abort_bounds(track_params(track, backend), track.track.abort_factor)
 
 
 @dataclass

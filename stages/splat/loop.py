@@ -29,24 +29,24 @@ logger = logging.getLogger(__name__)
 
 
 def map_params(sp: SplatSection, extent: float, backend: str) -> MapParams:
-    return MapParams(lambda_ssim=sp.lambda_ssim, lambda_depth_tv=sp.lambda_depth_tv, densify_every=sp.densify_every,
-                     densify_grad=sp.densify_grad, percent_dense=sp.percent_dense, prune_opacity=sp.prune_opacity,
-                     prune_screen_frac=sp.prune_screen_frac, opacity_reset_every=sp.opacity_reset_every,
-                     opacity_reset_min_visits=sp.opacity_reset_min_visits, new_ring_share=sp.map_new_ring_share,
-                     max_gaussians=sp.max_gaussians,
+    return MapParams(lambda_ssim=sp.map.lambda_ssim, lambda_depth_tv=sp.map.lambda_depth_tv, densify_every=sp.densify.every,
+                     densify_grad=sp.densify.grad, percent_dense=sp.densify.percent_dense, prune_opacity=sp.densify.prune_opacity,
+                     prune_screen_frac=sp.densify.prune_screen_frac, opacity_reset_every=sp.densify.opacity_reset_every,
+                     opacity_reset_min_visits=sp.densify.opacity_reset_min_visits, new_ring_share=sp.map.new_ring_share,
+                     max_gaussians=sp.densify.max_gaussians,
                      extent=extent, backend=backend)
 
 
 def track_params(sp: SplatSection, backend: str) -> TrackParams:
-    return TrackParams(sp.track_iterations, sp.track_lr_rot, sp.track_lr_trans, sp.track_min_alpha,
-                       sp.track_min_pixels, sp.track_downscale, sp.track_converged, sp.track_max_step_m,
-                       sp.track_max_step_deg, backend, sp.track_optimizer, sp.track_dof, sp.track_min_coverage,
-                       jacobian=sp.track_jacobian)
+    return TrackParams(sp.track.iterations, sp.track.lr_rot, sp.track.lr_trans, sp.track.min_alpha,
+                       sp.track.min_pixels, sp.track.downscale, sp.track.converged, sp.track.max_step_m,
+                       sp.track.max_step_deg, backend, sp.track.optimizer, sp.track.dof, sp.track.min_coverage,
+                       jacobian=sp.track.jacobian)
 
 
 def learning_rates(sp: SplatSection, extent: float) -> LearningRates:
     # 3DGS scales the position lr by the scene extent (spatial_lr_scale = cameras_extent)
-    return LearningRates(sp.lr_means * extent, sp.lr_log_scales, sp.lr_opacity, sp.lr_colors)
+    return LearningRates(sp.map.lr_means * extent, sp.map.lr_log_scales, sp.map.lr_opacity, sp.map.lr_colors)
 
 
 def inv(T: np.ndarray) -> np.ndarray:
@@ -62,18 +62,18 @@ def seed_map(frames: Sequence[Frame], T_world_cam: dict[str, np.ndarray], sp: Sp
     if points is None:
         P, C = [], []
         for f in frames:
-            p, c = f.backproject(T_world_cam[f.name], sp.init_pixel_stride)
+            p, c = f.backproject(T_world_cam[f.name], sp.grow.seed_pixel_stride)
             P.append(p)
             C.append(c)
         pts = np.concatenate(P) if P else np.zeros((0, 3))
         col = np.concatenate(C) if C else np.zeros((0, 3))
     else:
         pts, col = points
-    pts, col = voxel_downsample(pts, col, sp.voxel_m)
-    if len(pts) > sp.max_gaussians:
-        keep = np.random.default_rng(sp.seed).choice(len(pts), sp.max_gaussians, replace=False)
+    pts, col = voxel_downsample(pts, col, sp.grow.voxel_m)
+    if len(pts) > sp.densify.max_gaussians:
+        keep = np.random.default_rng(sp.seed).choice(len(pts), sp.densify.max_gaussians, replace=False)
         pts, col = pts[np.sort(keep)], col[np.sort(keep)]
-    gmap = GaussianMap(init_arrays(pts, col, sp.init_opacity, sp.knn), learning_rates(sp, extent))
+    gmap = GaussianMap(init_arrays(pts, col, sp.grow.opacity, sp.grow.knn), learning_rates(sp, extent))
     n0 = gmap.num
     bg = torch.tensor(sp.background, dtype=torch.float32)
     rng = np.random.default_rng([sp.seed, 0])
@@ -107,7 +107,7 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
 
     ``resolve``: called with the tracking results before the map grows; when it returns poses
     (name -> T_world_cam, the pose graph re-solved with the ring's 3DGS priors), the ring's and
-    the earlier rings' frames are grown and mapped at those poses (``splat.map_poses: graph``),
+    the earlier rings' frames are grown and mapped at those poses (``splat.resolve.map_poses: graph``),
     else at the refined ones."""
     bg = torch.tensor(sp.background, dtype=torch.float32)
     tp = track_params(sp, backend)
@@ -117,10 +117,10 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
     for f in new_frames:
         w = weights.weight(f) if weights is not None and not isinstance(weights, dict) else None
         sig = float(sigma_pos.get(f.name, float("nan"))) if sigma_pos is not None else float("nan")
-        tpf = abort_bounds(tp, sp.track_abort_factor, sig, sp.track_gate_sigmas)
+        tpf = abort_bounds(tp, sp.track.abort_factor, sig, sp.track.gate_sigmas)
         r = track_frame(g, f.camera, inv(T_world_cam_init[f.name]), f.rgb, bg, tpf, weight=w)
         if sigma_pos is not None:
-            r = gate(r, inv(T_world_cam_init[f.name]), sig, sp.track_gate_sigmas)
+            r = gate(r, inv(T_world_cam_init[f.name]), sig, sp.track.gate_sigmas)
         out.tracks[f.name] = r
         out.T_world_cam[f.name] = inv(r.T_cam_world)
         if progress is not None:
@@ -135,13 +135,13 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
     for f in new_frames:
         if f.heldout:
             continue
-        out.added += grow_from_depth(gmap, f, out.T_world_cam[f.name], sp.densify_alpha, sp.densify_pixel_stride,
-                                     sp.voxel_m, sp.init_opacity, sp.knn, bg, backend)
+        out.added += grow_from_depth(gmap, f, out.T_world_cam[f.name], sp.grow.alpha, sp.grow.pixel_stride,
+                                     sp.grow.voxel_m, sp.grow.opacity, sp.grow.knn, bg, backend)
     train_new = [f for f in new_frames if not f.heldout]
     frames = list(mapped_frames) + train_new
     poses = {**{f.name: inv(T_world_cam_mapped[f.name]) for f in mapped_frames},
              **{f.name: inv(out.T_world_cam[f.name]) for f in train_new}}
-    steps = max(sp.map_min_iterations, sp.map_iterations_per_frame * len(train_new))
+    steps = max(sp.map.min_iterations, sp.map.iterations_per_frame * len(train_new))
     rng = np.random.default_rng([sp.seed, ring + 1])
     t2 = time.perf_counter()
     out.step, out.report = optimise(gmap, frames, poses, steps, map_params(sp, extent, backend), rng, step, bg,

@@ -36,7 +36,7 @@ class Resolved:
     T_world_cam: np.ndarray        # [N, 4, 4]
     sigma_pos_m: np.ndarray        # [N] position σ of the marginals
     cov: np.ndarray                # [N, 6, 6] marginal covariances (GTSAM order: rot, trans)
-    scale: Optional[ScaleFit]      # the odometry scale / heading fit (None with splat.reopt_odom_scale off)
+    scale: Optional[ScaleFit]      # the odometry scale / heading fit (None with splat.resolve.odom_scale off)
 
 
 def reopt_enabled(sp: SplatSection) -> bool:
@@ -47,33 +47,33 @@ def reopt_enabled(sp: SplatSection) -> bool:
 
 def resolve_graph(problem: GraphProblem, estimate: np.ndarray, prior_index: np.ndarray, prior_T: np.ndarray,
                   prior_cov: np.ndarray, sp: SplatSection) -> Resolved:
-    """The graph with every 3DGS prior so far (Σ_3DGS, paper Eq. 1-2; with ``splat.sigma_3dgs: tracked``
+    """The graph with every 3DGS prior so far (Σ_3DGS, paper Eq. 1-2; with ``splat.factors.sigma: tracked``
     each its own covariance ``prior_cov`` [P, 6, 6]), warm-started from ``estimate`` [N, 4, 4], solved with
-    marginals. With ``splat.reopt_odom_scale`` the odometry's horizontal scale is estimated first
+    marginals. With ``splat.resolve.odom_scale`` the odometry's horizontal scale is estimated first
     (profile likelihood, :mod:`stages.splat.odom_scale`) and the graph is solved at it."""
     if problem.poses != len(estimate):
         raise StageError(f"splat: the graph has {problem.poses} poses, the loop state {len(estimate)}; the graph "
                          "artifact changed under the loop (recompute from the rings stage)")
-    if sp.sigma_3dgs == "tracked" and len(prior_cov) != len(prior_index):
+    if sp.factors.sigma == "tracked" and len(prior_cov) != len(prior_index):
         raise StageError(f"splat: {len(prior_index)} pose priors but {len(prior_cov)} covariances in the loop "
-                         "state; it was written with splat.sigma_3dgs: fixed (recompute from the rings stage)")
+                         "state; it was written with splat.factors.sigma: fixed (recompute from the rings stage)")
 
     def add_priors(pg) -> None:
-        if sp.sigma_3dgs == "tracked":
+        if sp.factors.sigma == "tracked":
             pg.add_pose_priors(prior_index, prior_T, covariances=prior_cov)
         else:
-            pg.add_pose_priors(prior_index, prior_T, bridge.sigma3dgs(sp.sigma_3dgs_rot_rad, sp.sigma_3dgs_m))
+            pg.add_pose_priors(prior_index, prior_T, bridge.sigma3dgs(sp.factors.sigma_rot_rad, sp.factors.sigma_m))
 
-    sol, fit = solve_scaled(problem.build, problem.T_odom_body, estimate, add_priors, sp.reopt_odom_scale,
-                            sp.odom_scale_sigma, sp.odom_scale_range, sp.odom_scale_min_chi2,
-                            np.radians(sp.odom_heading_sigma_deg) if sp.reopt_odom_heading else 0.0,
-                            np.radians(sp.odom_heading_range_deg))
+    sol, fit = solve_scaled(problem.build, problem.T_odom_body, estimate, add_priors, sp.resolve.odom_scale,
+                            sp.resolve.odom_scale_sigma, sp.resolve.odom_scale_range, sp.resolve.odom_scale_min_chi2,
+                            np.radians(sp.resolve.odom_heading_sigma_deg) if sp.resolve.odom_heading else 0.0,
+                            np.radians(sp.resolve.odom_heading_range_deg))
     if fit is not None:
         logger.info("splat: odometry horizontal scale %.5f (profile minimum %.5f, χ² %.2f against 1, %s; "
                     "%d graph solves)", fit.scale, fit.minimum, fit.chi2,
                     "taken" if fit.scale == fit.minimum else
-                    f"below splat.odom_scale_min_chi2 {sp.odom_scale_min_chi2:g}, kept 1", fit.evaluations)
-        if sp.reopt_odom_heading:
+                    f"below splat.resolve.odom_scale_min_chi2 {sp.resolve.odom_scale_min_chi2:g}, kept 1", fit.evaluations)
+        if sp.resolve.odom_heading:
             logger.info("splat: odometry heading %.3f deg (profile minimum %.3f deg, χ² %.2f against 0)",
                         np.degrees(fit.heading_rad), np.degrees(fit.heading_minimum_rad), fit.heading_chi2)
     return Resolved(sol.T_world_cam, sol.sigma_pos_m, sol.cov, fit)
@@ -82,12 +82,12 @@ def resolve_graph(problem: GraphProblem, estimate: np.ndarray, prior_index: np.n
 def scale_figures(fit: Optional[ScaleFit], sp: SplatSection) -> dict:
     """``odom_scale``: the odometry's horizontal scale of the last re-solve (1 = as the EKF had it)."""
     if fit is None:
-        why = ("splat.reopt_odom_scale is off" if not sp.reopt_odom_scale
+        why = ("splat.resolve.odom_scale is off" if not sp.resolve.odom_scale
                else "no re-solve (reopt off, or no refined pose)")
         return {"odom_scale": f"n/a ({why})"}
     heading = ({"odom_heading_deg": round(float(np.degrees(fit.heading_rad)), 4),
                 "odom_heading_minimum_deg": round(float(np.degrees(fit.heading_minimum_rad)), 4),
-                "odom_heading_chi2": round(fit.heading_chi2, 3)} if sp.reopt_odom_heading
-               else {"odom_heading_deg": "n/a (splat.reopt_odom_heading is off)"})
+                "odom_heading_chi2": round(fit.heading_chi2, 3)} if sp.resolve.odom_heading
+               else {"odom_heading_deg": "n/a (splat.resolve.odom_heading is off)"})
     return {"odom_scale": round(fit.scale, 5), "odom_scale_minimum": round(fit.minimum, 5),
             "odom_scale_chi2": round(fit.chi2, 3), "odom_scale_solves": fit.evaluations, **heading}

@@ -115,12 +115,12 @@ def seed_step(rings_df: pd.DataFrame, frames: list[Frame], graph_cov: np.ndarray
 
 def seed_steps(sp: SplatSection, frames: int) -> int:
     """Mapping steps of a seed over ``frames`` frames (the batch schedule: every usable frame)."""
-    return max(sp.map_min_iterations, sp.map_iterations_per_frame * frames)
+    return max(sp.map.min_iterations, sp.map.iterations_per_frame * frames)
 
 
 def ring_map_steps(sp: SplatSection, new_frames: Sequence[Frame]) -> int:
     """Mapping steps of a ring: per new training frame, at least ``map_min_iterations``."""
-    return max(sp.map_min_iterations, sp.map_iterations_per_frame * sum(not f.heldout for f in new_frames))
+    return max(sp.map.min_iterations, sp.map.iterations_per_frame * sum(not f.heldout for f in new_frames))
 
 
 # -- one ring ---------------------------------------------------------------------------------
@@ -147,7 +147,7 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
     # -- factors: accepted refined poses become Σ_3DGS priors; the re-solve rule (paper Sec. III-C). Run
     # between tracking and mapping, so that with map_poses: graph the ring is mapped at the re-solved poses.
     seed_sigma, frontier_sigma = rule_sigmas(st.sigma_pos, rings_df["sigma_pos_m"].to_numpy(float), ring_of, ring,
-                                             sp.reopt_sigma)
+                                             sp.resolve.sigma)
     solved = {"prior_index": st.prior_index, "prior_T": st.prior_T, "prior_cov": st.prior_cov,
               "estimate": st.estimate, "sigma": st.sigma_pos, "cov": st.cov, "resolves": st.resolves,
               "resolved": False, "scale": None}
@@ -159,16 +159,16 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
         solved["prior_index"] = np.concatenate([st.prior_index, np.array([f.index for f in acc], np.int64)])
         T_acc = np.stack([inv(tracks[f.name].T_cam_world) for f in acc])
         solved["prior_T"] = np.concatenate([st.prior_T, T_acc])
-        if sp.sigma_3dgs == "tracked":
+        if sp.factors.sigma == "tracked":
             solved["prior_cov"] = np.concatenate([st.prior_cov, bridge.tracked_prior_covariances(
-                [tracks[f.name].cov_x for f in acc], sp.track_dof, T_acc[:, :3, :3],
-                sp.sigma_3dgs_rot_rad, sp.sigma_3dgs_m)])
-        if graph is None or not should_resolve(frontier_sigma, seed_sigma, sp.reopt_factor):
+                [tracks[f.name].cov_x for f in acc], sp.track.dof, T_acc[:, :3, :3],
+                sp.factors.sigma_rot_rad, sp.factors.sigma_m)])
+        if graph is None or not should_resolve(frontier_sigma, seed_sigma, sp.resolve.factor):
             return None
         r = resolve_graph(graph(), st.estimate, solved["prior_index"], solved["prior_T"], solved["prior_cov"], sp)
         solved.update(estimate=r.T_world_cam, sigma=r.sigma_pos_m, cov=r.cov, scale=r.scale,
                       resolves=solved["resolves"] + 1, resolved=True)
-        if sp.map_poses != "graph":
+        if sp.resolve.map_poses != "graph":
             return None
         return {f.name: solved["estimate"][f.index] for f in loaded}
 
@@ -182,7 +182,7 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
     if mapped_frames:      # the earlier rings' frames, moved with the re-solve when map_poses is graph
         set_pose(poses, np.array([f.index for f in mapped_frames], np.int64),
                  np.stack([res.T_world_cam_mapped[f.name] for f in mapped_frames]))
-    if solved["resolved"] and sp.map_poses == "graph":
+    if solved["resolved"] and sp.resolve.map_poses == "graph":
         heldout_follow(poses, solved["estimate"], ring)
     prior_sig = _prior_sigmas(solved["prior_index"][len(st.prior_index):], solved["prior_T"][len(st.prior_index):],
                               solved["prior_cov"][len(st.prior_cov):])
@@ -273,7 +273,7 @@ def final_pass(state: RingState, frames: list[Frame], sp: SplatSection, extent: 
     weighting = BetaWeighting(st.beta) if st.beta is not None else None
     bg = torch.tensor(sp.background, dtype=torch.float32)
     step, rep = optimise(st.gmap, frames, {f.name: inv(T_final[f.index]) for f in frames},
-                         sp.final_iterations_per_frame * len(frames), map_params(sp, extent, sp.backend),
+                         sp.final.iterations_per_frame * len(frames), map_params(sp, extent, sp.backend),
                          np.random.default_rng([sp.seed, 10**6]), st.step, bg, weights=weighting, progress=progress)
     estimate, sigma, scale_fit = st.estimate, st.sigma_pos, None
     if reopt_enabled(sp) and len(st.prior_index) and graph is not None:

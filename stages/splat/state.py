@@ -40,7 +40,7 @@ class RingState:
     resolves: int                  # graph re-solves so far
     poses: pd.DataFrame            # per frame: status seed | refined | rejected | pending, the pose the map uses, figures
     beta: Optional[BetaModel] = None
-    # [P, 6, 6] each prior's covariance with splat.sigma_3dgs: tracked; [0, 6, 6] with fixed
+    # [P, 6, 6] each prior's covariance with splat.factors.sigma: tracked; [0, 6, 6] with fixed
     prior_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 6, 6)))
 
     def __post_init__(self):

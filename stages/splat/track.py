@@ -320,7 +320,7 @@ def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: to
         r = replace(r, T_cam_world=np.asarray(T_cam_world0, np.float64), accepted=False,
                     reason=f"abandoned at iteration {its}: correction {r.correction_m:.3f} m / {r.correction_deg:.2f} "
                            f"deg passed the abort limits {p.abort_m:.3f} m / {p.abort_deg:.1f} deg "
-                           f"(track_abort_factor x the largest correction that can be accepted)")
+                           f"(splat.track.abort_factor x the largest correction that can be accepted)")
     return r
 
 
