@@ -28,6 +28,7 @@ from typing import Any, Callable, Iterable
 
 from pydantic import ValidationError
 
+from flows import pipeline
 from storage.config_base import Section, format_validation_error
 from storage.errors import ConfigError
 
@@ -350,14 +351,13 @@ def table2(src: Sources, spec: TablesSpec) -> Table:
                   "psnr_heldout_tracked_db", "ate_m", "ate_truth_m"], rows)
 
 
-# the stages each method of Table III needs (what a user who picks it runs)
-IMAGING = ["ingest", "develop", "rectify"]
+# the stages each method of Table III needs (what a user who picks it runs): its stage and every
+# stage it reads, from the one declaration of the stage graph
 METHODS = {
-    "EKF dead reckoning": ["ingest", "attitude", "ekf"],
-    "GTSAM pose graph": ["ingest", "develop", "rectify", "landmark", "attitude", "ekf", "graph"],
-    "COLMAP": [*IMAGING, "baseline.colmap"],
-    "ReefMapGS": ["ingest", "develop", "rectify", "landmark", "attitude", "ekf", "graph", "monodepth.pseudo_gt",
-                  "monodepth.train", "monodepth", "rings", "splat.seed", "splat.ring", "splat"],
+    "EKF dead reckoning": list(pipeline.upstream("ekf")),
+    "GTSAM pose graph": list(pipeline.upstream("graph")),
+    "COLMAP": list(pipeline.upstream("baseline.colmap")),
+    "ReefMapGS": list(pipeline.upstream("splat")),
 }
 
 
