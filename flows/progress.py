@@ -37,6 +37,12 @@ class Progress:
             self._bar = tqdm(total=self.total, desc=self.desc, unit=f" {self.unit}", leave=False)
         return self
 
+    def set_total(self, total: int) -> None:
+        """A total learnt after the start (the simulator reports it with its first frame)."""
+        self.total = total
+        if self._bar is not None:
+            self._bar.total = total
+
     def update(self, k: int = 1, **postfix) -> None:
         self.n += k
         if self._bar is not None:

@@ -23,6 +23,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Iterable
 
+from storage.store import pid_alive
+
 _lock = threading.Lock()
 
 DEPENDENCIES = (
@@ -151,7 +153,7 @@ def run_status(workdir: str | Path, run_id: str | None = None) -> dict[str, Any]
                 s["state"] = "done"
             else:
                 s["state"] = "cached"
-    alive = finished is None and _pid_alive(plan.get("pid", -1))
+    alive = finished is None and pid_alive(plan.get("pid", -1))
     for (name, item) in open_:
         s = stages[name]
         if s["state"] != "failed":
@@ -219,9 +221,3 @@ def mark_pid(ctx: RunContext) -> None:
     plan = json.loads(p.read_text())
     plan["pid"] = os.getpid()
     p.write_text(json.dumps(plan, indent=1))
-
-
-def _pid_alive(pid: int) -> bool:
-    from storage.store import _pid_alive as alive
-
-    return alive(pid)

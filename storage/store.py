@@ -281,7 +281,7 @@ class ArtifactStore:
                 pid = int(d.name.rsplit("-", 2)[-2])
             except (ValueError, IndexError):
                 pid = -1
-            if pid != os.getpid() and not _pid_alive(pid):
+            if pid != os.getpid() and not pid_alive(pid):
                 shutil.rmtree(d, ignore_errors=True)
                 n += 1
         if n:
@@ -289,7 +289,7 @@ class ArtifactStore:
         return n
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
     if pid <= 0:
         return False
     try:

@@ -132,9 +132,7 @@ def cmd_simulate(args) -> int:
     cfg = load_preset(args.preset, overrides)
     with Progress(0, f"simulate {args.preset}") as p:
         def cb(done, total):
-            p.total = total
-            if p._bar is not None:
-                p._bar.total = total
+            p.set_total(total)
             p.update(done - p.n)
 
         summary = simulate(cfg, Path(args.out), seed=args.seed, progress=cb)

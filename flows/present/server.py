@@ -91,9 +91,9 @@ def _healthy(url: str, timeout_s: float = 2.0) -> bool:
 
 def _alive(pid: int) -> bool:
     """The pid runs and is a Prefect server (a pid reused after a reboot is not ours to stop)."""
-    from storage.store import _pid_alive
+    from storage.store import pid_alive
 
-    if not _pid_alive(pid):
+    if not pid_alive(pid):
         return False
     cmdline = Path(f"/proc/{pid}/cmdline")
     try:
