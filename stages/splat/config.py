@@ -1,5 +1,5 @@
 """Config sections of the ReefMapGS loop: rings, splat (seed, ring loop, final pass) and
-evaluate_render (DESIGN.md "The stages and their artifacts"; paper Sec. III-C).
+evaluate_render (docs/ARCHITECTURE.md "Stage graph"; paper Sec. III-C).
 
 Defaults follow the sources named beside each field: the 3DGS reference trainer (Kerbl et
 al. 2023, graphdeco-inria/gaussian-splatting ``arguments/__init__.py``), gsplat's

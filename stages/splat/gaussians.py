@@ -1,7 +1,7 @@
 """The map: isotropic SH-degree-0 Gaussians with their Adam state, and the operations that
 change the number of Gaussians (densify, prune) keeping optimiser rows in step.
 
-Parametrisation (3DGS, Kerbl et al. 2023; DESIGN.md "Conventions"): means [N, 3] m,
+Parametrisation (3DGS, Kerbl et al. 2023; docs/ARCHITECTURE.md "Conventions"): means [N, 3] m,
 log_scales [N, 1] log m, opacity logits [N, 1], SH DC coefficients [N, 3] with
 colour = clamp(0.5 + C0 · f_dc, 0, 1) (3DGS ``SH2RGB`` and the +0.5 of its renderer).
 
