@@ -1,6 +1,6 @@
 # The paper's tables: reefmap tables --survey S --workdir W --config configs/paper-tables.yaml
 # Every run of the matrix starts from this config (only what differs from configs/default.yaml);
-# the `tables` section is the matrix (flows/tables.py TablesSpec; `reefmap run` ignores it).
+# the `tables` section is the matrix (flows/present/tables.py TablesSpec; `reefmap run` ignores it).
 run:
   max_workers: 2
 

@@ -90,7 +90,7 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
         if not path.is_file():
             raise ConfigError(f"config file {path} not found (see configs/default.yaml for every knob)")
         data = read_yaml_mapping(path, ConfigError, "config file", "a mapping of sections")
-        data.pop("tables", None)   # the matrix of `reefmap tables` (flows/tables.py); no run reads it
+        data.pop("tables", None)   # the matrix of `reefmap tables` (flows/present/tables.py); no run reads it
     overrides = list(overrides)
     data = apply_overrides(data, overrides)
     if overrides:
