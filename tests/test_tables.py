@@ -219,6 +219,20 @@ def test_a_cached_rerun_writes_byte_identical_tables(tmp_path):
     assert b"again-" not in first["table1.csv"] and b"r8" in first["table1.csv"]
 
 
+def test_a_rerun_with_na_cells_writes_byte_identical_tables(tmp_path):
+    """The n/a notes of a stage that failed, or is not in a run (baseline.colmap not planned), name the
+    run's label, never its id: a second `reefmap tables` with nothing changed rewrites no byte."""
+    summaries, _ = fake_runs(tmp_path, splat_missing=True)
+    del summaries[MAIN]["stages"]["baseline.colmap"]
+    files = T.write_tables(tmp_path, T.collect(tmp_path, summaries, SPEC, machine_text="m"))
+    first = {p.name: p.read_bytes() for p in files}
+    text = first["table1.md"].decode()
+    assert "stage baseline.colmap is not in run " + MAIN + ": not planned" in text, text
+    again = T.write_tables(tmp_path, T.collect(tmp_path, cached(summaries), SPEC, machine_text="m"))
+    assert {p.name: p.read_bytes() for p in again} == first
+    assert not any(b"again-" in b for b in first.values())
+
+
 def test_execute_runs_every_planned_config_and_goes_on_after_a_failure(tmp_path):
     runs, _ = T.plan_runs(ROOT / "configs" / "paper-tables.yaml")
     seen = []

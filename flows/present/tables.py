@@ -201,10 +201,11 @@ class Sources:
             return None, f"run {label} was not run"
         st = s.get("stages", {}).get(stage)
         if st is None:
-            return None, f"stage {stage} is not in run {label} ({s.get('run_id')}): not planned or not built"
+            # the run's label, not its id: a rerun with nothing changed must not change a byte of the tables
+            return None, f"stage {stage} is not in run {label}: not planned or not built"
         if st.get("state") not in ("done", "cached"):
             why = st.get("error") or st.get("reason") or st.get("state")
-            return None, f"stage {stage} {st.get('state')} in run {s.get('run_id')}: {why}"
+            return None, f"stage {stage} {st.get('state')} in run {label}: {why}"
         return st, ""
 
     def figure(self, label: str, stage: str, key: str, better: str = "low", digits: int = 3) -> Cell:
