@@ -199,11 +199,15 @@ def make_nav_data(cfg: SynthConfig | None = None, **kw) -> SynthData:
 
 
 def survey_json(extr_cam=T_BODY_CAM, extr_dvl=T_BODY_DVL, extr_imu=None) -> dict:
-    """The survey.json fields the navigation stages read."""
+    """A survey.json (storage.survey.IngestedSurvey's fields) with this synthetic mount."""
     def ex(T):
         return {"translation": T[:3, 3].tolist(), "rotation_wxyz": matrix_to_quat_wxyz(T[:3, :3]).tolist()}
 
-    return {"name": "nav-synth", "extrinsics": {"camera": ex(extr_cam), "imu": ex(np.eye(4) if extr_imu is None else extr_imu), "dvl": ex(extr_dvl)},
+    return {"name": "nav-synth",
+            "camera": {"model": "pinhole", "width": 640, "height": 480, "fx": 500.0, "fy": 500.0, "cx": 320.0,
+                       "cy": 240.0, "distortion": []},
+            "ros": None, "digests": {"reference_trajectory": None, "reference_sparse": None, "truth": None},
+            "extrinsics": {"camera": ex(extr_cam), "imu": ex(np.eye(4) if extr_imu is None else extr_imu), "dvl": ex(extr_dvl)},
             "clock_offsets_s": {"camera": 0.0, "imu": 0.0, "dvl": 0.0, "pressure": 0.0},
             "landmark": {"family": "tag36h11", "id": 0, "size_m": 0.3},
             "water": {"density_kg_m3": 1025.0, "surface_pressure_pa": 101325.0},

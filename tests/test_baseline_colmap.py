@@ -19,6 +19,8 @@ from stages.baseline_colmap import BaselineSection, resolve_matching, retrieval_
 from stages.geometry import matrix_to_quat_wxyz
 from storage import formats
 from storage.store import Manifest
+from storage.survey import IngestedSurvey, SurveyMeta
+from survey_factory import SURVEY_YAML
 
 W, H = 320, 180
 K = np.array([[160.0, 0, 160.0], [0, 160.0, 90.0], [0, 0, 1]])
@@ -83,8 +85,9 @@ def fake_survey(root: Path, n: int = 8) -> tuple[Manifest, Manifest, np.ndarray]
     ref.to_csv(root / "survey" / "reference" / "trajectory.csv", index=False)
     ing_dir = root / "ingest"
     ing_dir.mkdir()
-    formats.write_json(ing_dir / "survey.json", {"root": str(root / "survey"), "clock_offsets_s": {"camera": 0.0},
-                                                 "reference_trajectory": str(root / "survey" / "reference" / "trajectory.csv")})
+    meta = SurveyMeta.model_validate({**SURVEY_YAML, "clock_offsets_s": {}})
+    formats.write_json(ing_dir / "survey.json", IngestedSurvey(meta, root / "survey",
+                                                               root / "survey" / "reference" / "trajectory.csv").to_json())
 
     def man(stage, d):
         return Manifest(stage, "k", str(d), {}, {}, "v", (), {}, 0.0, 0.0)
@@ -123,7 +126,8 @@ def test_colmap_on_a_handful_of_frames_recovers_the_trajectory(tmp_path):
 
 def test_no_reference_makes_ate_na_with_reason(tmp_path):
     ingest, rectify, _ = fake_survey(tmp_path / "in", n=6)
-    formats.write_json(ingest.path("survey.json"), {"root": str(tmp_path / "nowhere")})
+    formats.write_json(ingest.path("survey.json"),
+                       IngestedSurvey(SurveyMeta.model_validate(SURVEY_YAML), tmp_path / "nowhere").to_json())
     out = tmp_path / "out"
     out.mkdir()
     figs = run_stage(out, ingest, rectify)

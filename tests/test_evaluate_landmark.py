@@ -6,6 +6,8 @@ import pytest
 
 from stages.evaluate_landmark import pose_errors, tag_visibility
 from stages.geometry import make_T, so3_exp
+from storage.survey import IngestedSurvey, SurveyMeta
+from survey_factory import SURVEY_YAML
 
 CORNERS = np.array([[-0.15, 0.15, 0], [0.15, 0.15, 0], [0.15, -0.15, 0], [-0.15, -0.15, 0]])
 K = np.array([[200.0, 0, 160], [0, 200.0, 90], [0, 0, 1]])
@@ -136,7 +138,7 @@ def test_stage_with_truth_trajectory_only(tmp_path):
     for d in (root / "truth", ing, rect / "f0", lm, out):
         d.mkdir(parents=True)
     _truth(0.05).to_csv(root / "truth" / "trajectory.csv", index=False)
-    formats.write_json(ing / "survey.json", {"root": str(root), "landmark": {"family": "tag36h11", "id": 0, "size_m": 0.3}})
+    formats.write_json(ing / "survey.json", IngestedSurvey(SurveyMeta.model_validate(SURVEY_YAML), root).to_json())
     formats.write_json(rect / "f0" / "intrinsics.json", {"full": {"K": K.tolist(), "width": 320, "height": 180}})
     formats.write_table(rect / "frames.parquet", _frames().assign(artifact=str(rect / "f0")))
     formats.write_table(lm / "detections.parquet", _detections())

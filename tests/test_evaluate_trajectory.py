@@ -19,6 +19,7 @@ from stages.graph import GraphSection
 from storage import formats
 from storage.errors import StageError, StoreError
 from storage.store import ArtifactStore
+from storage.survey import IngestedSurvey
 from test_navigation_nodes import publish
 
 CAMERA_OFFSET_S = 0.12   # [s] camera clock + 0.12 s = common clock
@@ -281,7 +282,7 @@ def test_the_loop_reports_the_tag_frame_error(tmp_path):
                               "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "image": names}))
     turned = in_frame(Traj(stamps, xyz, q), _yaw_T(3.0))
     T = T_from_xyz_quat(turned.xyz, turned.q_wxyz)
-    survey = {"root": str(tmp_path), "clock_offsets_s": {"camera": 0.0}, "landmark": {"size_m": 0.3}}
+    survey = IngestedSurvey.from_json({**survey_json(), "root": str(tmp_path)})
     rows = pd.DataFrame(trajectory_ate(survey, names, stamps, {"splat": T, "splat_map": T_from_xyz_quat(xyz, q)}, 0.02))
     got = rows.set_index(["method", "against"])["ate_m"]
     assert sorted(got.index) == [("splat", "truth"), ("splat", "truth_tag_frame"),

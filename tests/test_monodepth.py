@@ -178,7 +178,7 @@ def write_rectified(survey: Path, folder: Path) -> Path:
     return folder
 
 
-@stage("test_monodepth.rectify", version="1")
+@stage("rectify", version="1")   # the name flows/pipeline.py declares among monodepth's inputs
 def fake_rectify(out: Path, cfg, survey: Path, rectified: Path) -> dict:
     """What the rectify aggregate gives: frames.parquet -> per-frame folders."""
     names = frame_names(survey)

@@ -28,6 +28,7 @@ from stages.baseline_colmap import BaselineSection, run_colmap
 from stages.ekf import pose_rows
 from stages.geometry import matrix_to_quat_wxyz
 from storage import formats
+from storage.artifacts import IngestArtifact
 from storage.errors import StageError
 from storage.store import Manifest
 
@@ -126,8 +127,7 @@ def evaluation_trajectories(ingest: Manifest) -> tuple[dict[str, Path], float]:
     reference_trajectories: reference/ on the camera clock, truth/ on the common clock)."""
     from flows.nodes.navigation import reference_trajectories
 
-    survey = formats.read_json(ingest.path("survey.json"))
-    refs = reference_trajectories(survey)
+    refs = reference_trajectories(IngestArtifact(ingest).survey)
     offset = refs["reference"][2] if "reference" in refs else 0.0
     return {k: v[0] for k, v in refs.items()}, float(offset)
 

@@ -10,8 +10,10 @@ import numpy as np
 from flows.stage import stage, submit
 from stages import evaluate_landmark as alg
 from storage import formats
+from storage.artifacts import IngestArtifact
 from storage.errors import StageError
 from storage.store import Manifest
+from storage.survey import IngestedSurvey
 
 logger = logging.getLogger(__name__)
 
@@ -21,14 +23,14 @@ MIN_TAG_PX = 40.0  # issue 4: recall over frames where the whole tag is visible 
 MAX_TIME_DIFF_S = 0.02
 
 
-def read_tag_truth(survey: dict) -> alg.TagTruth:
+def read_tag_truth(survey: IngestedSurvey) -> alg.TagTruth:
     """The tag's true pose: truth/tag_pose.json, or, without it, world = tag frame
     (:func:`stages.evaluate_landmark.tag_truth`); a file that is not a finite 4x4 T_world_tag with
     its corners names itself and the fix."""
-    p = Path(survey.get("root") or "/nonexistent") / "truth" / "tag_pose.json"
+    p = survey.truth_dir / "tag_pose.json"
     try:
         pose = json.loads(p.read_text()) if p.is_file() else None
-        t = alg.tag_truth(pose, float((survey.get("landmark") or {}).get("size_m", 0.0)))
+        t = alg.tag_truth(pose, float(survey.meta.landmark.size_m))
         if t.T_world_tag.shape != (4, 4) or not np.isfinite(t.T_world_tag).all():
             raise ValueError(f"T_world_tag has shape {t.T_world_tag.shape}, not a finite 4x4")
     except (ValueError, KeyError, TypeError) as ex:
@@ -40,8 +42,8 @@ def read_tag_truth(survey: dict) -> alg.TagTruth:
 @stage("evaluate_landmark", version="2")
 def evaluate_landmark(out: Path, cfg, ingest: Manifest, landmark: Manifest, rectify: Manifest) -> dict:
     """Tag recall and T_cam_tag errors against truth/trajectory.csv (+ truth/tag_pose.json when present)."""
-    survey = formats.read_json(ingest.path("survey.json"))
-    truth = Path(survey["root"]) / "truth"
+    survey = IngestArtifact(ingest).survey
+    truth = survey.truth_dir
     if not (truth / "trajectory.csv").is_file():
         why = "n/a (the survey has no truth/trajectory.csv; only simulated surveys do)"
         logger.info("evaluate_landmark: %s", why)
@@ -66,17 +68,15 @@ def evaluate_landmark(out: Path, cfg, ingest: Manifest, landmark: Manifest, rect
 
 
 # -- evaluate_depth: the monodepth maps against truth/depth (held-out frames) -------------------
-def _truth_depth(survey: dict, name: str, K_crop: np.ndarray, w: int, h: int) -> np.ndarray | None:
+def _truth_depth(survey: IngestedSurvey, name: str, K_crop: np.ndarray, w: int, h: int) -> np.ndarray | None:
     """truth/depth/<stem>.npy (undistorted full pinhole view, K of survey.yaml) seen through the crop K."""
     from stages.monodepth import geometry as geo
     from stages.monodepth.reference import image_key
 
-    p = Path(survey["root"]) / "truth" / "depth" / f"{image_key(name)}.npy"
+    p = survey.truth_dir / "depth" / f"{image_key(name)}.npy"
     if not p.is_file():
         return None
-    cam = survey["camera"]
-    K_full = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]])
-    return geo.resample_depth(np.load(p).astype(np.float32), K_full, K_crop, w, h)
+    return geo.resample_depth(np.load(p).astype(np.float32), survey.meta.camera.K(), K_crop, w, h)
 
 
 DEPTH_METHODS = ("plane", "pseudo_gt", "model", "model_raw", "model_dvl_anchor")
@@ -90,12 +90,12 @@ def evaluate_depth(out: Path, cfg, ingest: Manifest, rectify: Manifest, pseudo_g
 
     Frames: the validation split when monodepth.train fine-tuned, else every frame (none of
     this survey was trained on). The ingest manifest keys truth/ (its ``digests.truth``)."""
-    from flows.nodes.monodepth import _extrinsic, _plane
+    from flows.nodes.monodepth import _plane
     from stages.monodepth import geometry as geo
     from stages.monodepth.metrics import depth_metrics, pooled
 
-    survey = formats.read_json(ingest.path("survey.json"))
-    if not (Path(survey["root"]) / "truth" / "depth").is_dir():
+    survey = IngestArtifact(ingest).survey
+    if not (survey.truth_dir / "depth").is_dir():
         return {"eval_frames": 0, "eval": "n/a (the survey has no truth/depth; only simulated surveys do)"}
     split = formats.read_json(train.path("split.json"))
     val = set(split.get("val", []))

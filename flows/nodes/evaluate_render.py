@@ -25,6 +25,7 @@ from stages.splat.ring_step import beta_params
 from stages.splat.state import poses_of
 from stages.splat.uncertainty import BetaModel
 from storage import formats
+from storage.artifacts import IngestArtifact
 from storage.store import Manifest
 
 logger = logging.getLogger(__name__)
@@ -83,11 +84,13 @@ def distractor_masks(ingest: Optional[Manifest], rectify: Manifest, names: list[
     cropped exactly as the frames are (the rectify artifact's config)."""
     if ingest is None:
         return {}
-    survey = formats.read_json(ingest.path("survey.json"))
-    d = Path(survey.get("root", "")) / "truth" / "distractors"
+    survey = IngestArtifact(ingest).survey
+    d = survey.truth_dir / "distractors"
     if not d.is_dir():
         return {}
-    r = rect_alg.make_rectifier(dict(survey["camera"]), RectifySection.model_validate(rectify.config))
+    # the plain camera block of survey.json, as rectify was given it (stages/rectify.py make_rectifier)
+    r = rect_alg.make_rectifier(survey.meta.camera.model_dump(mode="json"),
+                                RectifySection.model_validate(rectify.config))
     types = d.parent / "distractor_types"
 
     def crop(m: np.ndarray) -> np.ndarray:

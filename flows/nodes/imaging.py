@@ -34,6 +34,7 @@ from stages.geometry import matrix_to_quat_wxyz
 from stages.landmark import LandmarkSection
 from stages.rectify import RectifySection
 from storage import formats
+from storage.artifacts import IngestArtifact
 from storage.errors import StageError
 from storage.store import Manifest
 
@@ -104,7 +105,7 @@ def landmark_frame(out: Path, cfg: LandmarkSection, rectified: Manifest, landmar
 
 # -- aggregates ----------------------------------------------------------------
 def _frame_table(ingest: Manifest, per_frame: list[Manifest]) -> pd.DataFrame:
-    frames = formats.read_table(ingest.path("frames.parquet"))
+    frames = IngestArtifact(ingest).frames()
     if len(frames) != len(per_frame):
         raise StageError(f"{len(per_frame)} per-frame artifacts for {len(frames)} frames in "
                          f"{ingest.path('frames.parquet')}; rerun the flow")
@@ -197,12 +198,13 @@ class FramePlan:
 
 
 def frame_plan(ingest: Manifest) -> FramePlan:
-    """The frames and the calibration / landmark blocks the per-frame tasks key on."""
-    frames = formats.read_table(ingest.path("frames.parquet"))
-    survey = formats.read_json(ingest.path("survey.json"))
+    """The frames and the calibration / landmark blocks the per-frame tasks key on: plain
+    dicts, those of survey.json (a stage input's value is part of its cache key)."""
+    ing = IngestArtifact(ingest)
+    frames, meta = ing.frames(), ing.survey.meta
     paths = [Path(f) for f in frames["file"]]
     return FramePlan(list(frames["name"].astype(str)), paths, [p.suffix.lower() for p in paths],
-                     dict(survey["camera"]), dict(survey["landmark"]))
+                     meta.camera.model_dump(mode="json"), meta.landmark.model_dump(mode="json"))
 
 
 def imaging(ctx, cfg_develop: DevelopSection, cfg_rectify: RectifySection, cfg_landmark: LandmarkSection,

@@ -24,7 +24,6 @@ import pandas as pd
 
 from flows.progress import Progress
 from flows.stage import resolve, stage, submit
-from stages.geometry import T_from_xyz_quat
 from stages.monodepth import geometry as geo
 from stages.monodepth import model as mdl
 from stages.monodepth.config import MonodepthSection
@@ -33,7 +32,9 @@ from stages.monodepth.pseudo_gt import frame_pseudo_gt, frame_sparse, interpolat
 from stages.monodepth.reference import image_key, load_sparse, load_trajectory, pose_for_frame
 from stages.monodepth.train import finetune, split_frames
 from storage import formats
+from storage.artifacts import IngestArtifact
 from storage.store import Manifest
+from storage.survey import IngestedSurvey
 
 logger = logging.getLogger(__name__)
 
@@ -53,28 +54,22 @@ def _crop(artifact: str) -> tuple[np.ndarray, np.ndarray, int, int]:
     return formats.read_png(a / "crop.png"), np.asarray(intr["K"], np.float64), int(intr["width"]), int(intr["height"])
 
 
-def _extrinsic(survey: dict, sensor: str) -> np.ndarray:
-    e = survey["extrinsics"].get(sensor) or {"translation": [0, 0, 0], "rotation_wxyz": [1, 0, 0, 0]}
-    return T_from_xyz_quat(np.asarray(e["translation"], np.float64), np.asarray(e["rotation_wxyz"], np.float64))
-
-
-def _dvl_altitude(ingest: Manifest, stamps_s: np.ndarray, min_alt: float) -> np.ndarray:
-    p = ingest.path("sensors/dvl.parquet")
-    if not p.is_file():
+def _dvl_altitude(ing: IngestArtifact, stamps_s: np.ndarray, min_alt: float) -> np.ndarray:
+    if not ing.has_sensor("dvl"):
         return np.full(len(stamps_s), np.nan)
-    dvl = formats.read_table(p)
+    dvl = ing.sensor("dvl")
     if "altitude_m" not in dvl.columns:
         return np.full(len(stamps_s), np.nan)
     return interpolate_altitude(stamps_s, dvl["stamp_s"].to_numpy(float), dvl["altitude_m"].to_numpy(float),
                                 dvl["valid"].to_numpy(bool), min_alt)
 
 
-def _plane(survey: dict, K: np.ndarray, w: int, h: int, alt_m: float) -> np.ndarray:
+def _plane(survey: IngestedSurvey, K: np.ndarray, w: int, h: int, alt_m: float) -> np.ndarray:
     """Baseline (a): the floor as a horizontal plane at the DVL altitude below the DVL (level vehicle)."""
     if not np.isfinite(alt_m):
         return np.zeros((h, w), np.float32)
-    floor_z = _extrinsic(survey, "dvl")[2, 3] - alt_m
-    return geo.plane_depth(K, w, h, _extrinsic(survey, "camera"), floor_z)
+    floor_z = survey.extrinsic("dvl")[2, 3] - alt_m
+    return geo.plane_depth(K, w, h, survey.extrinsic("camera"), floor_z)
 
 
 def _mode(cfg: MonodepthSection) -> str:
@@ -111,13 +106,14 @@ def monodepth_pseudo_gt(out: Path, cfg: MonodepthSection, ingest: Manifest, rect
                         reference: Path | None = None, relative_dir: Path | None = None) -> dict:
     """``reference`` / ``relative_dir`` are passed only so their bytes key the cache."""
     _set_threads(cfg)
-    survey = formats.read_json(ingest.path("survey.json"))
+    ing = IngestArtifact(ingest)
+    survey = ing.survey
     frames = _rectified(rectify)
-    raw = formats.read_table(ingest.path("frames.parquet")).set_index("name")["stamp_raw_s"]
+    raw = ing.frames().set_index("name")["stamp_raw_s"]
     stamps = frames["stamp_s"].to_numpy(float)
-    alt = _dvl_altitude(ingest, stamps, cfg.min_altitude_m)
-    ref = load_sparse(survey["reference_sparse"]) if survey.get("reference_sparse") else None
-    traj = load_trajectory(survey["reference_trajectory"]) if survey.get("reference_trajectory") else None
+    alt = _dvl_altitude(ing, stamps, cfg.min_altitude_m)
+    ref = load_sparse(survey.reference_sparse) if survey.reference_sparse else None
+    traj = load_trajectory(survey.reference_trajectory) if survey.reference_trajectory else None
     method = _mode(cfg)
     rel = _relative_model(cfg) if (ref is not None and method == "align") else None
     if method == "align" and ref is not None and rel is None:
@@ -285,7 +281,7 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
     import time
 
     _set_threads(cfg)
-    survey = formats.read_json(ingest.path("survey.json"))
+    survey = IngestArtifact(ingest).survey
     frames = _rectified(rectify)
     pg = formats.read_table(pseudo_gt.path("frames.parquet")).set_index("name")
     model, rel, source = None, None, ""
@@ -293,7 +289,7 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
         model = mdl.load_folder(train.path("model"), "weights")
         source = train.figures.get("model_source", "checkpoint")
     elif cfg.no_reference == "fail":
-        raise DepthError(f"monodepth: no metric model (no reference cloud in {survey.get('root')}/reference/sparse "
+        raise DepthError(f"monodepth: no metric model (no reference cloud in {survey.root}/reference/sparse "
                          f"and monodepth.weights is null) and monodepth.no_reference is 'fail'; give a reference "
                          f"model or set no_reference: dvl_scale")
     else:
@@ -323,7 +319,7 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
                                       mdl.preprocess(rgb, mdl.input_size(w, h, cfg.input_width))[None], (h, w))[0]
                 t_pred += time.perf_counter() - t0
                 n_pred += 1
-            anchor = geo.dvl_footprint(K, w, h, _extrinsic(survey, "camera"), _extrinsic(survey, "dvl"), alt)
+            anchor = geo.dvl_footprint(K, w, h, survey.extrinsic("camera"), survey.extrinsic("dvl"), alt)
             if model is not None:
                 depth = out_raw
                 row["raw_scale"] = 1.0
@@ -375,12 +371,12 @@ def monodepth_stages(ctx, cfg_monodepth: MonodepthSection, ingest: Manifest, rec
     """pseudo_gt -> train -> inference (flows.stage.submit: futures inside a Prefect flow,
     Manifests outside one): {"monodepth.pseudo_gt", "monodepth.train", "monodepth"}."""
     ingest = resolve(ingest)
-    survey = formats.read_json(ingest.path("survey.json"))
+    survey = IngestArtifact(ingest).survey
     for field in ("weights", "relative_weights"):
         v = getattr(cfg_monodepth, field)
         if v:
             mdl.check_folder(v, field)      # fail before any work, naming the path
-    ref = _opt_path(survey.get("reference_sparse"))
+    ref = survey.reference_sparse
     rel = _opt_path(cfg_monodepth.relative_weights)
     wts = _opt_path(cfg_monodepth.weights)
     pg = submit(monodepth_pseudo_gt, ctx, cfg_monodepth, ingest=ingest, rectify=rectify, reference=ref,

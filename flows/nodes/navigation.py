@@ -29,16 +29,24 @@ from stages import evaluate_trajectory as ev_alg
 from stages import graph as graph_alg
 from stages.geometry import T_from_xyz_quat, match_stamps, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from storage import formats
+from storage.artifacts import IngestArtifact
 from storage.errors import StageError
 from storage.store import Manifest
+from storage.survey import IngestedSurvey
 
 logger = logging.getLogger(__name__)
 POSE_COLS = ["x", "y", "z", "qw", "qx", "qy", "qz"]
 
 
-def _extrinsic(survey: dict, sensor: str) -> np.ndarray:
-    e = survey["extrinsics"].get(sensor) or {"translation": [0, 0, 0], "rotation_wxyz": [1, 0, 0, 0]}
-    return T_from_xyz_quat(np.asarray(e["translation"], float), np.asarray(e["rotation_wxyz"], float))
+def _ingested(survey: IngestedSurvey | dict) -> IngestedSurvey:
+    """Transitional: flows/nodes/splat.py and flows/present/export.py still hand over the survey.json
+    object itself; read it as the record. Goes once they pass IngestArtifact(ingest).survey."""
+    return survey if isinstance(survey, IngestedSurvey) else IngestedSurvey.from_json(survey)
+
+
+def _extrinsic(survey: IngestedSurvey | dict, sensor: str) -> np.ndarray:
+    """Transitional, for flows/present/export.py only: ``survey.extrinsic(sensor)``."""
+    return _ingested(survey).extrinsic(sensor)
 
 
 def _poses(df: pd.DataFrame) -> np.ndarray:
@@ -48,13 +56,13 @@ def _poses(df: pd.DataFrame) -> np.ndarray:
 # -- attitude ----------------------------------------------------------------------
 @stage("attitude", version="1")
 def attitude(out: Path, cfg: att_alg.AttitudeSection, ingest: Manifest) -> dict:
-    imu = formats.read_table(ingest.path("sensors/imu.parquet"))
-    survey = formats.read_json(ingest.path("survey.json"))
+    ing = IngestArtifact(ingest)
+    imu = ing.sensor("imu")
     st = imu["stamp_s"].to_numpy(float)
     gyro = imu[["gyro_x", "gyro_y", "gyro_z"]].to_numpy(float)
     acc = imu[["acc_x", "acc_y", "acc_z"]].to_numpy(float)
     keep = att_alg.clean_imu(st, gyro, acc)
-    r = att_alg.estimate_attitude(st[keep], gyro[keep], acc[keep], cfg, _extrinsic(survey, "imu"))
+    r = att_alg.estimate_attitude(st[keep], gyro[keep], acc[keep], cfg, ing.survey.extrinsic("imu"))
     q = r.q_odom_body
     formats.write_table(out / "attitude.parquet", pd.DataFrame({
         "stamp_s": r.stamp_s, "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
@@ -66,23 +74,22 @@ def attitude(out: Path, cfg: att_alg.AttitudeSection, ingest: Manifest) -> dict:
 
 # -- ekf -----------------------------------------------------------------------------
 def ekf_inputs(ingest: Manifest, attitude_m: Manifest) -> ekf_alg.EkfInputs:
+    ing = IngestArtifact(ingest)
     a = formats.read_table(attitude_m.path("attitude.parquet"))
-    dvl = formats.read_table(ingest.path("sensors/dvl.parquet"))
-    prs = formats.read_table(ingest.path("sensors/pressure.parquet"))
-    frames = formats.read_table(ingest.path("frames.parquet"))
-    survey = formats.read_json(ingest.path("survey.json"))
+    dvl, prs, frames = ing.sensor("dvl"), ing.sensor("pressure"), ing.frames()
     return ekf_alg.EkfInputs(
         a["stamp_s"].to_numpy(float), a[["qw", "qx", "qy", "qz"]].to_numpy(float),
         a[["wx", "wy", "wz"]].to_numpy(float), a["gap"].to_numpy(bool),
         dvl["stamp_s"].to_numpy(float), dvl[["vel_x", "vel_y", "vel_z"]].to_numpy(float),
         dvl["valid"].fillna(False).to_numpy(bool), prs["stamp_s"].to_numpy(float), prs["depth_m"].to_numpy(float),
-        frames["stamp_s"].to_numpy(float), _extrinsic(survey, "dvl"))
+        frames["stamp_s"].to_numpy(float), ing.survey.extrinsic("dvl"))
 
 
 @stage("ekf", version="1")
 def ekf(out: Path, cfg: ekf_alg.EkfSection, ingest: Manifest, attitude: Manifest) -> dict:
+    ing = IngestArtifact(ingest)
     inp = ekf_inputs(ingest, attitude)
-    frames = formats.read_table(ingest.path("frames.parquet"))
+    frames = ing.frames()
     r = ekf_alg.run_ekf(inp, cfg)
     cov = r.cov
     formats.write_table(out / "odometry_T_odom_body.parquet", pd.DataFrame({
@@ -93,7 +100,7 @@ def ekf(out: Path, cfg: ekf_alg.EkfSection, ingest: Manifest, attitude: Manifest
     formats.write_table(out / "track_T_odom_body.parquet", pd.DataFrame({
         "stamp_s": r.track_stamp_s, **ekf_alg.pose_rows(r.track_T_odom_body),
         "vx": r.track_v_body[:, 0], "vy": r.track_v_body[:, 1], "vz": r.track_v_body[:, 2]}))
-    T_cam = r.T_odom_body @ _extrinsic(formats.read_json(ingest.path("survey.json")), "camera")
+    T_cam = r.T_odom_body @ ing.survey.extrinsic("camera")
     return {"frames": int(len(r.frame_stamp_s)), "dvl_used": r.dvl_used, "dvl_invalid": r.dvl_invalid,
             "dvl_rejected": r.dvl_rejected, "depth_used": r.depth_used, "depth_rejected": r.depth_rejected,
             "path_length_m": round(ev_alg.path_length_m(T_cam[:, :3, 3]), 3),
@@ -122,15 +129,15 @@ def tag_detections(detections: pd.DataFrame, frames: pd.DataFrame, tol_s: float 
 def build_pose_graph(cfg: graph_alg.GraphSection, ingest: Manifest, ekf_m: Manifest, landmark: Manifest,
                      attitude_m: Manifest | None = None) -> tuple[graph_alg.PoseGraph, pd.DataFrame]:
     """The PoseGraph of a run, from artifacts (later stages rebuild it to add pose priors)."""
+    ing = IngestArtifact(ingest)
     odo = formats.read_table(ekf_m.path("odometry_T_odom_body.parquet"))
-    frames = formats.read_table(ingest.path("frames.parquet"))
-    survey = formats.read_json(ingest.path("survey.json"))
+    frames = ing.frames()
     det_p = landmark.path("detections.parquet")
     det_df = formats.read_table(det_p) if det_p.is_file() else pd.DataFrame(columns=["stamp_s", "name"])
     rel = np.stack(odo["rel_cov_6x6"].map(lambda c: np.asarray(c, float).reshape(6, 6)))
     depth = up = None
     if cfg.depth_factors:
-        prs = formats.read_table(ingest.path("sensors/pressure.parquet"))
+        prs = ing.sensor("pressure")
         depth = np.interp(odo["stamp_s"], prs["stamp_s"], prs["depth_m"], left=np.nan, right=np.nan)
     if cfg.gravity_factors:
         if attitude_m is None:
@@ -139,7 +146,7 @@ def build_pose_graph(cfg: graph_alg.GraphSection, ingest: Manifest, ekf_m: Manif
         j = np.clip(np.searchsorted(a["stamp_s"].to_numpy(), odo["stamp_s"].to_numpy()), 0, len(a) - 1)
         up = quat_wxyz_to_matrix(a[["qw", "qx", "qy", "qz"]].to_numpy(float)[j])[:, 2, :]
     seg = odo["imu_segment"].to_numpy(int) if "imu_segment" in odo.columns else None   # older ekf artifacts: one
-    pg = graph_alg.PoseGraph(cfg, _poses(odo), rel, _extrinsic(survey, "camera"),
+    pg = graph_alg.PoseGraph(cfg, _poses(odo), rel, ing.survey.extrinsic("camera"),
                              tag_detections(det_df, frames), depth, up, odo["stamp_s"].to_numpy(float), seg)
     return pg, odo
 
@@ -182,17 +189,18 @@ def _per_frame(df: pd.DataFrame, frames: pd.DataFrame, xyz: np.ndarray, q_wxyz: 
     return X, Q
 
 
-def reference_trajectories(survey: dict) -> dict[str, tuple[Path, pd.DataFrame, float]]:
+def reference_trajectories(survey: IngestedSurvey) -> dict[str, tuple[Path, pd.DataFrame, float]]:
     """against -> (file, table, offset [s] that puts its stamps on the common clock).
 
     docs/ARCHITECTURE.md "Survey folder": reference/trajectory.csv is on the camera clock (the image
     names' stamps), so clock_offsets_s.camera applies to it as to the frames; truth/trajectory.csv
     is on the common clock, and a survey may carry that file alone of truth/."""
+    survey = _ingested(survey)
     out = {}
-    if survey.get("reference_trajectory"):
-        p = Path(survey["reference_trajectory"])
-        out["reference"] = (p, formats.read_trajectory_csv(p), float((survey.get("clock_offsets_s") or {}).get("camera", 0.0)))
-    truth_p = Path(survey.get("root") or "/nonexistent") / "truth" / "trajectory.csv"
+    if survey.reference_trajectory:
+        p = survey.reference_trajectory
+        out["reference"] = (p, formats.read_trajectory_csv(p), survey.clock_offset_s("camera"))
+    truth_p = survey.truth_dir / "trajectory.csv"
     if truth_p.is_file():
         out["truth"] = (truth_p, formats.read_trajectory_csv(truth_p), 0.0)
     return out
@@ -201,7 +209,7 @@ def reference_trajectories(survey: dict) -> dict[str, tuple[Path, pd.DataFrame, 
 TAG_FRAME = "truth_tag_frame"   # ``against`` of the unaligned error in the tag frame (ate.parquet)
 
 
-def truth_T_tag_world(survey: dict) -> tuple[np.ndarray, str]:
+def truth_T_tag_world(survey: IngestedSurvey) -> tuple[np.ndarray, str]:
     """T_tag_world of the survey's truth (flows.nodes.evaluate.read_tag_truth), and where it came from."""
     from flows.nodes.evaluate import read_tag_truth
     from stages.geometry import invert_T
@@ -240,11 +248,11 @@ def associate_reference(against: str, path: Path, ref_df: pd.DataFrame, offset_s
 @stage("evaluate_trajectory", version="2")
 def evaluate_trajectory(out: Path, cfg: ev_alg.EvaluateTrajectorySection, ingest: Manifest, ekf: Manifest,
                         graph: Manifest) -> dict:
-    survey = formats.read_json(ingest.path("survey.json"))
-    frames = formats.read_table(ingest.path("frames.parquet"))
+    ing = IngestArtifact(ingest)
+    survey, frames = ing.survey, ing.frames()
     odo = formats.read_table(ekf.path("odometry_T_odom_body.parquet"))
     traj = formats.read_table(graph.path("trajectory.parquet"))
-    T_ekf_cam = _poses(odo) @ _extrinsic(survey, "camera")
+    T_ekf_cam = _poses(odo) @ survey.extrinsic("camera")
     est = {"ekf": (_per_frame(odo, frames, T_ekf_cam[:, :3, 3], matrix_to_quat_wxyz(T_ekf_cam[:, :3, :3])), cfg.align_ekf),
            "graph": (_per_frame(traj, frames, traj[["x", "y", "z"]].to_numpy(float),
                                 traj[["qw", "qx", "qy", "qz"]].to_numpy(float)), cfg.align_graph)}
@@ -292,7 +300,7 @@ def evaluate_trajectory(out: Path, cfg: ev_alg.EvaluateTrajectorySection, ingest
     formats.write_json(out / "metrics.json", {"rows": rows, "figures": figures})
     if cfg.plot and aligned:
         against = "reference" if "reference" in aligned else "truth"
-        plot_topdown(out / "topdown.png", aligned[against], against, survey.get("name", ""))
+        plot_topdown(out / "topdown.png", aligned[against], against, survey.name)
     return {**figures, "timings": {"graph.solve_s": graph.timings.get("solve_s")}}  # wall time: never keyed
 
 

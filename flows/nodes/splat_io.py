@@ -20,8 +20,8 @@ import pandas as pd
 import torch
 
 from flows.nodes.features import load_features
-from flows.nodes.navigation import (TAG_FRAME, associate_reference, build_pose_graph, reference_trajectories,
-                                    tag_frame_error, truth_T_tag_world)
+from flows.nodes.navigation import (TAG_FRAME, _ingested, associate_reference, build_pose_graph,
+                                    reference_trajectories, tag_frame_error, truth_T_tag_world)
 from stages import evaluate_trajectory as ev_alg
 from stages.geometry import matrix_to_quat_wxyz
 from stages.graph import GraphSection, PoseGraph
@@ -36,6 +36,7 @@ from stages.splat.uncertainty import BetaModel
 from storage import formats
 from storage.errors import RenderError, StageError
 from storage.store import Manifest
+from storage.survey import IngestedSurvey
 
 
 # -- what the splat stages' float rounding depends on besides their inputs (both keyed inputs)
@@ -162,13 +163,13 @@ def graph_problem(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, land
 
 
 # -- survey references ------------------------------------------------------------------------------
-def reference_T_world_cam(survey: dict, names: np.ndarray, stamps: np.ndarray,
+def reference_T_world_cam(survey: IngestedSurvey, names: np.ndarray, stamps: np.ndarray,
                           T_graph: np.ndarray, max_diff_s: float) -> np.ndarray:
     """Reference poses of the frames, moved into the tag frame by the SE(3) Umeyama fit of the
     reference camera centres to the graph's (the reference may be in any world frame)."""
     from evo.core.geometry import umeyama_alignment
 
-    refs = reference_trajectories(survey)
+    refs = reference_trajectories(_ingested(survey))
     if "reference" not in refs:
         raise StageError("splat.poses=reference, but the survey has no reference/trajectory.csv; "
                          "use splat.poses=graph or add the reference trajectory")
@@ -184,7 +185,7 @@ def reference_T_world_cam(survey: dict, names: np.ndarray, stamps: np.ndarray,
     return out
 
 
-def sfm_points(survey: dict, rdf: pd.DataFrame, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def sfm_points(survey: IngestedSurvey, rdf: pd.DataFrame, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The reference sparse cloud in the tag frame: its images' camera centres fitted (SE(3)
     Umeyama) to the frames' poses, colours from the COLMAP points."""
     import pycolmap
@@ -192,7 +193,7 @@ def sfm_points(survey: dict, rdf: pd.DataFrame, T_world_cam: np.ndarray) -> tupl
 
     from stages.monodepth.reference import image_key
 
-    sp = survey.get("reference_sparse")
+    sp = _ingested(survey).reference_sparse
     if not sp:
         raise StageError("splat.init=sfm needs the survey's reference/sparse COLMAP model; use splat.init=monodepth")
     rec = pycolmap.Reconstruction(str(sp))
@@ -224,10 +225,11 @@ def write_tum(path: Path, stamp_s: np.ndarray, T: np.ndarray) -> None:
             f.write(f"{s:.9f} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} {qq[1]:.9f} {qq[2]:.9f} {qq[3]:.9f} {qq[0]:.9f}\n")
 
 
-def trajectory_ate(survey: dict, names: np.ndarray, stamps: np.ndarray, estimates: dict[str, np.ndarray],
+def trajectory_ate(survey: IngestedSurvey, names: np.ndarray, stamps: np.ndarray, estimates: dict[str, np.ndarray],
                    max_diff_s: float) -> list[dict]:
     """ATE RMSE (SE(3) Umeyama, evo; as graph.ate_m) of each estimate [N, 4, 4] against the
     survey's reference and truth trajectories (the evaluate_trajectory association)."""
+    survey = _ingested(survey)
     frames = pd.DataFrame({"name": names, "stamp_s": stamps})
     rows = []
     for against, (path, df, offset) in reference_trajectories(survey).items():
