@@ -542,9 +542,12 @@ def test_lpips_loads_local_weights_and_is_zero_on_equal_images(tmp_path):
 
 def test_reference_poses_without_a_reference_trajectory_say_what_to_do(tmp_path):
     from flows.nodes.splat_io import reference_T_world_cam
+    from storage.survey import IngestedSurvey, SurveyMeta
+    from survey_factory import SURVEY_YAML
 
+    survey = IngestedSurvey(SurveyMeta.model_validate(SURVEY_YAML), tmp_path)
     with pytest.raises(StageError, match="splat.poses=graph"):
-        reference_T_world_cam({"root": str(tmp_path)}, np.array(["a.png"]), np.array([0.0]), np.eye(4)[None], 0.02)
+        reference_T_world_cam(survey, np.array(["a.png"]), np.array([0.0]), np.eye(4)[None], 0.02)
 
 
 def test_rings_need_a_usable_frame():
