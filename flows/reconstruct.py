@@ -36,6 +36,7 @@ from flows.stage import (Failed, Skipped, UpstreamFailed, changed_sources, freez
                          skip, submit)
 from storage.errors import StageError  # noqa: E402
 from storage.hashing import use_digest_cache  # noqa: E402
+from storage.lock import workdir_lock  # noqa: E402
 from storage.store import ArtifactStore, Manifest  # noqa: E402
 
 logger = logging.getLogger("reefmap.flow")
@@ -248,8 +249,14 @@ def _journal_unjournalled(ctx: RunContext, failed: dict[str, Failed]) -> None:
 
 
 def run_reconstruction(survey: Path, workdir: Path, cfg: ReefMapConfig, command: list[str]) -> dict[str, Any]:
-    """Start a run record, execute the flow, write the summary. Returns the summary."""
-    workdir.mkdir(parents=True, exist_ok=True)
+    """Start a run record, execute the flow, write the summary. Returns the summary. Holds the
+    workdir's lock throughout (storage.lock): another run on the same workdir raises WorkdirLocked
+    before anything is touched."""
+    with workdir_lock(workdir, " ".join(["reefmap", *command])):
+        return _run_locked(survey, workdir, cfg, command)
+
+
+def _run_locked(survey: Path, workdir: Path, cfg: ReefMapConfig, command: list[str]) -> dict[str, Any]:
     _prefect.reap_orphaned_servers()
     ArtifactStore(workdir).clean_stale_tmp()
     ctx = new_run(workdir, dump_config(cfg), pipeline.planned_stages(cfg.run.until, cfg), command,

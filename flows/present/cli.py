@@ -58,13 +58,28 @@ def _hint(error: str) -> str:
 
 
 def cmd_run(args) -> int:
-    from flows.config import load_config
+    import contextlib
 
-    cfg = load_config(args.config, args.set or [])          # fails before anything is written
-    _setup_logging(cfg.run.log_level)
-    from storage.survey import read_survey
+    from storage.lock import workdir_lock
 
-    read_survey(args.survey)                                 # every survey problem at once
+    # One run per workdir (storage.lock). An existing workdir is locked first, so that a second run
+    # refuses before the config's imports (seconds); a new one only once config and survey are valid,
+    # so that a bad config writes nothing. The flow takes the lock again (re-entrant) around the run.
+    wd, command = Path(args.workdir), " ".join(["reefmap", *sys.argv[1:]])
+    early = workdir_lock(wd, command) if wd.is_dir() else contextlib.nullcontext()
+    with early:
+        from flows.config import load_config
+
+        cfg = load_config(args.config, args.set or [])          # fails before anything is written
+        _setup_logging(cfg.run.log_level)
+        from storage.survey import read_survey
+
+        read_survey(args.survey)                                 # every survey problem at once
+        with workdir_lock(wd, command):
+            return _run_holding_lock(args, cfg)
+
+
+def _run_holding_lock(args, cfg) -> int:
     workdir = Path(args.workdir)
     from flows.present.notify import notify
     from flows.present.server import use_prefect_api
