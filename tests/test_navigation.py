@@ -313,7 +313,7 @@ def test_pose_priors_and_warm_resolve(nav):
 
 
 def test_the_loop_resolve_estimates_the_odometry_scale_the_priors_imply(nav):
-    """stages.splat.odom_scale.solve_scaled, the loop's re-solve with splat.reopt_odom_scale: an
+    """stages.splat.odom_scale.solve_scaled, the loop's re-solve with splat.resolve.odom_scale: an
     odometry 3 % long horizontally (a DVL left at the wrong sound speed), priors at the truth on
     a third of the frames: the profile finds a scale near 1/1.03, and the solution is nearer the
     truth than the one that drags each pose against the odometry; priors at the graph's own
@@ -342,7 +342,7 @@ def test_the_loop_resolve_estimates_the_odometry_scale_the_priors_imply(nav):
 
 
 def test_the_loop_resolve_estimates_the_odometry_heading_the_priors_imply(nav):
-    """splat.reopt_odom_heading: an odometry whose displacements are turned by 2 deg (a DVL's yaw mount
+    """splat.resolve.odom_heading: an odometry whose displacements are turned by 2 deg (a DVL's yaw mount
     error) and 3 % long, priors at the truth on a third of the frames: the heading profile finds about
     -2 deg (the turn undone), the scale stays near 1/1.03, and the solution is nearer the truth than with
     the scale alone."""

@@ -235,10 +235,10 @@ def test_abort_bounds_are_a_multiple_of_what_can_be_accepted():
 def test_an_abort_factor_below_one_is_refused():
     from stages.splat.config import SplatSection
 
-    with pytest.raises(ValueError, match="track_abort_factor 0.5 would abandon solves that can still be accepted"):
-        SplatSection(track_abort_factor=0.5)
-    assert SplatSection(track_abort_factor=0).track_abort_factor == 0
-    assert SplatSection(track_abort_factor=1.5).track_abort_factor == 1.5
+    with pytest.raises(ValueError, match="abort_factor 0.5 would abandon solves that can still be accepted"):
+        SplatSection(track={"abort_factor": 0.5})
+    assert SplatSection(track={"abort_factor": 0}).track.abort_factor == 0
+    assert SplatSection(track={"abort_factor": 1.5}).track.abort_factor == 1.5
 
 
 def test_adam_tracking_reduces_the_loss(scene):
@@ -364,11 +364,11 @@ def test_image_jacobian_needs_gauss_newton():
 
     from stages.splat.config import SplatSection
 
-    with pytest.raises(ValidationError, match="track_jacobian=image is gauss_newton's linearisation"):
-        SplatSection(track_jacobian="image", track_optimizer="adam", sigma_3dgs="fixed")
+    with pytest.raises(ValidationError, match="jacobian=image is gauss_newton's linearisation"):
+        SplatSection(track={"jacobian": "image", "optimizer": "adam"}, factors={"sigma": "fixed"})
     with pytest.raises(ValidationError):
-        SplatSection(track_jacobian="analytic")
-    assert SplatSection(track_jacobian="image").track_jacobian == "image"
+        SplatSection(track={"jacobian": "analytic"})
+    assert SplatSection(track={"jacobian": "image"}).track.jacobian == "image"
 
 
 def test_tracked_sigma_needs_gauss_newton():
@@ -376,10 +376,10 @@ def test_tracked_sigma_needs_gauss_newton():
 
     from stages.splat.config import SplatSection
 
-    assert SplatSection().sigma_3dgs == "tracked"                      # the default
-    assert SplatSection(sigma_3dgs="fixed", track_optimizer="adam").track_optimizer == "adam"
-    with pytest.raises(ValidationError, match=r"sigma_3dgs=tracked \(the default\) needs track_optimizer=gauss_newton"):
-        SplatSection(sigma_3dgs="tracked", track_optimizer="adam")
+    assert SplatSection().factors.sigma == "tracked"                      # the default
+    assert SplatSection(factors={"sigma": "fixed"}, track={"optimizer": "adam"}).track.optimizer == "adam"
+    with pytest.raises(ValidationError, match=r"factors.sigma=tracked \(the default\) needs track.optimizer=gauss_newton"):
+        SplatSection(factors={"sigma": "tracked"}, track={"optimizer": "adam"})
 
 
 def test_resolve_rule_fires_only_within_the_factor():
@@ -684,8 +684,8 @@ def test_a_ring_is_mapped_at_the_poses_its_resolve_returns(scene):
     arr, T, f = scene
     old = dataclasses.replace(f, index=0, name="old", ring=0)
     new = dataclasses.replace(f, index=1, name="new", ring=1)
-    sp = SplatSection(map_min_iterations=5, map_iterations_per_frame=1, track_min_pixels=100, backend="cpu",
-                      track_iterations=3)
+    sp = SplatSection(map={"min_iterations": 5, "iterations_per_frame": 1}, track={"min_pixels": 100, "iterations": 3},
+                      backend="cpu")
     T0 = _pose(T, np.array([0.01, 0.0, 0.0]), "xy_yaw")
     shifted = {n: np.linalg.inv(_pose(T, np.array([0.002 * (k + 1), 0.0, 0.0]), "xy_yaw"))
                for k, n in enumerate(("old", "new"))}
