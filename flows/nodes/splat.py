@@ -49,6 +49,7 @@ from stages.splat.ring_step import (beta_figures, final_pass, final_rows, ring_m
 from stages.splat.rings import plan_rings
 from stages.splat.state import POSE_COLS, poses_of
 from storage import formats
+from storage.artifacts import IngestArtifact
 from storage.errors import StageError
 from storage.store import Manifest
 
@@ -72,7 +73,7 @@ def rings(out: Path, cfg: RingsSection, ingest: Manifest, graph: Manifest, recti
     names = traj["name"].astype(str).to_numpy()
     stamps = traj["stamp_s"].to_numpy(float)
     if poses == "reference":
-        T = io.reference_T_world_cam(formats.read_json(ingest.path("survey.json")), names, stamps, T, max_time_diff_s)
+        T = io.reference_T_world_cam(IngestArtifact(ingest).survey, names, stamps, T, max_time_diff_s)
     rect, dep = io.frame_table(rectify), io.frame_table(monodepth)
     sigma = traj["sigma_pos_m"].to_numpy(float)
     plan = plan_rings(T, np.array([n in rect.index and bool(rect.loc[n, "ok"]) for n in names], bool),
@@ -123,7 +124,7 @@ def splat_seed(out: Path, cfg: SplatSection, rings: Manifest, graph: Manifest, r
     traj = formats.read_table(graph.path("trajectory.parquet"))
     cov = np.stack(traj["cov_6x6"].map(lambda c: np.asarray(c, float).reshape(6, 6)))
     frames = io.load_frames(rdf, seed_rows(rdf, cfg), rectify, monodepth, features)
-    points = (io.sfm_points(formats.read_json(ingest.path("survey.json")), rdf, poses_of(rdf))
+    points = (io.sfm_points(IngestArtifact(ingest).survey, rdf, poses_of(rdf))
               if cfg.init == "sfm" else None)
     n = int(((rdf["ring"].to_numpy() >= 0) & ~rdf["heldout"].to_numpy(bool)).sum()) \
         if cfg.schedule == "batch" else len(frames)
@@ -194,7 +195,7 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
     io.write_tum(out / "trajectory.tum", stamps, res.T_loop)
     formats.write_table(out / "trajectory_map.parquet", pd.DataFrame({**base, **{c: poses[c] for c in POSE_COLS}}))
     io.write_tum(out / "trajectory_map.tum", stamps, res.T_map)
-    ate_rows = io.trajectory_ate(formats.read_json(ingest.path("survey.json")), poses["name"].astype(str).to_numpy(),
+    ate_rows = io.trajectory_ate(IngestArtifact(ingest).survey, poses["name"].astype(str).to_numpy(),
                                  stamps, {"splat": res.T_loop, "splat_map": res.T_map}, max_time_diff_s)
     formats.write_table(out / "ate.parquet", pd.DataFrame(ate_rows, columns=["method", "against", "ate_m", "matched"]))
     ring_figures = [m.figures for m in ring_artifacts]

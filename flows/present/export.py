@@ -232,7 +232,9 @@ def why_missing(arts: RunArtifacts, stage: str) -> str:
 # -- trajectories -----------------------------------------------------------------------
 def trajectories(arts: RunArtifacts, report: ExportReport | None = None) -> dict[str, Trajectory]:
     """Every trajectory of the run, in TRAJECTORY_ORDER (what is missing goes to ``report``)."""
-    from flows.nodes.navigation import associate_reference, _extrinsic, _poses, reference_trajectories
+    from flows.nodes.navigation import associate_reference, reference_trajectories
+    from stages.geometry import T_from_xyz_quat
+    from storage.artifacts import IngestArtifact
     from stages.ekf import pose_rows
     from stages.evaluate_trajectory import EvaluateTrajectorySection
 
@@ -246,7 +248,7 @@ def trajectories(arts: RunArtifacts, report: ExportReport | None = None) -> dict
     if ingest is None:
         miss(f"every trajectory: {why_missing(arts, 'ingest')} (its frames and survey.json give the clock)")
         return out
-    survey = formats.read_json(ingest.path("survey.json"))
+    survey = IngestArtifact(ingest).survey
     frames = formats.read_table(ingest.path("frames.parquet"))
     fst = frames["stamp_s"].to_numpy(float)
     ev = arts.get("evaluate_trajectory")
@@ -279,7 +281,8 @@ def trajectories(arts: RunArtifacts, report: ExportReport | None = None) -> dict
     ekf = arts.get("ekf")
     if ekf is not None:
         odo = formats.read_table(ekf.path("odometry_T_odom_body.parquet"))
-        T = _poses(odo) @ _extrinsic(survey, "camera")
+        T = T_from_xyz_quat(odo[["x", "y", "z"]].to_numpy(float), odo[["qw", "qx", "qy", "qz"]].to_numpy(float)) \
+            @ survey.extrinsic("camera")
         tab = pd.DataFrame({"stamp_s": odo["stamp_s"].to_numpy(float), "name": odo["name"].astype(str).to_numpy(),
                             **pose_rows(T)})
         for c in ("sigma_pos_m", "imu_segment"):

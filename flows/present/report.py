@@ -38,6 +38,7 @@ import pandas as pd
 from flows.present.state import stage_state
 from stages.splat.rings import NOT_KEYFRAME
 from storage import formats
+from storage.artifacts import IngestArtifact
 from storage.errors import ReefMapError
 from storage.store import ArtifactStore
 
@@ -223,7 +224,7 @@ def _overview(ctx: ReportContext) -> Section:
     st = ctx.status
     plan = _read_json(ctx.workdir / "runs" / ctx.run_id / "plan.json") or {}
     ingest = ctx.arts.get("ingest")
-    survey = formats.read_json(ingest.path("survey.json")) if ingest is not None else {}
+    survey = IngestArtifact(ingest).survey if ingest is not None else None
     counts: dict[str, int] = {}
     for s in st["stages"].values():
         counts[s["state"]] = counts.get(s["state"], 0) + 1
@@ -231,7 +232,8 @@ def _overview(ctx: ReportContext) -> Section:
     rows = [("run", ctx.run_id), ("state", st.get("state")),
             ("wall time", f"{wall:.1f} s" if isinstance(wall, (int, float)) else "n/a (the run has no summary: "
                                                                             "running or interrupted)"),
-            ("survey", f"{survey.get('name', 'n/a')} ({survey.get('root', 'n/a (no ingest artifact)')})"),
+            ("survey", f"{survey.meta.name} ({survey.root})" if survey is not None
+             else "n/a (no ingest artifact)"),
             ("started", time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(plan["started_s"]))
              if "started_s" in plan else "n/a"),
             ("command", "reefmap " + " ".join(plan.get("command") or [])),
