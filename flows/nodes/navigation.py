@@ -38,17 +38,6 @@ logger = logging.getLogger(__name__)
 POSE_COLS = ["x", "y", "z", "qw", "qx", "qy", "qz"]
 
 
-def _ingested(survey: IngestedSurvey | dict) -> IngestedSurvey:
-    """Transitional: flows/nodes/splat.py and flows/present/export.py still hand over the survey.json
-    object itself; read it as the record. Goes once they pass IngestArtifact(ingest).survey."""
-    return survey if isinstance(survey, IngestedSurvey) else IngestedSurvey.from_json(survey)
-
-
-def _extrinsic(survey: IngestedSurvey | dict, sensor: str) -> np.ndarray:
-    """Transitional, for flows/present/export.py only: ``survey.extrinsic(sensor)``."""
-    return _ingested(survey).extrinsic(sensor)
-
-
 def _poses(df: pd.DataFrame) -> np.ndarray:
     return T_from_xyz_quat(df[["x", "y", "z"]].to_numpy(float), df[["qw", "qx", "qy", "qz"]].to_numpy(float))
 
@@ -195,7 +184,6 @@ def reference_trajectories(survey: IngestedSurvey) -> dict[str, tuple[Path, pd.D
     docs/ARCHITECTURE.md "Survey folder": reference/trajectory.csv is on the camera clock (the image
     names' stamps), so clock_offsets_s.camera applies to it as to the frames; truth/trajectory.csv
     is on the common clock, and a survey may carry that file alone of truth/."""
-    survey = _ingested(survey)
     out = {}
     if survey.reference_trajectory:
         p = survey.reference_trajectory

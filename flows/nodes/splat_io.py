@@ -20,8 +20,8 @@ import pandas as pd
 import torch
 
 from flows.nodes.features import load_features
-from flows.nodes.navigation import (TAG_FRAME, _ingested, associate_reference, build_pose_graph,
-                                    reference_trajectories, tag_frame_error, truth_T_tag_world)
+from flows.nodes.navigation import (TAG_FRAME, associate_reference, build_pose_graph, reference_trajectories,
+                                    tag_frame_error, truth_T_tag_world)
 from stages import evaluate_trajectory as ev_alg
 from stages.geometry import matrix_to_quat_wxyz
 from stages.graph import GraphSection, PoseGraph
@@ -169,7 +169,7 @@ def reference_T_world_cam(survey: IngestedSurvey, names: np.ndarray, stamps: np.
     reference camera centres to the graph's (the reference may be in any world frame)."""
     from evo.core.geometry import umeyama_alignment
 
-    refs = reference_trajectories(_ingested(survey))
+    refs = reference_trajectories(survey)
     if "reference" not in refs:
         raise StageError("splat.poses=reference, but the survey has no reference/trajectory.csv; "
                          "use splat.poses=graph or add the reference trajectory")
@@ -193,7 +193,7 @@ def sfm_points(survey: IngestedSurvey, rdf: pd.DataFrame, T_world_cam: np.ndarra
 
     from stages.monodepth.reference import image_key
 
-    sp = _ingested(survey).reference_sparse
+    sp = survey.reference_sparse
     if not sp:
         raise StageError("splat.init=sfm needs the survey's reference/sparse COLMAP model; use splat.init=monodepth")
     rec = pycolmap.Reconstruction(str(sp))
@@ -229,7 +229,6 @@ def trajectory_ate(survey: IngestedSurvey, names: np.ndarray, stamps: np.ndarray
                    max_diff_s: float) -> list[dict]:
     """ATE RMSE (SE(3) Umeyama, evo; as graph.ate_m) of each estimate [N, 4, 4] against the
     survey's reference and truth trajectories (the evaluate_trajectory association)."""
-    survey = _ingested(survey)
     frames = pd.DataFrame({"name": names, "stamp_s": stamps})
     rows = []
     for against, (path, df, offset) in reference_trajectories(survey).items():
