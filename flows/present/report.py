@@ -224,7 +224,11 @@ def _overview(ctx: ReportContext) -> Section:
     st = ctx.status
     plan = _read_json(ctx.workdir / "runs" / ctx.run_id / "plan.json") or {}
     ingest = ctx.arts.get("ingest")
-    survey = IngestArtifact(ingest).survey if ingest is not None else None
+    try:
+        survey = IngestArtifact(ingest).survey if ingest is not None else None
+        survey_row = f"{survey.meta.name} ({survey.root})" if survey is not None else "n/a (no ingest artifact)"
+    except ReefMapError as e:   # a damaged survey.json: the report still shows the rest
+        survey_row = f"n/a ({e})"
     counts: dict[str, int] = {}
     for s in st["stages"].values():
         counts[s["state"]] = counts.get(s["state"], 0) + 1
@@ -232,8 +236,7 @@ def _overview(ctx: ReportContext) -> Section:
     rows = [("run", ctx.run_id), ("state", st.get("state")),
             ("wall time", f"{wall:.1f} s" if isinstance(wall, (int, float)) else "n/a (the run has no summary: "
                                                                             "running or interrupted)"),
-            ("survey", f"{survey.meta.name} ({survey.root})" if survey is not None
-             else "n/a (no ingest artifact)"),
+            ("survey", survey_row),
             ("started", time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(plan["started_s"]))
              if "started_s" in plan else "n/a"),
             ("command", "reefmap " + " ".join(plan.get("command") or [])),
