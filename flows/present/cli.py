@@ -115,10 +115,40 @@ def cmd_status(args) -> int:
     from flows.runs import run_status
 
     st = run_status(args.workdir, args.run)
+    if st.get("run_id") is not None:
+        st["disk"] = disk_usage(Path(args.workdir), st)
     if args.json:
         print(json.dumps(st, indent=1, default=str))
     else:
         print_status(st, sys.stdout)
+    return EXIT_OK
+
+
+def disk_usage(workdir: Path, st: dict) -> dict:
+    """Bytes of the run's artifacts per stage, of the whole store, and what `reefmap gc` would free."""
+    from flows import gc
+
+    per = gc.stage_bytes(workdir, st)
+    try:
+        p = gc.plan(workdir, 1)
+        free, total = p.delete_bytes, p.delete_bytes + p.keep_bytes
+    except ReefMapError:
+        free, total = 0, sum(per.values())
+    return {"stage_bytes": per, "run_bytes": sum(per.values()), "store_bytes": total, "gc_frees_bytes": free}
+
+
+def cmd_gc(args) -> int:
+    """reefmap gc: delete the artifacts no kept run references (flows/gc.py)."""
+    from flows import gc
+
+    p = gc.collect(Path(args.workdir), args.keep_runs, dry_run=args.dry_run)
+    verb = "would delete" if args.dry_run else "deleted"
+    if args.dry_run:
+        for e in p.delete:
+            what = f"{e.stage}/{e.key}" if e.kind == "artifact" else f"{e.kind}/{e.key}"
+            print(f"  {gc.human(e.bytes):>9}  {what}")
+    print(f"gc: {verb} {len(p.delete)} entries, {gc.human(p.delete_bytes)}; kept {len(p.keep)} artifacts, "
+          f"{gc.human(p.keep_bytes)}, those of run(s) {', '.join(p.kept_runs)}")
     return EXIT_OK
 
 
@@ -345,6 +375,13 @@ def print_status(st: dict, out) -> None:
         out.write("no run in this workdir yet\n")
         return
     print_summary(st, out)
+    disk = st.get("disk")
+    if disk:
+        from flows.gc import human
+
+        per = ", ".join(f"{n} {human(b)}" for n, b in disk["stage_bytes"].items() if b)
+        out.write(f"disk: this run's artifacts {human(disk['run_bytes'])} ({per or 'none'}); the store holds "
+                  f"{human(disk['store_bytes'])}; reefmap gc would free {human(disk['gc_frees_bytes'])}\n")
     for name, s in st["stages"].items():
         if "items" in s:
             out.write(f"    {name} items: {s['items']}\n")
@@ -386,6 +423,14 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--run", default=None, help="a run id (default: the latest)")
     st.add_argument("--json", action="store_true")
     st.set_defaults(func=cmd_status)
+
+    g = sub.add_parser("gc", help="delete the artifacts no kept run references (never the latest run's; refused "
+                                  "while a run holds the workdir)")
+    g.add_argument("--workdir", required=True)
+    g.add_argument("--dry-run", action="store_true", help="list what would be deleted and its size; delete nothing")
+    g.add_argument("--keep-runs", type=int, default=1, metavar="N",
+                   help="keep the artifacts of the N most recent runs (default 1: the latest)")
+    g.set_defaults(func=cmd_gc)
 
     rp = sub.add_parser("report", help="write W/report/index.html for a run: plots, renders, wall times, warnings")
     rp.add_argument("--workdir", required=True)
