@@ -39,3 +39,16 @@ class RenderError(ReefMapError):
 
 class SimulationError(ReefMapError):
     """A simulator preset or parameter is invalid."""
+
+
+class DiskFullError(StoreError):
+    """A write failed, or a stage would not fit, for lack of space on the workdir's file system.
+
+    The message (built by storage.diskspace) names the path, the cause, the bytes needed and free
+    and the fix; the numbers are also attributes (``None`` where unknown). ``args`` is the message
+    alone, so the error pickles (a Dask worker sends it back) with its attributes."""
+
+    def __init__(self, message: str, *, path: str | None = None, needed: int | None = None,
+                 free: int | None = None, mount: str | None = None, stage: str | None = None):
+        super().__init__(message)
+        self.path, self.needed, self.free, self.mount, self.stage = path, needed, free, mount, stage
