@@ -1,16 +1,44 @@
 """File formats of the artifact store: Parquet tables, EXR (float depth, half linear
 RGB), PNG, JSON, PLY. Conventions are converted here and nowhere else (docs/ARCHITECTURE.md "Conventions", rule 3).
+
+A writer that fails for lack of space raises storage.errors.DiskFullError naming the path, the
+bytes it was writing and the bytes free (storage.diskspace); any other failure is raised as it was.
 """
 from __future__ import annotations
 
 import json
 import os
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
-from storage.errors import StoreError
+from storage import diskspace
+from storage.errors import DiskFullError, StoreError
+
+
+@contextmanager
+def _writing(path: str | os.PathLike, nbytes: int | None) -> Iterator[None]:
+    """Turn a failure for lack of space while writing ``nbytes`` to ``path`` into DiskFullError
+    (the half-written file removed first, so that the bytes free it names are those it had)."""
+    try:
+        yield
+    except DiskFullError:
+        raise
+    except Exception as e:
+        if diskspace.is_no_space(e):
+            _discard(path)
+            raise diskspace.disk_full(path, nbytes, cause=e) from e
+        raise
+
+
+def _discard(path: str | os.PathLike) -> None:
+    """Remove a half-written file (it would be overwritten anyway; nothing reads it)."""
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
 
 
 # -- tables -------------------------------------------------------------------
@@ -20,7 +48,8 @@ def write_table(path: str | os.PathLike, df) -> Path:
     import pyarrow.parquet as pq
 
     table = pa.Table.from_pandas(df, preserve_index=False)
-    pq.write_table(table, str(path), compression="zstd")
+    with _writing(path, table.nbytes):
+        pq.write_table(table, str(path), compression="zstd")
     return Path(path)
 
 
@@ -65,9 +94,9 @@ def read_trajectory_csv(path: str | os.PathLike):
 
 # -- JSON ---------------------------------------------------------------------
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
-    with open(path, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True, default=_np_default)
-        f.write("\n")
+    text = json.dumps(obj, indent=1, sort_keys=True, default=_np_default) + "\n"
+    with _writing(path, len(text.encode())), open(path, "w") as f:
+        f.write(text)
     return Path(path)
 
 
@@ -95,7 +124,8 @@ def write_exr_depth(path: str | os.PathLike, depth_m: np.ndarray) -> Path:
     d = np.ascontiguousarray(depth_m, dtype=np.float32)
     if d.ndim != 2:
         raise StoreError(f"depth map for {path} must be [H, W], got shape {d.shape}")
-    OpenEXR.File(_exr_header(), {"Z": d}).write(str(path))
+    with _writing(path, d.nbytes):
+        OpenEXR.File(_exr_header(), {"Z": d}).write(str(path))
     return Path(path)
 
 
@@ -106,7 +136,8 @@ def write_exr_rgb(path: str | os.PathLike, rgb_linear: np.ndarray) -> Path:
     a = np.ascontiguousarray(rgb_linear, dtype=np.float16)
     if a.ndim != 3 or a.shape[2] != 3:
         raise StoreError(f"RGB image for {path} must be [H, W, 3], got shape {a.shape}")
-    OpenEXR.File(_exr_header(), {"RGB": a}).write(str(path))
+    with _writing(path, a.nbytes):
+        OpenEXR.File(_exr_header(), {"RGB": a}).write(str(path))
     return Path(path)
 
 
@@ -138,8 +169,14 @@ def write_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:
     a = np.asarray(rgb)
     if a.ndim == 3:
         a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(str(path), a):
-        raise StoreError(f"cannot write PNG {path}")
+    with _writing(path, a.nbytes):
+        ok = cv2.imwrite(str(path), a)
+    if not ok:   # imwrite says no more than that; a file system short of its size is why, most likely
+        if Path(path).parent.is_dir() and diskspace.looks_full(path, a.nbytes):
+            _discard(path)
+            raise diskspace.disk_full(path, a.nbytes)
+        raise StoreError(f"cannot write PNG {path} (OpenCV's imwrite failed; "
+                         f"{diskspace.fmt_bytes(diskspace.free_bytes(path))} free there)")
     return Path(path)
 
 
@@ -166,7 +203,8 @@ def write_ply(path: str | os.PathLike, fields: dict[str, np.ndarray]) -> Path:
     arr = np.empty(n.pop(), dtype=[(k, "f4") for k in fields])
     for k, v in fields.items():
         arr[k] = v
-    PlyData([PlyElement.describe(arr, "vertex")]).write(str(path))
+    with _writing(path, arr.nbytes):
+        PlyData([PlyElement.describe(arr, "vertex")]).write(str(path))
     return Path(path)
 
 
