@@ -40,6 +40,11 @@ the page cache survives those):
 - The run journal (``runs/<id>/events.jsonl``, summary, ``runs/latest``) is not fsynced:
   its last lines can be lost, so ``status`` may show finished stages as interrupted. The
   store, not the journal, decides what a resume recomputes.
+
+A full disk (storage.diskspace): a write in the staging folder (the stage's own, or the manifest's
+in publish) that fails for lack of space raises storage.errors.DiskFullError, naming the path,
+the bytes needed and free and the fix. The staging folder is removed (that frees what it held),
+nothing is published, and the rerun recomputes only the artifacts that were not published.
 """
 from __future__ import annotations
 
@@ -55,7 +60,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Literal
 
-from storage.errors import StoreError
+from storage import diskspace
+from storage.errors import DiskFullError, StoreError
 from storage.hashing import fsync_dir, sha256_bytes
 
 VerifyMode = Literal["full", "fast", "off"]
@@ -199,15 +205,27 @@ class ArtifactStore:
 
     # -- writing ----------------------------------------------------------------
     @contextmanager
-    def staging(self, stage: str, key: str) -> Iterator[Path]:
-        """A fresh, empty temporary folder; removed if the body raises."""
-        self.tmp.mkdir(parents=True, exist_ok=True)
+    def staging(self, stage: str, key: str, need_bytes: int | None = None) -> Iterator[Path]:
+        """A fresh, empty temporary folder; removed if the body raises.
+
+        A failure for lack of space (creating the folder, or in the body: a stage's own writes,
+        publish) is raised as DiskFullError; ``need_bytes`` is what it says was needed when the
+        failing write does not know its own size (the stage's estimate, storage.diskspace)."""
         d = self.tmp / f"{stage}-{key}-{os.getpid()}-{next(_counter)}"
-        d.mkdir()
+        try:
+            self.tmp.mkdir(parents=True, exist_ok=True)
+            d.mkdir()
+        except OSError as e:
+            if diskspace.is_no_space(e):
+                raise diskspace.disk_full(d, need_bytes, cause=e, stage=stage) from e
+            raise
         try:
             yield d
-        except BaseException:
+        except BaseException as e:
             shutil.rmtree(d, ignore_errors=True)
+            if isinstance(e, Exception) and not isinstance(e, DiskFullError) and diskspace.is_no_space(e):
+                where = getattr(e, "filename", None) or d
+                raise diskspace.disk_full(where, need_bytes, cause=e, stage=stage) from e
             raise
 
     def publish(
@@ -227,7 +245,21 @@ class ArtifactStore:
         """Write the manifest last, then move ``tmp_dir`` into place in one rename.
 
         ``figures`` key the stages downstream (they enter the content digest); ``timings``
-        (wall times) are recorded beside them and never do."""
+        (wall times) are recorded beside them and never do. A write (or fsync) that fails for
+        lack of space raises DiskFullError and publishes nothing (``tmp_dir`` stays, for
+        staging to remove)."""
+        try:
+            return self._publish(tmp_dir, stage=stage, key=key, inputs=inputs, config=config,
+                                 code_version=code_version, figures=figures, wall_s=wall_s, item=item,
+                                 timings=timings)
+        except OSError as e:   # an fsync, a folder or the rename (the manifest's write says its own size)
+            if diskspace.is_no_space(e):
+                raise diskspace.disk_full(e.filename or tmp_dir, _held_bytes(tmp_dir), cause=e, stage=stage) from e
+            raise
+
+    def _publish(self, tmp_dir: Path, *, stage: str, key: str, inputs: dict[str, Any], config: dict[str, Any],
+                 code_version: str, figures: dict[str, Any], wall_s: float, item: str | None,
+                 timings: dict[str, Any] | None) -> Manifest:
         if (tmp_dir / MANIFEST).exists():
             raise StoreError(f"stage {stage} wrote a file named {MANIFEST}; that name is the store's")
         entries = []
@@ -244,10 +276,16 @@ class ArtifactStore:
             "figures": figures, "timings": timings, "created_s": time.time(), "wall_s": wall_s,
             "item": item, "digest": content_digest(files, figures),
         }
-        with open(tmp_dir / MANIFEST, "w") as f:
-            json.dump(body, f, indent=1, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
+        text = json.dumps(body, indent=1, sort_keys=True).encode()
+        try:
+            with open(tmp_dir / MANIFEST, "wb") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as e:
+            if diskspace.is_no_space(e):
+                raise diskspace.disk_full(tmp_dir / MANIFEST, len(text), cause=e, stage=stage) from e
+            raise
         for q in sorted(q for q in tmp_dir.rglob("*") if q.is_dir()):
             fsync_dir(q)                       # the entries of subfolders (depth/, mask/ ...)
         fsync_dir(tmp_dir)
@@ -265,6 +303,8 @@ class ArtifactStore:
             # was still running, a second run of the workdir) renamed its copy in between.
             won = self.lookup(stage, key, verify="full")
             if won is None:
+                if diskspace.is_no_space(e):
+                    raise
                 raise StoreError(f"cannot publish {stage} artifact {key} at {dest}: {e}") from e
             shutil.rmtree(tmp_dir, ignore_errors=True)
             return won
@@ -299,6 +339,14 @@ def pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def _held_bytes(folder: Path) -> int | None:
+    """Bytes of the files under ``folder`` (what publishing it writes out), None if unreadable."""
+    try:
+        return sum(q.stat().st_size for q in folder.rglob("*") if q.is_file())
+    except OSError:
+        return None
 
 
 def _sha256(path: Path, fsync: bool = False) -> str:
