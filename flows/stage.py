@@ -28,6 +28,14 @@ only ``config_fields`` enter the key (a training knob then no longer recomputes 
 pseudo ground truth), ``config_unkeyed`` are performance knobs it may read without keying
 on them, and the function gets a view of the section that raises StageError on any other
 field, so a field read but not keyed cannot go unnoticed.
+
+Free space (storage.diskspace, whose docstring has the estimate's rule): before a stage starts,
+the workdir's file system must have the stage's estimated need free (the floor
+``REEFMAP_MIN_FREE_BYTES``, 256 MiB by default, plus the mean size of its published artifacts
+times those still to make), else it stops with storage.errors.DiskFullError before anything of
+it starts; a write that finds the disk full raises the same error. Either is journalled as the
+stage's ``failed`` event (with its traceback, in events.jsonl); on the console Prefect's log
+line of it carries the message without the traceback (:class:`_DiskFullWithoutTraceback`).
 """
 from __future__ import annotations
 
@@ -38,7 +46,8 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable
 
-from storage.errors import StageError
+from storage import diskspace
+from storage.errors import DiskFullError, StageError
 from storage.hashing import canonical_json, code_fingerprint, digest_path, sha256_bytes
 from storage.store import ArtifactStore, Manifest
 
@@ -51,6 +60,30 @@ from prefect.cache_policies import NO_CACHE  # noqa: E402
 from flows.runs import RunContext  # noqa: E402
 
 logger = logging.getLogger("reefmap.stage")
+
+
+def is_disk_full(exc: BaseException | None) -> bool:
+    """A DiskFullError, or the flow's error naming one (flows/reconstruct.py joins the failed
+    stages' errors, ``"develop failed: DiskFullError: ..."``, into one StageError)."""
+    return isinstance(exc, DiskFullError) or (isinstance(exc, StageError) and "DiskFullError: " in str(exc))
+
+
+class _DiskFullWithoutTraceback(logging.Filter):
+    """Prefect logs a failed task (and flow) with its traceback; for a full disk the message says
+    all there is (where, how much, the fix), so the console gets it without the traceback, which
+    stays in the stage's ``failed`` event of events.jsonl."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and is_disk_full(record.exc_info[1]):
+            record.exc_info = None
+            record.exc_text = None
+        return True
+
+
+_NO_TRACEBACK = _DiskFullWithoutTraceback()
+for _name in ("prefect.task_runs", "prefect.flow_runs"):
+    if _NO_TRACEBACK not in logging.getLogger(_name).filters:
+        logging.getLogger(_name).addFilter(_NO_TRACEBACK)
 
 
 def input_digest(value: Any) -> Any:
@@ -180,6 +213,19 @@ class StageSpec:
         return cache_key(self.name, self.version, self.code_version, self.keyed_config(cfg),
                          inputs)[0]
 
+    def check_space(self, ctx: RunContext, left: int, per_item: bool, item: str | None = None,
+                    key: str | None = None) -> int:
+        """Stop before this stage starts when the workdir's file system has less free than its
+        estimated need for ``left`` artifacts still to make (storage.diskspace.check_free):
+        journalled as the stage's failed event, then DiskFullError. Returns the need [bytes]."""
+        try:
+            return diskspace.check_free(ctx.workdir, self.name, left, per_item).bytes
+        except DiskFullError as e:
+            if item is None:   # a frame's task: Prefect logs its error (outside a flow the caller gets it)
+                logger.error("%s: %s", self.name, e)
+            _journal_failed(ctx, self.name, item, key, 0.0, e)
+            raise
+
     def lookup(self, ctx: RunContext, cfg: Any = None, item: str | None = None,
                **inputs: Any) -> Manifest | None:
         """The published artifact of these inputs (journalled as cached), or None."""
@@ -227,7 +273,8 @@ class StageSpec:
                 miss.append(i)
             else:
                 results[i] = hit
-        if miss:
+        if miss:   # room for all of them, before any starts (each task checks for its own again)
+            self.check_space(ctx, len(miss), per_item=True)
             futures = self.task.map(ctx=unmapped(ctx), cfg=unmapped(cfg),
                                     item=[items[i] for i in miss],
                                     **{k: [v[i] for i in miss] for k, v in mapped.items()},
@@ -248,21 +295,20 @@ class StageSpec:
         hit = store.lookup(self.name, key, verify=ctx.verify_artifacts)
         if hit is not None:
             return self._journal_hit(ctx, item, key, hit)
+        need = self.check_space(ctx, 1, per_item=item is not None, item=item, key=key)
         ctx.log_event(stage=self.name, item=item, event="start", key=key)
         t0 = time.perf_counter()
         try:
-            with store.staging(self.name, key) as tmp:
+            with store.staging(self.name, key, need_bytes=need) as tmp:
                 figures, timings = split_timings(self.name, self.fn(tmp, self._view(cfg), **inputs))
                 wall = time.perf_counter() - t0
                 m = store.publish(tmp, stage=self.name, key=key, inputs=digests,
                                   config=keyed, code_version=self.code_version,
                                   figures=figures, wall_s=wall, item=item, timings=timings)
         except BaseException as e:
-            wall = time.perf_counter() - t0
-            ctx.log_event(stage=self.name, item=item, event="failed", key=key, wall_s=wall,
-                          error=f"{type(e).__name__}: {e}",
-                          traceback="".join(traceback.format_exception(e))[-4000:])
+            _journal_failed(ctx, self.name, item, key, time.perf_counter() - t0, e)
             raise
+        diskspace.record_published(store.root, self.name, item is not None, _artifact_bytes(m))
         logger.log(logging.DEBUG if item is not None else logging.INFO,
                    "%s: computed in %.2f s", label, wall)
         ctx.log_event(stage=self.name, item=item, event="done", key=key, wall_s=wall,
@@ -272,6 +318,28 @@ class StageSpec:
 
     def __call__(self, *args, **kwargs):
         return self.fn(*args, **kwargs)
+
+
+def _artifact_bytes(m: Manifest) -> int:
+    """What an artifact holds on disk: its files and its manifest [bytes]."""
+    try:
+        manifest = m.path("manifest.json").stat().st_size
+    except OSError:
+        manifest = 0
+    return manifest + sum(f.size for f in m.files)
+
+
+def _journal_failed(ctx: RunContext, stage: str, item: str | None, key: str | None, wall: float,
+                    e: BaseException) -> None:
+    """The stage's failed event with its traceback. A journal that cannot be written (the disk
+    that just filled up) is logged, and the stage's own error is what propagates."""
+    try:
+        ctx.log_event(stage=stage, item=item, event="failed", key=key, wall_s=wall,
+                      error=f"{type(e).__name__}: {e}",
+                      traceback="".join(traceback.format_exception(e))[-4000:])
+    except OSError as journal_error:
+        logger.error("%s: cannot journal its failure in %s (%s)", stage, ctx.run_dir / "events.jsonl",
+                     journal_error)
 
 
 def _run_name(name: str) -> str:
@@ -493,8 +561,17 @@ def submit_map(spec: StageSpec, ctx: RunContext, cfg: Any, items: list[str], map
     fixed = fixed or {}
     if in_flow():
         return spec.map_cached(ctx, cfg, items, mapped, fixed)
-    return [spec.run(ctx, cfg, item=item, **{k: v[i] for k, v in mapped.items()}, **fixed)
-            for i, item in enumerate(items)]
+    hits: list[Manifest | None] = []
+    for i, item in enumerate(items):     # the cached ones first, so that the space check counts the rest
+        try:
+            hits.append(spec.lookup(ctx, cfg, item=item, **{k: v[i] for k, v in mapped.items()}, **fixed))
+        except Exception:  # noqa: BLE001 - e.g. an input file gone: spec.run raises it below
+            hits.append(None)
+    left = sum(h is None for h in hits)
+    if left:
+        spec.check_space(ctx, left, per_item=True)
+    return [h if h is not None else spec.run(ctx, cfg, item=item, **{k: v[i] for k, v in mapped.items()}, **fixed)
+            for i, (item, h) in enumerate(zip(items, hits))]
 
 
 def skip(ctx: RunContext, stage: str, upstream: list[str]) -> Skipped:
