@@ -214,14 +214,15 @@ class StageSpec:
                          inputs)[0]
 
     def check_space(self, ctx: RunContext, left: int, per_item: bool, item: str | None = None,
-                    key: str | None = None) -> int:
+                    key: str | None = None, log: bool = False) -> int:
         """Stop before this stage starts when the workdir's file system has less free than its
         estimated need for ``left`` artifacts still to make (storage.diskspace.check_free):
-        journalled as the stage's failed event, then DiskFullError. Returns the need [bytes]."""
+        journalled as the stage's failed event, then DiskFullError. Returns the need [bytes].
+        ``log``: log the error too (where no Prefect task does: the check before a mapped stage)."""
         try:
             return diskspace.check_free(ctx.workdir, self.name, left, per_item).bytes
         except DiskFullError as e:
-            if item is None:   # a frame's task: Prefect logs its error (outside a flow the caller gets it)
+            if log:
                 logger.error("%s: %s", self.name, e)
             _journal_failed(ctx, self.name, item, key, 0.0, e)
             raise
@@ -274,7 +275,7 @@ class StageSpec:
             else:
                 results[i] = hit
         if miss:   # room for all of them, before any starts (each task checks for its own again)
-            self.check_space(ctx, len(miss), per_item=True)
+            self.check_space(ctx, len(miss), per_item=True, log=True)
             futures = self.task.map(ctx=unmapped(ctx), cfg=unmapped(cfg),
                                     item=[items[i] for i in miss],
                                     **{k: [v[i] for i in miss] for k, v in mapped.items()},
@@ -569,7 +570,7 @@ def submit_map(spec: StageSpec, ctx: RunContext, cfg: Any, items: list[str], map
             hits.append(None)
     left = sum(h is None for h in hits)
     if left:
-        spec.check_space(ctx, left, per_item=True)
+        spec.check_space(ctx, left, per_item=True, log=True)
     return [h if h is not None else spec.run(ctx, cfg, item=item, **{k: v[i] for k, v in mapped.items()}, **fixed)
             for i, (item, h) in enumerate(zip(items, hits))]
 

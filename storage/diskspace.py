@@ -218,12 +218,12 @@ class Need:
     sampled: int
 
     def rule(self, stage: str, per_item: bool) -> str:
+        floor = f"the floor {ENV_MIN_FREE} = {fmt_bytes(self.floor)}"
         if self.mean is None:
-            return (f"the floor {fmt_bytes(self.floor)} ({ENV_MIN_FREE}) alone: no published artifact of "
-                    f"{stage} to size it by yet")
+            return f"{floor} alone: no published artifact of {stage} to size it by yet"
         unit = "frame(s)" if per_item else "artifact(s)"
-        return (f"the floor {fmt_bytes(self.floor)} ({ENV_MIN_FREE}) + {self.left} {unit} left x "
-                f"{fmt_bytes(self.mean)}, the mean of {self.sampled} published artifact(s) of {stage}")
+        return (f"{floor} + {self.left} {unit} left x {fmt_bytes(self.mean)}, the mean of {self.sampled} "
+                f"published artifact(s) of {stage}")
 
 
 def estimate(artifacts_root: str | os.PathLike, stage: str, left: int, per_item: bool) -> Need:
