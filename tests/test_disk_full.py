@@ -289,6 +289,7 @@ def test_a_run_that_fills_the_disk_fails_clearly_and_the_rerun_recomputes_only_w
     assert r.returncode == 1, r.stdout + r.stderr[-3000:]
     assert "Traceback" not in r.stderr, r.stderr[-5000:]
     assert "no space left" in r.stdout, r.stdout
+    assert "reefmap: no space left" in r.stderr and "free on the file system" in r.stderr, r.stderr[-3000:]
     summary = json.loads((work / "runs" / (work / "runs" / "latest").read_text().strip() / "summary.json").read_text())
     assert "DiskFullError: no space left" in summary["error"], summary["error"]
     _assert_disk_full_message(summary["error"], str(fs))

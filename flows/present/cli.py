@@ -101,7 +101,11 @@ def _run_holding_lock(args, cfg) -> int:
         if tb and cfg.run.log_level == "DEBUG":
             print(tb, file=sys.stderr)
         failed = [n for n, st in (summary.get("stages") or {}).items() if st.get("state") == "failed"]
-        if failed or not summary.get("error"):
+        full = next((st["error"] for st in (summary.get("stages") or {}).values()
+                     if str(st.get("error") or "").startswith("DiskFullError: ")), None)
+        if full:   # the disk, not the code: the message says what is needed and free, and the fix
+            print(f"reefmap: {full.removeprefix('DiskFullError: ')}", file=sys.stderr)
+        elif failed or not summary.get("error"):
             print(f"reefmap: the run failed; each failed stage's traceback is in {summary.get('events')} "
                   f"(its \"failed\" events); rerun the same command to resume", file=sys.stderr)
         else:      # nothing failed in a stage: the flow itself did (e.g. Prefect's server never came up)
