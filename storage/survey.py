@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import os
 import re
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +25,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
+from storage.config_base import YamlProblem, load_yaml, safe_repr
 from storage.errors import StoreError, SurveyError
 
 logger = logging.getLogger(__name__)
@@ -46,13 +48,14 @@ _NORMALISED = "survey_json"   # validation context: the values come from survey.
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN / inf are no calibration, offset or size: "Input should be a finite number"
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class CameraCalibration(_Strict):
     model: Literal["opencv", "fisheye", "pinhole"]
-    width: int = Field(gt=0)    # [px] of the developed RAW frame
-    height: int = Field(gt=0)   # [px]
+    width: int = Field(gt=0, le=100_000)    # [px] of the developed RAW frame
+    height: int = Field(gt=0, le=100_000)   # [px]
     fx: float = Field(gt=0)     # [px]
     fy: float = Field(gt=0)     # [px]
     cx: float                   # [px]
@@ -118,7 +121,7 @@ class ClockOffsets(_Strict):
 
 class Landmark(_Strict):
     family: Literal["tag36h11", "tag25h9", "tag16h5", "tag36h10"] = "tag36h11"
-    id: int = Field(0, ge=0)
+    id: int = Field(0, ge=0, le=100_000)
     size_m: float = Field(0.30, gt=0, le=5.0)   # black square's edge [m]
 
 
@@ -221,7 +224,7 @@ class IngestedSurvey:
             for err in e.errors():
                 key = ".".join(str(p) for p in err["loc"])
                 msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
-                got = "" if err["type"] == "missing" else f" (got {err.get('input')!r})"
+                got = "" if err["type"] == "missing" else f" (got {_shown(err.get('input'))})"
                 problems.append(f"key {key}: {msg}{got}")
             raise StoreError(f"{source}: {len(problems)} bad field(s): {'; '.join(problems)}; {fix}") from None
         meta = SurveyMeta.model_validate({k: getattr(j, k) for k in SurveyMeta.model_fields})
@@ -294,11 +297,20 @@ def _read_meta(path: Path, problems: list[str]) -> SurveyMeta | None:
         problems.append(f"{path}: missing (copy configs/survey-template.yaml there and fill it in)")
         return None
     try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        line = f":{mark.line + 1}" if mark else ""
-        problems.append(f"{path}{line}: not valid YAML ({getattr(e, 'problem', e)})")
+        data = path.read_bytes()
+    except OSError as e:
+        problems.append(f"{path}: cannot be read ({e.strerror or e})")
+        return None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        problems.append(f"{path}: not UTF-8 text (byte 0x{data[e.start]:02x} at offset {e.start}); save it as UTF-8")
+        return None
+    try:
+        raw = load_yaml(text)
+    except YamlProblem as e:
+        line = f":{e.line}" if e.line else ""
+        problems.append(f"{path}{line}: not valid YAML ({e.reason})")
         return None
     if not isinstance(raw, dict):
         problems.append(f"{path}: must be a mapping of keys (name, camera, extrinsics, ...)")
@@ -306,27 +318,34 @@ def _read_meta(path: Path, problems: list[str]) -> SurveyMeta | None:
     try:
         return SurveyMeta.model_validate(raw)
     except ValidationError as e:
-        lines = _yaml_key_lines(path)
+        lines = _yaml_key_lines(text)
         for err in e.errors():
             key = ".".join(str(p) for p in err["loc"])
             line = lines.get(key) or lines.get(key.rsplit(".", 1)[0])
             where = f"{path}:{line}" if line else str(path)
             msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
-            got = "" if err["type"] == "missing" else f" (got {err.get('input')!r})"
+            got = "" if err["type"] == "missing" else f" (got {_shown(err.get('input'))})"
             problems.append(f"{where}: key {key}: {msg}{got}")
         return None
 
 
-def _yaml_key_lines(path: Path) -> dict[str, int]:
+def _shown(value) -> str:
+    """repr of a value for a message, cut at 200 characters (storage.config_base.safe_repr)."""
+    return safe_repr(value, 200)
+
+
+def _yaml_key_lines(text: str) -> dict[str, int]:
     """Map dotted key -> 1-based line number, for error messages."""
     out: dict[str, int] = {}
     try:
-        node = yaml.compose(path.read_text())
-    except yaml.YAMLError:
+        node = yaml.compose(text)
+    except (yaml.YAMLError, RecursionError):
         return out
+    seen: set[int] = set()
 
     def walk(n, prefix):
-        if isinstance(n, yaml.MappingNode):
+        if isinstance(n, yaml.MappingNode) and id(n) not in seen:   # an alias may point back up (&a {b: *a})
+            seen.add(id(n))
             for k, v in n.value:
                 key = f"{prefix}.{k.value}" if prefix else str(k.value)
                 out[key] = k.start_mark.line + 1
@@ -354,7 +373,7 @@ def _read_frames(root: Path, problems: list[str]) -> list[Frame]:
             listed = []
             for i, row in enumerate(df.itertuples(index=False), start=2):
                 p = img_dir / str(row.file)
-                if not p.is_file():
+                if not _is_file(p):
                     problems.append(f"{csv}:{i}: file {row.file} not found in {img_dir}")
                 else:
                     listed.append((i, float(row.stamp_s), p))
@@ -424,6 +443,14 @@ def probe_images(paths: list[Path]) -> list[ImageProbe]:
         return list(ex.map(probe_image, paths))
 
 
+def _is_file(p: Path) -> bool:
+    """p.is_file(), False also where the path cannot be looked up (a name too long: ENAMETOOLONG)."""
+    try:
+        return p.is_file()
+    except OSError:
+        return False
+
+
 def _read_sensor(root: Path, stream: str, problems: list[str]):
     base = root / "sensors" / stream
     csv, pq = base.with_suffix(".csv"), base.with_suffix(".parquet")
@@ -446,12 +473,39 @@ def _read_csv_checked(path, required, optional, problems, numeric=None):
     Reports rows by their line in the file (header = line 1)."""
     import pandas as pd
 
+    unreadable: tuple[type[BaseException], ...] = (OSError, ValueError, pd.errors.ParserError)
+    if path.suffix == ".parquet":
+        import pyarrow
+
+        unreadable += (pyarrow.ArrowException,)   # its ArrowTypeError, ArrowNotImplementedError, ...
     try:
-        df = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path, skipinitialspace=True)
-    except (OSError, ValueError, pd.errors.ParserError) as e:
+        if path.suffix == ".parquet":
+            df = pd.read_parquet(path)
+        else:
+            with warnings.catch_warnings():
+                # rows longer than the header: by default pandas takes their first field(s) for row names
+                # and shifts every column by one; index_col=False drops the extra fields with this warning
+                warnings.simplefilter("error", pd.errors.ParserWarning)
+                df = pd.read_csv(path, skipinitialspace=True, index_col=False)
+    except pd.errors.ParserWarning:
+        problems.append(f"{path}: rows have more fields than the header has names; name every column in the "
+                        f"header or delete the extra fields")
+        return None
+    except unreadable as e:
         problems.append(f"{path}: cannot be read as a table ({e})")
         return None
     df.columns = [str(c).strip() for c in df.columns]
+    n_before = len(problems)
+    names = list(df.columns)
+    for c in dict.fromkeys((*required, *optional, *(numeric or ()))):
+        # pandas renames a repeated header name c to c.1, c.2, ... (a CSV); stripping spaces makes names equal
+        n = names.count(c) + sum(1 for x in names if re.fullmatch(re.escape(c) + r"\.\d+", x)
+                                 and path.suffix != ".parquet")
+        if c in names and n > 1:
+            problems.append(f"{path}: column {c} appears {n} times in the header (spaces around names do not "
+                            f"count; has {names}); keep one")
+    if len(problems) > n_before:
+        return None
     missing = [c for c in required if c not in df.columns]
     if missing:
         problems.append(f"{path}: missing column(s) {missing} (has {list(df.columns)}; needs {list(required)})")
@@ -459,15 +513,23 @@ def _read_csv_checked(path, required, optional, problems, numeric=None):
     if len(df) == 0:
         problems.append(f"{path}: has a header but no rows")
         return None
-    n_before = len(problems)
     cols = numeric if numeric is not None else [c for c in (*required, *optional) if c in df.columns]
     for c in cols:
-        vals = pd.to_numeric(df[c], errors="coerce")
+        if df[c].dtype.kind in "mM":   # Parquet datetime64 / timedelta64: to_numeric would give nanoseconds
+            what = "dates" if df[c].dtype.kind == "M" else "durations"
+            problems.append(f"{path}: column {c} holds {what} ({df[c].dtype}), not seconds; write it as "
+                            f"float seconds (e.g. (t - t0).total_seconds())")
+            continue
+        try:
+            vals = pd.to_numeric(df[c], errors="coerce")
+        except OverflowError:   # a Python int past float64 (a CSV cell of hundreds of digits)
+            vals = pd.to_numeric(df[c].map(_int_as_float), errors="coerce")
         bad = np.flatnonzero(vals.isna().to_numpy() & df[c].notna().to_numpy())
         nan = np.flatnonzero(df[c].isna().to_numpy())
         if c == "valid":
             nan = nan[:0]
-        for kind, idx in (("is not a number", bad), ("is empty or NaN", nan)):
+        inf = np.flatnonzero(np.isinf(vals.to_numpy(np.float64, na_value=np.nan)))
+        for kind, idx in (("is not a number", bad), ("is empty or NaN", nan), ("is infinite (or too large)", inf)):
             if len(idx):
                 lines = ", ".join(str(i + 2) for i in idx[:5]) + (" …" if len(idx) > 5 else "")
                 problems.append(f"{path}: column {c} {kind} at line(s) {lines} ({len(idx)} row(s)); fix or delete those rows")
@@ -484,12 +546,27 @@ def _read_csv_checked(path, required, optional, problems, numeric=None):
     return df
 
 
+def _int_as_float(v):
+    """A cell for pd.to_numeric: an int too large for a float64 is ±inf (then reported as infinite)."""
+    if isinstance(v, int) and not isinstance(v, bool):
+        try:
+            return float(v)
+        except OverflowError:
+            return np.inf if v > 0 else -np.inf
+    return v
+
+
 def _read_ros(root: Path, ros: RosSource, sensors, sensor_files, problems) -> None:
     """Sensor streams from a ROS 1 / ROS 2 bag (rosbags), converted to the CSV schema."""
     import pandas as pd
 
     bag = root / ros.bag
-    if not bag.exists():
+    try:
+        there = bag.exists()
+    except OSError as e:   # e.g. a name longer than the file system takes
+        problems.append(f"{_shown(str(bag))}: cannot be opened ({e.strerror or e}; named by survey.yaml ros.bag)")
+        return
+    if not there:
         problems.append(f"{bag}: missing (named by survey.yaml ros.bag)")
         return
     try:
