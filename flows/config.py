@@ -25,7 +25,7 @@ from stages.ekf import EkfSection
 from stages.evaluate_trajectory import EvaluateTrajectorySection
 from stages.graph import GraphSection
 from flows import pipeline
-from storage.config_base import Cores, Section, format_validation_error, machine_cores, read_yaml_mapping
+from storage.config_base import Cores, Section, YamlProblem, format_validation_error, load_yaml, machine_cores, read_yaml_mapping
 from storage.errors import ConfigError
 from storage.paths import data_dir
 
@@ -109,12 +109,12 @@ def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str,
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected section.key=value")
         dotted, raw = item.split("=", 1)
-        keys = [k for k in dotted.strip().split(".") if k]
+        keys = [k.strip() for k in dotted.split(".") if k.strip()]   # "run . max_workers" names run.max_workers
         if len(keys) < 2:
             raise ConfigError(f"--set {item!r}: the key must name a section and a field, e.g. run.max_workers=4")
         try:
-            value = yaml.safe_load(raw)
-        except yaml.YAMLError:
+            value = load_yaml(raw)
+        except YamlProblem:   # not YAML (bad syntax, nested too deeply, a number too long): the string as typed
             value = raw
         node = out
         for k in keys[:-1]:
