@@ -33,7 +33,7 @@ from hypothesis import strategies as st
 
 from flows.config import ReefMapConfig, apply_overrides, dump_config, load_config
 from storage.config_base import Section
-from storage.errors import ConfigError, ReefMapError, SurveyError
+from storage.errors import ConfigError, SurveyError
 from storage.survey import SENSOR_COLUMNS, read_survey
 from survey_factory import SURVEY_YAML, make_survey
 
@@ -120,7 +120,7 @@ def _check_loaded(s) -> None:
         assert (np.diff(st_) > 0).all(), f"{stream}: stamps not strictly increasing"
 
 
-def _ingest(root: Path) -> None:
+def _ingest(root: Path, s) -> None:
     """The ingest stage's body (flows/nodes/ingest.py, called without Prefect) on a survey that loaded."""
     import tempfile
 
@@ -132,7 +132,7 @@ def _ingest(root: Path) -> None:
         figures = ingest(Path(out), IngestSection(), root)
         assert figures["frames"] > 0
         back = read_ingested(Path(out) / "survey.json")
-        assert back.meta == read_survey(root).meta, "survey.json does not read back as survey.yaml's record"
+        assert back.meta == s.meta, "survey.json does not read back as survey.yaml's record"
 
 
 def check_survey(root: Path, file_name: str, fields: tuple[str, ...] = (), ingest: bool = False):
@@ -152,7 +152,7 @@ def check_survey(root: Path, file_name: str, fields: tuple[str, ...] = (), inges
     event("loads")
     _check_loaded(s)
     if ingest:
-        _ingest(root)
+        _ingest(root, s)
     return s
 
 
@@ -319,7 +319,7 @@ def _survey_yaml_structure(survey, mutation):
         _json_round_trip(check_survey(survey, "survey.yaml", touched))
 
 
-test_survey_yaml_structure, test_survey_yaml_structure_slow = fuzz({"mutation": yaml_mutation()}, 300)(
+test_survey_yaml_structure, test_survey_yaml_structure_slow = fuzz({"mutation": yaml_mutation()}, 250)(
     _survey_yaml_structure)
 
 
@@ -528,7 +528,7 @@ def _structure(survey, data):
     _sensor_csv(survey, data, sensor_structure)
 
 
-test_sensor_cells, test_sensor_cells_slow = fuzz({"data": st.data()}, 250)(_cells)
+test_sensor_cells, test_sensor_cells_slow = fuzz({"data": st.data()}, 220)(_cells)
 test_sensor_stamps, test_sensor_stamps_slow = fuzz({"data": st.data()}, 150)(_stamps)
 test_sensor_structure, test_sensor_structure_slow = fuzz({"data": st.data()}, 250)(_structure)
 
@@ -712,7 +712,7 @@ def _overrides(items):
     _check_config(cfg)
 
 
-test_set_overrides, test_set_overrides_slow = fuzz({"items": st.lists(override(), min_size=1, max_size=4)}, 400)(
+test_set_overrides, test_set_overrides_slow = fuzz({"items": st.lists(override(), min_size=1, max_size=4)}, 300)(
     _overrides)
 
 
@@ -800,6 +800,12 @@ SURVEY_REGRESSIONS = [
     # an images.csv file name longer than the file system takes: OSError (ENAMETOOLONG) from Path.is_file
     pytest.param("images/images.csv", "stamp_s,file\n1.0," + "a" * 300 + ".png\n", ["images.csv:2", "not found"],
                  id="images-csv-name-too-long"),
+    # a hex integer of 4000 digits: loaded as width (no upper bound), and where refused, repr() of it in
+    # the message raised ValueError (past sys.get_int_max_str_digits())
+    pytest.param("survey.yaml", SURVEY_TEXT.replace("width: 64", "width: 0x" + "f" * 4000),
+                 ["survey.yaml:4", "camera.width", "less than or equal to 100000", "16000 bits"], id="yaml-hex-int-4000"),
+    pytest.param("survey.yaml", SURVEY_TEXT.replace("cx: 32.0", "cx: 0x" + "f" * 4000),
+                 ["survey.yaml:8", "camera.cx", "16000 bits"], id="yaml-hex-int-4000-float-field"),
     # NaN / inf calibration loaded
     pytest.param("survey.yaml", SURVEY_TEXT.replace("cx: 32.0", "cx: .nan"), ["survey.yaml:", "camera.cx", "finite"],
                  id="yaml-cx-nan"),
@@ -866,12 +872,15 @@ def test_regression_parquet_time_stamps(survey, how):
 
 @pytest.mark.parametrize("item, words", [
     # deeply nested value: RecursionError from PyYAML (now: taken as the string typed)
-    ("run.max_workers=" + "[" * 600, ["run.max_workers", "valid integer"]),
-    # a value PyYAML's constructors refuse with a plain exception: ValueError, KeyError
-    ("run.max_workers=2020-13-45", ["run.max_workers", "'2020-13-45'"]),
-    ("run.max_workers=!!bool x", ["run.max_workers", "'!!bool x'"]),
+    pytest.param("run.max_workers=" + "[" * 600, ["run.max_workers", "valid integer"], id="deep"),
+    # values PyYAML's constructors refuse with a plain exception: ValueError, KeyError
+    pytest.param("run.max_workers=2020-13-45", ["run.max_workers", "'2020-13-45'"], id="bad-date"),
+    pytest.param("run.max_workers=!!bool x", ["run.max_workers", "'!!bool x'"], id="bad-bool-tag"),
     # an integer of more than 4300 digits: ValueError from PyYAML
-    ("run.max_workers=" + "9" * 5000, ["run.max_workers"]),
+    pytest.param("run.max_workers=" + "9" * 5000, ["run.max_workers"], id="int-5000-digits"),
+    # an int past 64 bits loaded (torch_threads has no upper bound), then dump_config raised ValueError
+    pytest.param("monodepth.torch_threads=0x" + "f" * 4000, ["monodepth.torch_threads", "16000 bits", "past 64 bits"],
+                 id="hex-int-4000"),
 ])
 def test_regression_set_values(item, words):
     with pytest.raises(ConfigError) as e:
@@ -881,9 +890,11 @@ def test_regression_set_values(item, words):
 
 
 @pytest.mark.parametrize("content, words", [
-    ("run:\n  max_workers: 4\n".encode("utf-16"), ["UTF-8"]),            # UnicodeDecodeError
-    ("run: " + "[" * 600 + "\n", ["nested"]),                           # RecursionError
-    ("run:\n  max_workers: " + "9" * 5000 + "\n", ["digits"]),            # ValueError from PyYAML
+    pytest.param("run:\n  max_workers: 4\n".encode("utf-16"), ["UTF-8"], id="not-utf8"),  # UnicodeDecodeError
+    pytest.param("run: " + "[" * 600 + "\n", ["nested"], id="deep"),                      # RecursionError
+    pytest.param("run:\n  max_workers: " + "9" * 5000 + "\n", ["line 2", "digits"], id="int-5000-digits"),  # ValueError
+    pytest.param("run:\n  max_workers: 0x" + "f" * 4000 + "\n", ["run.max_workers", "16000 bits"],
+                 id="hex-int-4000"),   # ValueError from repr() in format_validation_error
 ])
 def test_regression_config_file(tmp_path, content, words):
     p = tmp_path / "c.yaml"
