@@ -904,3 +904,14 @@ def test_regression_config_file(tmp_path, content, words):
     assert str(p) in str(e.value)
     for w in words:
         assert w in str(e.value), str(e.value)
+
+
+@pytest.mark.parametrize("value", ["2020-13-45", "!!bool x", "[" * 600, "9" * 5000, "{a: [1, 2"])
+def test_a_simulator_set_value_pyyaml_refuses_is_a_simulation_error(value):
+    """`reefmap simulate --set k=v`: a value PyYAML cannot load (a plain ValueError / KeyError /
+    RecursionError inside PyYAML) is the simulator's own error naming the key, not a traceback."""
+    from stages.simulate.config import load_preset
+    from storage.errors import SimulationError
+
+    with pytest.raises(SimulationError, match=r"cannot parse value .* of camera\.width"):
+        load_preset("demo", {"camera.width": value})

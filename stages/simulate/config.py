@@ -17,10 +17,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-import yaml
 from pydantic import Field, ValidationError, model_validator
 
-from storage.config_base import Section, format_validation_error, read_yaml_mapping
+from storage.config_base import Section, YamlProblem, format_validation_error, load_yaml, read_yaml_mapping, safe_repr
 from storage.errors import SimulationError
 from storage.paths import data_dir
 
@@ -414,9 +413,9 @@ def _set_dotted(tree: dict, key: str, value: object, model: type[Section]) -> No
         if i == len(parts) - 1:
             if isinstance(value, str) and ann is not str:
                 try:
-                    value = yaml.safe_load(value)  # CLI --set k=v passes strings
-                except yaml.YAMLError as e:
-                    raise SimulationError(f"cannot parse value {value!r} of {key}: {e}") from e
+                    value = load_yaml(value)  # CLI --set k=v passes strings
+                except YamlProblem as e:   # bad syntax, and values PyYAML refuses with a plain exception
+                    raise SimulationError(f"cannot parse value {safe_repr(value)} of {key}: {e.reason}") from None
             node[part] = value
             return
         if not (isinstance(ann, type) and issubclass(ann, Section)):
