@@ -154,11 +154,3 @@ def stage_bytes(workdir: Path, status: dict) -> dict[str, int]:
         keys += [r["key"] for r in s.get("per_item") or [] if r.get("key")]
         out[name] = sum(folder_bytes(arts / name / k) for k in dict.fromkeys(keys))
     return out
-
-
-def human(n: int) -> str:
-    for unit in ("B", "KB", "MB", "GB"):
-        if abs(n) < 1000 or unit == "GB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1000
-    return f"{n:.1f} TB"

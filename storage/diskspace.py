@@ -115,14 +115,21 @@ def looks_full(path: str | os.PathLike, needed: int | None) -> bool:
     return free is not None and free < max(needed or 0, LOW_FREE_BYTES)
 
 
+def short_bytes(n: int | float) -> str:
+    """``n`` bytes in binary units, one decimal: "322.8 MiB" ("17 B" below a KiB)."""
+    n = int(n)
+    for unit, size in (("TiB", TiB), ("GiB", GiB), ("MiB", MiB), ("KiB", KiB)):
+        if abs(n) >= size:
+            return f"{n / size:.1f} {unit}"
+    return f"{n} B"
+
+
 def fmt_bytes(n: int | float | None) -> str:
+    """``n`` bytes for an error message: short, with the exact count ("225.0 KiB (230,400 bytes)")."""
     if n is None:
         return "an unknown number of bytes"
     n = int(n)
-    for unit, size in (("TiB", TiB), ("GiB", GiB), ("MiB", MiB), ("KiB", KiB)):
-        if n >= size:
-            return f"{n / size:.1f} {unit} ({n:,} bytes)"
-    return f"{n:,} bytes"
+    return f"{short_bytes(n)} ({n:,} bytes)" if abs(n) >= KiB else f"{n:,} bytes"
 
 
 def _fix(extra: str = "") -> str:

@@ -144,15 +144,16 @@ def disk_usage(workdir: Path, st: dict) -> dict:
 def cmd_gc(args) -> int:
     """reefmap gc: delete the artifacts no kept run references (flows/gc.py)."""
     from flows import gc
+    from storage.diskspace import short_bytes
 
     p = gc.collect(Path(args.workdir), args.keep_runs, dry_run=args.dry_run)
     verb = "would delete" if args.dry_run else "deleted"
     if args.dry_run:
         for e in p.delete:
             what = f"{e.stage}/{e.key}" if e.kind == "artifact" else f"{e.kind}/{e.key}"
-            print(f"  {gc.human(e.bytes):>9}  {what}")
-    print(f"gc: {verb} {len(p.delete)} entries, {gc.human(p.delete_bytes)}; kept {len(p.keep)} artifacts, "
-          f"{gc.human(p.keep_bytes)}, those of run(s) {', '.join(p.kept_runs)}")
+            print(f"  {short_bytes(e.bytes):>9}  {what}")
+    print(f"gc: {verb} {len(p.delete)} entries, {short_bytes(p.delete_bytes)}; kept {len(p.keep)} artifacts, "
+          f"{short_bytes(p.keep_bytes)}, those of run(s) {', '.join(p.kept_runs)}")
     return EXIT_OK
 
 
@@ -381,11 +382,11 @@ def print_status(st: dict, out) -> None:
     print_summary(st, out)
     disk = st.get("disk")
     if disk:
-        from flows.gc import human
+        from storage.diskspace import short_bytes
 
-        per = ", ".join(f"{n} {human(b)}" for n, b in disk["stage_bytes"].items() if b)
-        out.write(f"disk: this run's artifacts {human(disk['run_bytes'])} ({per or 'none'}); the store holds "
-                  f"{human(disk['store_bytes'])}; reefmap gc would free {human(disk['gc_frees_bytes'])}\n")
+        per = ", ".join(f"{n} {short_bytes(b)}" for n, b in disk["stage_bytes"].items() if b)
+        out.write(f"disk: this run's artifacts {short_bytes(disk['run_bytes'])} ({per or 'none'}); the store holds "
+                  f"{short_bytes(disk['store_bytes'])}; reefmap gc would free {short_bytes(disk['gc_frees_bytes'])}\n")
     for name, s in st["stages"].items():
         if "items" in s:
             out.write(f"    {name} items: {s['items']}\n")
