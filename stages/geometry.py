@@ -105,6 +105,11 @@ def T_from_xyz_quat(xyz: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:  # [...,
     return make_T(quat_wxyz_to_matrix(q_wxyz), xyz)
 
 
+def poses_of(df) -> np.ndarray:  # a table with x, y, z, qw, qx, qy, qz columns -> [N, 4, 4]
+    """The poses of a trajectory table (the project's pose columns: position, then quaternion wxyz)."""
+    return T_from_xyz_quat(df[["x", "y", "z"]].to_numpy(float), df[["qw", "qx", "qy", "qz"]].to_numpy(float))
+
+
 def xyz_quat_from_T(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # [..., 4, 4] -> [..., 3], [..., 4]
     return np.array(T[..., :3, 3]), matrix_to_quat_wxyz(T[..., :3, :3])
 

@@ -258,7 +258,8 @@ def test_held_out_frames_of_earlier_rings_follow_a_re_solve():
     import numpy as np
     import pandas as pd
 
-    from stages.splat.state import heldout_follow, poses_of, set_pose
+    from stages.geometry import poses_of
+    from stages.splat.state import heldout_follow, set_pose
 
     n = 6
     poses = pd.DataFrame({"index": np.arange(n), "ring": [0, 0, 1, 1, 2, 3],

@@ -16,13 +16,13 @@ from flows.nodes.splat_io import load_frames
 from flows.progress import Progress
 from flows.stage import stage
 from stages import rectify as rect_alg
+from stages.geometry import poses_of
 from stages.rectify import RectifySection
 from stages.splat.config import EvaluateRenderSection, SplatSection, UncertaintySection
 from stages.splat.evaluate import (distractor_figures, evaluate_frames, heldout_track_params, no_heldout_reason,
                                    render_figures, tracked_figures)
 from stages.splat.gaussians import GaussianMap
 from stages.splat.ring_step import beta_params
-from stages.splat.state import poses_of
 from stages.splat.uncertainty import BetaModel
 from storage import formats
 from storage.artifacts import IngestArtifact

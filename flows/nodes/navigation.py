@@ -27,7 +27,7 @@ from stages import attitude as att_alg
 from stages import ekf as ekf_alg
 from stages import evaluate_trajectory as ev_alg
 from stages import graph as graph_alg
-from stages.geometry import T_from_xyz_quat, match_stamps, matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from stages.geometry import T_from_xyz_quat, match_stamps, matrix_to_quat_wxyz, poses_of, quat_wxyz_to_matrix
 from storage import formats
 from storage.artifacts import IngestArtifact
 from storage.errors import StageError
@@ -36,10 +36,6 @@ from storage.survey import IngestedSurvey
 
 logger = logging.getLogger(__name__)
 POSE_COLS = ["x", "y", "z", "qw", "qx", "qy", "qz"]
-
-
-def _poses(df: pd.DataFrame) -> np.ndarray:
-    return T_from_xyz_quat(df[["x", "y", "z"]].to_numpy(float), df[["qw", "qx", "qy", "qz"]].to_numpy(float))
 
 
 # -- attitude ----------------------------------------------------------------------
@@ -135,7 +131,7 @@ def build_pose_graph(cfg: graph_alg.GraphSection, ingest: Manifest, ekf_m: Manif
         j = np.clip(np.searchsorted(a["stamp_s"].to_numpy(), odo["stamp_s"].to_numpy()), 0, len(a) - 1)
         up = quat_wxyz_to_matrix(a[["qw", "qx", "qy", "qz"]].to_numpy(float)[j])[:, 2, :]
     seg = odo["imu_segment"].to_numpy(int) if "imu_segment" in odo.columns else None   # older ekf artifacts: one
-    pg = graph_alg.PoseGraph(cfg, _poses(odo), rel, ing.survey.extrinsic("camera"),
+    pg = graph_alg.PoseGraph(cfg, poses_of(odo), rel, ing.survey.extrinsic("camera"),
                              tag_detections(det_df, frames), depth, up, odo["stamp_s"].to_numpy(float), seg)
     return pg, odo
 
@@ -240,7 +236,7 @@ def evaluate_trajectory(out: Path, cfg: ev_alg.EvaluateTrajectorySection, ingest
     survey, frames = ing.survey, ing.frames()
     odo = formats.read_table(ekf.path("odometry_T_odom_body.parquet"))
     traj = formats.read_table(graph.path("trajectory.parquet"))
-    T_ekf_cam = _poses(odo) @ survey.extrinsic("camera")
+    T_ekf_cam = poses_of(odo) @ survey.extrinsic("camera")
     est = {"ekf": (_per_frame(odo, frames, T_ekf_cam[:, :3, 3], matrix_to_quat_wxyz(T_ekf_cam[:, :3, :3])), cfg.align_ekf),
            "graph": (_per_frame(traj, frames, traj[["x", "y", "z"]].to_numpy(float),
                                 traj[["qw", "qx", "qy", "qz"]].to_numpy(float)), cfg.align_graph)}

@@ -41,13 +41,14 @@ from flows.nodes import splat_io as io
 from flows.progress import Progress
 from flows.stage import stage
 from stages import ekf as ekf_alg
+from stages.geometry import poses_of
 from stages.graph import GraphSection
 from stages.splat.config import RingsSection, SplatSection, UncertaintySection
 from stages.splat.gaussians import scene_extent
 from stages.splat.ring_step import (beta_figures, final_pass, final_rows, ring_map_steps, ring_rows, ring_step,
                                     seed_rows, seed_step, seed_steps)
 from stages.splat.rings import plan_rings
-from stages.splat.state import POSE_COLS, poses_of
+from stages.splat.state import POSE_COLS
 from storage import formats
 from storage.artifacts import IngestArtifact
 from storage.errors import StageError

@@ -23,7 +23,7 @@ from flows.nodes.features import load_features
 from flows.nodes.navigation import (TAG_FRAME, associate_reference, build_pose_graph, reference_trajectories,
                                     tag_frame_error, truth_T_tag_world)
 from stages import evaluate_trajectory as ev_alg
-from stages.geometry import matrix_to_quat_wxyz
+from stages.geometry import matrix_to_quat_wxyz, poses_of
 from stages.graph import GraphSection, PoseGraph
 from stages.splat.config import SplatSection, UncertaintySection
 from stages.splat.frames import Frame
@@ -31,7 +31,7 @@ from stages.splat.gaussians import GaussianMap
 from stages.splat.ply import to_ply_fields
 from stages.splat.resolve import GraphProblem
 from stages.splat.ring_step import beta_params
-from stages.splat.state import RingState, poses_of
+from stages.splat.state import RingState
 from stages.splat.uncertainty import BetaModel
 from storage import formats
 from storage.errors import RenderError, StageError

@@ -89,10 +89,9 @@ class Trajectory:
 
     @property
     def T_world_cam(self) -> np.ndarray:   # [N, 4, 4]
-        from stages.geometry import T_from_xyz_quat
+        from stages.geometry import poses_of
 
-        return T_from_xyz_quat(self.table[["x", "y", "z"]].to_numpy(float),
-                               self.table[["qw", "qx", "qy", "qz"]].to_numpy(float))
+        return poses_of(self.table)
 
 
 @dataclass(frozen=True)
@@ -233,7 +232,7 @@ def why_missing(arts: RunArtifacts, stage: str) -> str:
 def trajectories(arts: RunArtifacts, report: ExportReport | None = None) -> dict[str, Trajectory]:
     """Every trajectory of the run, in TRAJECTORY_ORDER (what is missing goes to ``report``)."""
     from flows.nodes.navigation import associate_reference, reference_trajectories
-    from stages.geometry import T_from_xyz_quat
+    from stages.geometry import poses_of
     from storage.artifacts import IngestArtifact
     from stages.ekf import pose_rows
     from stages.evaluate_trajectory import EvaluateTrajectorySection
@@ -281,8 +280,7 @@ def trajectories(arts: RunArtifacts, report: ExportReport | None = None) -> dict
     ekf = arts.get("ekf")
     if ekf is not None:
         odo = formats.read_table(ekf.path("odometry_T_odom_body.parquet"))
-        T = T_from_xyz_quat(odo[["x", "y", "z"]].to_numpy(float), odo[["qw", "qx", "qy", "qz"]].to_numpy(float)) \
-            @ survey.extrinsic("camera")
+        T = poses_of(odo) @ survey.extrinsic("camera")
         tab = pd.DataFrame({"stamp_s": odo["stamp_s"].to_numpy(float), "name": odo["name"].astype(str).to_numpy(),
                             **pose_rows(T)})
         for c in ("sigma_pos_m", "imu_segment"):

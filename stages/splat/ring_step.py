@@ -21,6 +21,8 @@ import numpy as np
 import pandas as pd
 import torch
 
+from stages.geometry import poses_of
+
 from . import bridge
 from .config import SplatSection, UncertaintySection
 from .frames import Frame
@@ -28,7 +30,7 @@ from .loop import inv, map_params, ring_iteration, seed_map
 from .mapping import BetaWeighting, MapReport, optimise
 from .resolve import GraphProblem, reopt_enabled, resolve_graph, scale_figures
 from .rings import rule_sigmas, should_resolve
-from .state import RingState, heldout_follow, initial_poses_table, poses_of, set_pose
+from .state import RingState, heldout_follow, initial_poses_table, set_pose
 from .track import rejection_counts
 from .uncertainty import BetaModel, BetaParams
 

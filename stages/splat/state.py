@@ -13,17 +13,12 @@ from typing import Optional
 import numpy as np
 import pandas as pd
 
-from stages.geometry import T_from_xyz_quat, matrix_to_quat_wxyz
+from stages.geometry import matrix_to_quat_wxyz, poses_of
 
 from .gaussians import GaussianMap
 from .uncertainty import BetaModel
 
 POSE_COLS = ["x", "y", "z", "qw", "qx", "qy", "qz"]
-
-
-def poses_of(df: pd.DataFrame) -> np.ndarray:
-    """[N, 4, 4] T_world_cam from a table's x, y, z, qw, qx, qy, qz columns."""
-    return T_from_xyz_quat(df[["x", "y", "z"]].to_numpy(float), df[["qw", "qx", "qy", "qz"]].to_numpy(float))
 
 
 @dataclass
