@@ -1,0 +1,1 @@
+"""Reef products from the Gaussian map: orthomosaic, DEM, rugosity (pure functions)."""
