@@ -41,6 +41,7 @@ from .render import Lighting, cast, defocus_blur, defocus_sigma_px, motion_blur,
 from .scene import TAG_PX_PER_CELL, Scene, make_scene
 from .sensors import rpy_deg_matrix, simulate_dvl, simulate_imu, simulate_pressure
 from .trajectory import Trajectory, WaterCurrent
+from .truth_rasters import tag_frame_rasters, write_truth_rasters
 
 logger = logging.getLogger(__name__)
 
@@ -616,6 +617,9 @@ def _write_all(cfg, seed, root: Path, intr, intr_true, rays_raw, scene, traj, fr
     step = max(1, int(round(0.02 / scene.texel_m)))
     np.savez(tr / "heightfield.npz", height_m=scene.height_m[::step, ::step],
              x0_m=np.float64(-scene.extent_m), y0_m=np.float64(-scene.extent_m), spacing_m=np.float64(scene.texel_m * step))
+    # the same seafloor and its albedo as tag-frame GeoTIFFs at the scene's texel (truth_rasters.py)
+    write_truth_rasters(tr, tag_frame_rasters(scene.height_m, scene.albedo, scene.extent_m, scene.texel_m, np.eye(4),
+                                              scene.tag_rgba, scene.tag_extent_m))
     stage_s["reference_truth"] = time.perf_counter() - t
 
     (root / _RESUME_FILE).unlink(missing_ok=True)  # complete: nothing to resume
