@@ -174,3 +174,64 @@ def test_evaluation_without_truth_is_na():
     with pytest.raises(ValueError, match="dem has shape"):
         evaluate_products(dem[:5], np.ones((20, 30)), np.zeros((20, 30, 4), np.uint8), grid, 0.5, 1.0,
                           *rugosity(dem, 0.1, 1.0), None)
+
+
+# -- the node: products artifact + ingest artifact -> figures ----------------------------------
+class _Art:
+    """Stand-in for a Manifest: only ``path`` is read."""
+
+    def __init__(self, root):
+        self.root = root
+
+    def path(self, rel: str = ""):
+        return self.root / rel
+
+
+def _write(path, bands: np.ndarray, tf: tuple, dtype: str, nodata=None) -> None:
+    from rasterio.crs import CRS
+    from rasterio.transform import Affine
+
+    from stages.simulate.truth_rasters import TAG_FRAME_WKT
+
+    bands = bands[None] if bands.ndim == 2 else bands
+    with rasterio.open(path, "w", driver="GTiff", width=bands.shape[2], height=bands.shape[1], count=bands.shape[0],
+                       dtype=dtype, crs=CRS.from_wkt(TAG_FRAME_WKT), transform=Affine.from_gdal(*tf),
+                       nodata=nodata) as ds:
+        ds.write(bands.astype(dtype))
+
+
+def test_node_reads_the_artifacts_and_the_truth(tmp_path):
+    import json
+
+    from flows.nodes.evaluate_products import evaluate_products as node
+    from storage import formats
+    from storage.survey import IngestedSurvey, SurveyMeta
+    from survey_factory import SURVEY_YAML
+
+    h, alb_w, E, tx = _tiny_scene(n=61, texel=0.05)
+    r = tag_frame_rasters(h, alb_w, E, tx, np.eye(4))
+    root, ing, prod, out = (tmp_path / d for d in ("survey", "ingest", "products", "out"))
+    for d in (root / "truth", ing, prod, out):
+        d.mkdir(parents=True)
+    formats.write_json(ing / "survey.json", IngestedSurvey(SurveyMeta.model_validate(SURVEY_YAML), root).to_json())
+    dem = r.height_m + 0.01
+    dem[:3] = np.nan
+    cell = 0.5
+    rg, site = rugosity(dem, tx, cell)
+    _write(prod / "dem.tif", np.nan_to_num(dem, nan=NODATA), r.transform, "float32", NODATA)
+    _write(prod / "coverage.tif", np.where(np.isnan(dem), 0.0, 1.0), r.transform, "float32")
+    rgba = np.concatenate([np.round(linear_to_srgb(0.8 * r.albedo) * 255), np.full(dem.shape + (1,), 255.0)], -1)
+    _write(prod / "orthomosaic.tif", np.moveaxis(rgba, -1, 0), r.transform, "uint8")
+    rug_tf = (r.transform[0], cell, 0.0, r.transform[3], 0.0, -cell)
+    _write(prod / "rugosity.tif", np.nan_to_num(rg, nan=NODATA), rug_tf, "float32", NODATA)
+    formats.write_json(prod / "products.json", {"min_coverage": 0.5, "rugosity_cell_m": cell, "site_rugosity": site})
+
+    f = node.fn(out, None, products=_Art(prod), ingest=_Art(ing))
+    assert f["dem_rmse_m"].startswith("n/a (no truth/heightfield.tif")     # no truth rasters yet
+    write_truth_rasters(root / "truth", r)
+    f = node.fn(out, None, products=_Art(prod), ingest=_Art(ing))
+    assert f["dem_bias_m"] == pytest.approx(0.01, abs=1e-6) and f["dem_rmse_m"] == pytest.approx(0.01, abs=1e-6)
+    assert f["dem_cells"] == 58 * 61
+    assert abs(f["site_rugosity_rel_error"]) < 1e-4
+    assert f["ortho_psnr_db"] > 40.0
+    json.dumps(f)  # figures are plain JSON
