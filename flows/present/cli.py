@@ -352,7 +352,9 @@ def print_summary(summary: dict, out) -> None:
 HEADLINE = {"splat": ("ate_truth_m", "ate_tag_frame_truth_m", "ate_m", "frames_refined", "frames_rejected",
                       "rejected_by", "gaussians"),
             "splat.ring": ("frames", "refined", "rejected", "rejected_by", "resolved", "gaussians"),
-            "evaluate_render": ("psnr_db", "ssim", "psnr_heldout_db", "psnr_heldout_tracked_db", "ssim_heldout", "lpips")}
+            "evaluate_render": ("psnr_db", "ssim", "psnr_heldout_db", "psnr_heldout_tracked_db", "ssim_heldout", "lpips"),
+            "evaluate_products": ("dem_rmse_m", "dem_bias_m", "site_rugosity_rel_error", "rugosity_cell_rmse",
+                                  "ortho_psnr_db", "valid_fraction")}
 
 
 def _line(stage: str, figures: dict, n: int = 6) -> str:
