@@ -7,6 +7,7 @@
     reefmap tables   --survey DIR --workdir DIR [--config configs/paper-tables.yaml] [--set k=v ...]
     reefmap report   --workdir DIR [--run ID]          (W/report/index.html; `reefmap run` writes it too)
     reefmap export   --workdir DIR --format ply,colmap,nerfstudio,tum,parquet --out DIR
+    reefmap view     --workdir DIR [--host 127.0.0.1] [--port 8080] [--max-gaussians N]   (viser, in a browser)
     reefmap server   start|stop|status --dir DIR [--host H --port P]
     reefmap serve    [--name NAME --cron CRON ...]    reefmap submit --survey DIR --workdir DIR
     reefmap bench    render|pipeline [...]
@@ -235,6 +236,18 @@ def cmd_export(args) -> int:
         print(f"reefmap: nothing exported for {', '.join(failed)} (see the missing lines above)", file=sys.stderr)
         return EXIT_FAILED
     print(f"exported run {rep.run_id} to {rep.out}")
+    return EXIT_OK
+
+
+def cmd_view(args) -> int:
+    """reefmap view: the latest run's Gaussians, trajectories, tag and products in a browser (flows/present/viewer.py)."""
+    from flows.present.viewer import DEFAULT_MAX_GAUSSIANS, serve
+
+    n = DEFAULT_MAX_GAUSSIANS if args.max_gaussians is None else args.max_gaussians
+    try:
+        serve(args.workdir, args.host, args.port, n, args.run)
+    except KeyboardInterrupt:
+        print("viewer stopped")
     return EXIT_OK
 
 
@@ -483,6 +496,16 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--config", default=None, help="e.g. configs/paper-tables.yaml (its `tables` section: the matrix)")
     tb.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="applies to every run")
     tb.set_defaults(func=cmd_tables)
+
+    vw = sub.add_parser("view", help="an interactive 3D viewer of the latest run (Gaussians, trajectories, tag, "
+                                     "products) served to a browser")
+    vw.add_argument("--workdir", required=True)
+    vw.add_argument("--host", default="127.0.0.1", help="0.0.0.0 to serve other machines")
+    vw.add_argument("--port", type=int, default=8080, help="0: any free port")
+    vw.add_argument("--max-gaussians", type=int, default=None, metavar="N",
+                    help="show at most N Gaussians, the most opaque x largest (default 300000)")
+    vw.add_argument("--run", default=None, help="a run id (default: the latest)")
+    vw.set_defaults(func=cmd_view)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
     b.add_argument("what", choices=_benchmarks())
