@@ -4,11 +4,13 @@ One per-frame stage ``features`` (item = the frame's name) mapped over the frame
 rectify artifacts, then an aggregate ``features`` with ``frames.parquet`` (name, ok,
 reason, artifact, grid). Each frame's artifact holds ``features.npy``: float16 on the patch
 grid [h, w, C]. A per-frame key depends only on that frame's rectify artifact, the feature
-fields of the ``uncertainty`` section and the DINOv2 folder's content: adding frames or
-changing the MLP's settings recomputes nothing here.
+fields of the ``uncertainty`` section and the model's content (the DINOv2 folder, or the
+SHA-256 of the alex / vgg weight file): adding frames or changing the MLP's settings
+recomputes nothing here.
 
-The group runs only when β is on (``uncertainty.mode()``: DINOv2 weights given, or the
-fallback chosen); flows.pipeline.GROUP_SWITCHES plans it out otherwise.
+The group runs only when β is on (``uncertainty.mode()``: DINOv2 weights given, or a
+fallback chosen whose weights are installed); flows.pipeline.GROUP_SWITCHES plans it out
+otherwise.
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ from storage.errors import StageError
 from storage.store import MANIFEST, Manifest
 
 logger = logging.getLogger(__name__)
-FEATURE_FIELDS = ("fallback", "input_width", "patch_px")   # the DINOv2 folder keys through its content (model_dir)
+FEATURE_FIELDS = ("fallback", "input_width", "patch_px", "stride", "project_dim")   # the DINOv2 folder keys through its content (model_dir), the alex / vgg weights through weights_sha256
 
 
 _LOAD_LOCK = threading.Lock()
@@ -50,8 +52,23 @@ def _dinov2_cached(folder: str):
     return feat_alg.load_dinov2(folder)
 
 
+@functools.lru_cache(maxsize=2)
+def _backbone_cached(net: str):
+    from stages import pretrained
+
+    return pretrained.load_backbone(net)
+
+
+def _backbone(net: str):
+    """The pretrained ``net`` backbone, converted / loaded once per process (under the lock: the
+    first conversion writes the cache file)."""
+    with _LOAD_LOCK:
+        return _backbone_cached(net)
+
+
 @stage("features", version="1", config_fields=FEATURE_FIELDS, config_unkeyed=("dinov2_weights", "enabled"))
-def features_frame(out: Path, cfg: UncertaintySection, rectified: Manifest, model_dir: Optional[Path]) -> dict:
+def features_frame(out: Path, cfg: UncertaintySection, rectified: Manifest, model_dir: Optional[Path],
+                   weights_sha256: Optional[str] = None) -> dict:
     """crop.png -> features.npy (float16 [h, w, C])."""
     if not rectified.figures.get("ok", False):
         return {"ok": False, "reason": f"rectify: {rectified.figures.get('reason', 'failed')}"}
@@ -61,6 +78,9 @@ def features_frame(out: Path, cfg: UncertaintySection, rectified: Manifest, mode
     if model_dir is not None:
         f = feat_alg.dinov2_features(_dinov2(str(model_dir)), rgb, cfg.input_width)
         source = "dinov2"
+    elif cfg.fallback in feat_alg.PRETRAINED:
+        f = feat_alg.pretrained_features(_backbone(cfg.fallback), cfg.fallback, rgb, cfg.stride, cfg.project_dim)
+        source = cfg.fallback
     elif cfg.fallback == "patch_stats":
         f = feat_alg.patch_stats(rgb, cfg.patch_px)
         source = "patch_stats"
@@ -105,10 +125,13 @@ def features_stages(ctx, cfg: UncertaintySection, rectify: Any) -> dict[str, Any
     from flows.progress import track
 
     rectify = resolve(rectify)
-    model_dir = feat_alg.check_dinov2_folder(cfg.dinov2_weights) if cfg.mode() == "dinov2" else None
+    mode = cfg.mode()
+    model_dir = feat_alg.check_dinov2_folder(cfg.dinov2_weights) if mode == "dinov2" else None
+    sha = feat_alg.pretrained_source(mode) if mode in feat_alg.PRETRAINED else None
     per = per_frame_manifests(rectify)
     names = [str(m.item) for m in per]
-    fr = track(submit_map(features_frame, ctx, cfg, names, {"rectified": per}, {"model_dir": model_dir}),
+    fr = track(submit_map(features_frame, ctx, cfg, names, {"rectified": per},
+                          {"model_dir": model_dir, "weights_sha256": sha}),
                "features")
     return {"features": submit(features_aggregate, ctx, cfg, rectify=rectify, frames=fr)}
 
