@@ -29,7 +29,8 @@ from artifact_factory import publish_artifact
 from test_export import build_workdir
 
 ROOT = Path(__file__).resolve().parents[1]
-SECTION_IDS = ("run", "trajectories", "uncertainty", "rings", "renders", "beta", "depth", "walltimes", "warnings", "figures")
+SECTION_IDS = ("run", "trajectories", "uncertainty", "rings", "renders", "beta", "depth", "products", "walltimes",
+               "warnings", "figures")
 
 
 # -- helpers --------------------------------------------------------------------------------
@@ -112,6 +113,11 @@ def full(tmp_path_factory):
                      "depth": f"depth/{s}.exr" if ok else "", "mask": f"mask/{s}.png" if ok else ""})
     _publish(work, ctx, "monodepth", {**files, "frames.parquet": pd.DataFrame(rows)},
              {"frames_ok": 5, "depth_source": "random-init, trained on this survey"}, timings={"train_s": 12.5})
+    # the reef products (a 40 x 60 grid of 5 cm, 1 m rugosity cells) and their evaluation
+    _publish(work, ctx, "products", _products_files(rng), {"site_rugosity": 1.02})
+    _publish(work, ctx, "evaluate_products", {}, {"dem_rmse_m": 0.0123, "dem_bias_m": -0.004,
+                                                  "site_rugosity_rel_error": 0.01, "ortho_psnr_db": 21.5,
+                                                  "rugosity_cell_rmse": "n/a (no rugosity cell)"})
     # a rejected tag sighting and a failed stage
     _publish(work, ctx, "landmark", {"frames.parquet": pd.DataFrame({
         "name": names[:3], "ok": True, "reason": "", "status": ["detected", "ambiguous", "not_found"],
@@ -120,11 +126,34 @@ def full(tmp_path_factory):
     return {**w, "index": write_report(work), "names": names, "stems": stems}
 
 
+def _products_files(rng) -> dict:
+    """dem.tif, orthomosaic.tif, rugosity.tif, products.json as the products stage writes them."""
+    import rasterio
+    from rasterio.transform import Affine
+
+    def tif(bands: np.ndarray, tf: tuple, dtype: str):
+        def write(p):
+            with rasterio.open(p, "w", driver="GTiff", width=bands.shape[2], height=bands.shape[1],
+                               count=bands.shape[0], dtype=dtype, transform=Affine.from_gdal(*tf),
+                               nodata=-9999.0 if dtype == "float32" else None) as ds:
+                ds.write(bands.astype(dtype))
+        return write
+
+    tf = (-1.5, 0.05, 0.0, 1.0, 0.0, -0.05)
+    dem = 0.1 * rng.random((1, 40, 60))
+    dem[0, :4] = -9999.0
+    return {"dem.tif": tif(dem, tf, "float32"),
+            "orthomosaic.tif": tif(rng.integers(0, 255, (4, 40, 60)), tf, "uint8"),
+            "rugosity.tif": tif(1 + 0.05 * rng.random((1, 2, 3)), (-1.5, 1.0, 0.0, 1.0, 0.0, -1.0), "float32"),
+            "products.json": {"rugosity_cell_m": 1.0, "site_surface_area_ratio": 1.03, "utm_epsg": None}}
+
+
 # -- the page -----------------------------------------------------------------------------------
 def test_a_run_stopped_after_navigation_says_why_each_section_is_empty(nav_only):
     page, secs = _check_page(nav_only["index"])
     assert "trajectories.png" in secs["trajectories"] and "uncertainty.png" in secs["uncertainty"]
-    for sid, stage in (("rings", "splat.ring"), ("renders", "evaluate_render"), ("depth", "monodepth")):
+    for sid, stage in (("rings", "splat.ring"), ("renders", "evaluate_render"), ("depth", "monodepth"),
+                       ("products", "products")):
         why = _na(secs[sid])
         assert why is not None and why.startswith("n/a (") and stage in why, (sid, secs[sid][:300])
         assert "has no" in why or "not run" in why, why
@@ -173,6 +202,9 @@ def test_a_complete_run_shows_rings_renders_depth_and_every_warning(full):
     # the per-ring table: both rings, the re-solve
     assert secs["rings"].count("<tr>") == 3 and "True" in secs["rings"]
     assert "random-init, trained on this survey" in secs["depth"]
+    p = secs["products"]
+    assert _na(p) is None and 'src="img/products.png"' in p, p[:400]
+    assert "0.0123" in p and "n/a (no rugosity cell)" in p and "60 x 40 cells of 50.0 mm" in p
     w = secs["warnings"]
     assert "StageError: boom in evaluate_depth" in w
     assert "no valid depth" in w and full["names"][2] in w                      # bad frame

@@ -12,6 +12,7 @@ which also finds the stages a partial run took from earlier runs):
 - per-ring curves of the ReefMapGS loop (PSNR, mean pose correction, re-solves, Gaussians);
 - renders next to frames (evaluate_render's side-by-side PNGs), a few per ring;
 - monodepth depth maps of a few frames, colour-mapped, beside their rectified frames;
+- the reef products: orthomosaic, hillshaded DEM, rugosity map, and their figures against truth;
 - per-stage wall times; every warning of the run; the figures table of every stage.
 
 A section whose artifacts are missing (a run stopped by ``run.until``, a failed stage)
@@ -540,6 +541,97 @@ def _depth(ctx: ReportContext) -> Section:
     return Section(sid, title, _img("img/depth.png", "depth maps") + _kv_table(rows))
 
 
+def hillshade(dem: np.ndarray, gsd_m: float, azimuth_deg: float = 315.0, altitude_deg: float = 45.0,
+              z_factor: float = 1.0) -> np.ndarray:
+    """Shaded relief in [0, 1] of a north-up DEM (NaN = nodata), as ``gdaldem hillshade`` computes
+    it: Horn's (1981) 3x3 gradient, Lambertian shading by a sun at ``azimuth_deg`` (clockwise from
+    north, 315 = north-west) and ``altitude_deg`` above the horizon; NaN where a neighbour is."""
+    z = np.pad(np.asarray(dem, np.float64) * z_factor, 1, mode="edge")
+    a, b, c = z[:-2, :-2], z[:-2, 1:-1], z[:-2, 2:]     # the row above (north)
+    d, f = z[1:-1, :-2], z[1:-1, 2:]
+    g, h, i = z[2:, :-2], z[2:, 1:-1], z[2:, 2:]        # the row below (south)
+    dzdx = ((c + 2 * f + i) - (a + 2 * d + g)) / (8 * gsd_m)    # towards east
+    dzdy = ((a + 2 * b + c) - (g + 2 * h + i)) / (8 * gsd_m)    # towards north
+    az, alt = np.radians(azimuth_deg), np.radians(altitude_deg)
+    light = np.array([np.sin(az) * np.cos(alt), np.cos(az) * np.cos(alt), np.sin(alt)])
+    shade = (-dzdx * light[0] - dzdy * light[1] + light[2]) / np.sqrt(1 + dzdx ** 2 + dzdy ** 2)
+    return np.clip(shade, 0.0, 1.0)
+
+
+PRODUCT_FIGURES = (("DEM RMSE against truth [m]", "dem_rmse_m"), ("DEM bias (DEM - truth) [m]", "dem_bias_m"),
+                   ("DEM |error| 95th percentile [m]", "dem_abs_p95_m"), ("DEM cells evaluated", "dem_cells"),
+                   ("site rugosity (map)", "site_rugosity"), ("site rugosity (truth, same grid)", "site_rugosity_truth"),
+                   ("site rugosity relative error", "site_rugosity_rel_error"),
+                   ("per-cell rugosity RMSE / MAE", ("rugosity_cell_rmse", "rugosity_cell_mae")),
+                   ("orthomosaic PSNR vs truth albedo [dB] (per-channel gain)", "ortho_psnr_db"),
+                   ("orthomosaic PSNR without gains [dB]", "ortho_psnr_nogain_db"),
+                   ("valid fraction (coverage >= min_coverage)", "valid_fraction"))
+PRODUCTS_MAX_PX = 900    # the pictures are decimated to at most this many cells a side
+
+
+@_titled("products", "Reef products: orthomosaic, DEM, rugosity")
+def _products(ctx: ReportContext) -> Section:
+    """The orthomosaic, the hillshaded DEM and the rugosity map of the products stage, with
+    evaluate_products' figures against the truth rasters."""
+    from flows.nodes.evaluate_products import read_raster
+
+    sid, title = "products", "Reef products: orthomosaic, DEM, rugosity"
+    pr = ctx.arts.get("products")
+    if pr is None:
+        return Section(sid, title, na=ctx.why_missing("products"))
+    meta = _read_json(pr.path("products.json")) or {}
+    dem, tf = read_raster(pr.path("dem.tif"))
+    ortho, _ = read_raster(pr.path("orthomosaic.tif"))
+    rug, rtf = read_raster(pr.path("rugosity.tif"))
+    H, W = dem.shape
+    gsd = float(tf[1])
+    step = max(1, int(np.ceil(max(H, W) / PRODUCTS_MAX_PX)))
+    ext = (tf[0], tf[0] + W * gsd, tf[3] - H * gsd, tf[3])          # left, right, bottom, top [m]
+    rext = (rtf[0], rtf[0] + rug.shape[1] * rtf[1], rtf[3] - rug.shape[0] * rtf[1], rtf[3])
+    hs = hillshade(dem[::step, ::step], gsd * step)
+    fig = _figure(12.0, 4.4)
+    a0, a1, a2 = (fig.add_subplot(1, 3, k) for k in (1, 2, 3))
+    rgba = np.nan_to_num(ortho[::step, ::step], nan=0.0) / 255.0
+    a0.imshow(rgba if rgba.shape[-1] == 4 else rgba[..., :3], extent=ext, interpolation="nearest")
+    a0.set_title(f"orthomosaic ({gsd * 1000:.1f} mm cells)", fontsize=9)
+    a1.imshow(np.ma.masked_invalid(hs), cmap="gray", vmin=0, vmax=1, extent=ext,
+              interpolation="nearest")
+    fin = dem[np.isfinite(dem)]
+    rng = f"z {fin.min():.2f} .. {fin.max():.2f} m" if len(fin) else "no valid height"
+    a1.set_title(f"DEM, hillshade (sun 315°, 45°): {rng}", fontsize=9)
+    ok = rug[np.isfinite(rug)]
+    vmin, vmax = (float(np.percentile(ok, 1)), float(np.percentile(ok, 99))) if len(ok) else (1.0, 1.1)
+    im = a2.imshow(np.ma.masked_invalid(rug), cmap="viridis", vmin=vmin, vmax=max(vmax, vmin + 1e-3), extent=rext,
+                   interpolation="nearest")
+    fig.colorbar(im, ax=a2, fraction=0.046, pad=0.03, label="chain-and-tape ratio")
+    a2.set_title(f"rugosity per {_fmt(meta.get('rugosity_cell_m'))} m cell (Risk 1972)", fontsize=9)
+    for a in (a0, a1, a2):
+        a.plot([0], [0], marker="+", color="red", markersize=8)      # the tag
+        a.set_xlabel("x [m] (tag frame)", fontsize=8)
+        a.tick_params(labelsize=7)
+    a0.set_ylabel("y [m]", fontsize=8)
+    _save(fig, ctx.image("products.png"))
+    ev = ctx.arts.get("evaluate_products")
+    figs = ev.figures if ev is not None else {}
+    rows: list[tuple[str, Any]] = [("grid", f"{W} x {H} cells of {gsd * 1000:.1f} mm"
+                                           + (f", shown every {step}th" if step > 1 else "")),
+                                   ("site surface-area ratio (Jenness 2004)", _fmt(meta.get("site_surface_area_ratio"))),
+                                   ("UTM", f"EPSG:{meta['utm_epsg']}" if meta.get("utm_epsg") else
+                                    "n/a (survey.yaml gives no tag latitude/longitude)")]
+    if ev is None:
+        rows.append(("evaluation", ctx.why_missing("evaluate_products")))
+    else:
+        for label, key in PRODUCT_FIGURES:
+            keys = key if isinstance(key, tuple) else (key,)
+            rows.append((label, " / ".join(_fmt(figs.get(k)) for k in keys)))
+    notes = ["The DEM is each cell's expected height of the first surface along the vertical; the hillshade is "
+             "gdaldem's (Horn 1981 gradient, Lambertian sun). The red + is the tag. The orthomosaic PSNR compares "
+             "sRGB encodings after one least-squares gain per channel (exposure and white balance are not "
+             "recoverable from the survey): it rates the pattern, not absolute colour."]
+    return Section(sid, title, _img("img/products.png", "orthomosaic, hillshaded DEM, rugosity map")
+                   + _kv_table(rows) + _notes(notes))
+
+
 @_titled("walltimes", "Wall times")
 def _walltimes(ctx: ReportContext) -> Section:
     store = ArtifactStore(ctx.workdir)
@@ -671,7 +763,8 @@ def _figures(ctx: ReportContext) -> Section:
     return Section("figures", "Figures of every stage", "".join(parts))
 
 
-SECTIONS = (_overview, _trajectories, _uncertainty, _rings, _renders, _beta, _depth, _walltimes, _warnings, _figures)
+SECTIONS = (_overview, _trajectories, _uncertainty, _rings, _renders, _beta, _depth, _products, _walltimes, _warnings,
+            _figures)
 
 
 def _tracking_rejections(ctx: ReportContext) -> list[dict]:
