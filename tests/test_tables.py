@@ -94,6 +94,9 @@ def fake_runs(root: Path, splat_missing: bool = False) -> tuple[dict[str, dict],
         add("evaluate_render", {"psnr_db": 20.0 + i, "ssim": 0.5 + 0.05 * (i % 3), "lpips": "n/a (no weights)",
                                 "psnr_heldout_db": 18.0 + i, "ssim_heldout": 0.4, "lpips_heldout": "n/a (no weights)",
                                 "psnr_heldout_tracked_db": 18.5 + i}, 5.0)
+        add("evaluate_products", {"dem_rmse_m": 0.02 + 0.001 * i, "dem_bias_m": -0.004, "valid_fraction": 0.9,
+                                  "site_rugosity_rel_error": 0.01 * i, "rugosity_cell_rmse": 0.005,
+                                  "ortho_psnr_db": "n/a (no truth/albedo.tif)" if i == 0 else 20.0 + i}, 2.0)
         poses = next(o.split("=")[1] for o in row.set if o.startswith("splat.poses="))
         summaries[f"table2:{row.name}"] = {"run_id": run_id, "state": "done", "stages": stages,
                                            "config": {**cfg, "splat": {**cfg["splat"], "poses": poses}}}
@@ -211,7 +214,7 @@ def test_a_cached_rerun_writes_byte_identical_tables(tmp_path):
     summaries, _ = fake_runs(tmp_path)
     files = T.write_tables(tmp_path, T.collect(tmp_path, summaries, SPEC, machine_text="m"))
     first = {p.name: p.read_bytes() for p in files}
-    assert sorted(first) == sorted(f"table{i}.{e}" for i in (1, 2, 3) for e in ("md", "tex", "csv"))
+    assert sorted(first) == sorted(f"table{i}.{e}" for i in (1, 2, 3, 4) for e in ("md", "tex", "csv"))
     # the rerun: every stage cached (wall 0 s in its summary), new run ids of its own
     again = T.collect(tmp_path, cached(summaries), SPEC, machine_text="m")
     files = T.write_tables(tmp_path, again)
@@ -265,3 +268,15 @@ def test_make_tables_writes_the_report_of_the_reefmapgs_run(tmp_path, monkeypatc
     monkeypatch.setattr(R, "write_report_after_run", lambda wd, rid: calls.append((Path(wd), rid)))
     files, _ = T.make_tables(tmp_path / "s", tmp_path / "w", None, [], ["tables"])
     assert files == [] and calls == [(tmp_path / "w", "r-main")]
+
+
+def test_table4_reef_products(tmp_path):
+    summaries, _ = fake_runs(tmp_path)
+    t4 = _table(T.collect(tmp_path, summaries, SPEC, machine_text="m"), "table4")
+    rows = [r.cells for r in t4.rows]
+    assert [c["configuration"] for c in rows] == [r.name for r in SPEC.table2]
+    assert rows[1]["dem_rmse_m"].value == pytest.approx(0.021) and rows[1]["dem_bias_m"].value == -0.004
+    assert rows[2]["site_rugosity_rel_error"].value == pytest.approx(0.02)
+    assert rows[0]["ortho_psnr_db"].value is None and "no truth/albedo.tif" in rows[0]["ortho_psnr_db"].why
+    md = T.to_markdown(t4)
+    assert "DEM RMSE [m]" in md and "Ortho PSNR [dB]" in md and "no truth/albedo.tif" in md

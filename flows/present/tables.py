@@ -9,7 +9,7 @@
    figures (the stages' deterministic results) and the wall times measured when each
    artifact was computed (``Manifest.wall_s`` / ``timings``, never a cached run's 0 s), so
    the tables of a fully cached rerun are byte-identical.
-4. :func:`write_tables` writes ``W/tables/table{1,2,3}.{md,tex,csv}``: Markdown, LaTeX
+4. :func:`write_tables` writes ``W/tables/table{1,2,3,4}.{md,tex,csv}`` (IV: the reef products): Markdown, LaTeX
    (booktabs; best / second / third marked bold / underlined / italic) and CSV, each row with
    the id of the run that computed its numbers and the digest of the config it ran with; an
    unavailable number is "n/a" with its reason in the notes.
@@ -352,6 +352,29 @@ def table2(src: Sources, spec: TablesSpec) -> Table:
                   "psnr_heldout_tracked_db", "ate_m", "ate_truth_m"], rows)
 
 
+def table4(src: Sources, spec: TablesSpec) -> Table:
+    """The reef products of each configuration against the truth rasters (evaluate_products, issue 36):
+    DEM RMSE and bias [m], site rugosity relative error, per-cell rugosity RMSE, orthomosaic PSNR."""
+    rows = []
+    for r in spec.table2:
+        lab, ev = f"table2:{r.name}", "evaluate_products"
+        rows.append(_row(src, lab, [ev, "products"], {
+            "configuration": r.name,
+            "dem_rmse_m": src.figure(lab, ev, "dem_rmse_m", "low", 4),
+            "dem_bias_m": src.figure(lab, ev, "dem_bias_m", "", 4),
+            "site_rugosity_rel_error": src.figure(lab, ev, "site_rugosity_rel_error", "", 4),
+            "rugosity_cell_rmse": src.figure(lab, ev, "rugosity_cell_rmse", "low", 4),
+            "ortho_psnr_db": src.figure(lab, ev, "ortho_psnr_db", "high", 2),
+            "valid_fraction": src.figure(lab, ev, "valid_fraction", "high", 3)}))
+    return Table("table4", "Reef products against the truth heightfield and albedo (cells with coverage >= "
+                 "products.min_coverage)",
+                 ["configuration", "dem_rmse_m", "dem_bias_m", "site_rugosity_rel_error", "rugosity_cell_rmse",
+                  "ortho_psnr_db", "valid_fraction"], rows,
+                 ["DEM bias = mean(DEM - truth). Rugosity: chain-and-tape (Risk 1972), the truth's on the same "
+                  "grid and cells; relative error = (map - truth) / truth. Orthomosaic PSNR: sRGB encodings after "
+                  "one least-squares gain per channel against the linear albedo (pattern, not absolute colour)."])
+
+
 # the stages each method of Table III needs (what a user who picks it runs): its stage and every
 # stage it reads, from the one declaration of the stage graph
 METHODS = {
@@ -411,7 +434,7 @@ def table3(src: Sources, spec: TablesSpec, machine_text: str) -> Table:
 
 def collect(workdir: Path, summaries: dict[str, dict], spec: TablesSpec, machine_text: str | None = None) -> list[Table]:
     src = Sources(workdir, summaries)
-    return [table1(src, spec), table2(src, spec), table3(src, spec, machine_text or machine())]
+    return [table1(src, spec), table2(src, spec), table3(src, spec, machine_text or machine()), table4(src, spec)]
 
 
 # -- writing ---------------------------------------------------------------------------------
@@ -420,7 +443,10 @@ HEAD = {"method": "Method", "configuration": "Configuration", "item": "Method / 
         "ate_tag_frame_truth_m": "Error in the tag frame vs truth [m]",
         "psnr_db": "PSNR [dB]", "ssim": "SSIM", "lpips": "LPIPS", "psnr_heldout_db": "PSNR held-out [dB]",
         "ssim_heldout": "SSIM held-out", "lpips_heldout": "LPIPS held-out",
-        "psnr_heldout_tracked_db": "PSNR held-out, tracked [dB]", "wall_s": "Wall time [s]"}
+        "psnr_heldout_tracked_db": "PSNR held-out, tracked [dB]", "wall_s": "Wall time [s]",
+        "dem_rmse_m": "DEM RMSE [m]", "dem_bias_m": "DEM bias [m]", "site_rugosity_rel_error": "Site rugosity rel. error",
+        "rugosity_cell_rmse": "Rugosity per-cell RMSE", "ortho_psnr_db": "Ortho PSNR [dB]",
+        "valid_fraction": "Valid fraction"}
 
 
 def ranks(table: Table) -> dict[tuple[int, str], int]:
