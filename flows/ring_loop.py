@@ -22,6 +22,7 @@ from flows.nodes import splat_io  # noqa: E402
 from flows.nodes.evaluate_render import evaluate_render  # noqa: E402
 from flows.runs import RunContext  # noqa: E402
 from flows.stage import Failed, Opaque, UpstreamFailed, unwrapped, in_flow, outcome, resolve, skip, submit  # noqa: E402
+from stages.splat import lpips as lpips_alg  # noqa: E402
 from storage.errors import StageError  # noqa: E402
 from storage.store import Manifest  # noqa: E402
 
@@ -110,11 +111,12 @@ def splat_group(ctx: RunContext, cfg, survey: Path, needs: dict[str, Any]) -> di
             attitude=a["attitude"], graph_cfg=cfg.graph, ring_artifacts=ring_arts, threads=threads,
             numerics=numerics, max_time_diff_s=cfg.evaluate_trajectory.max_time_diff_s, **_beta_inputs(cfg, a),
             beta_off=None if a.get("features") is not None else cfg.uncertainty.off_reason()))
-        lp = Path(cfg.evaluate_render.lpips_weights) if cfg.evaluate_render.lpips_weights else None
+        lp_net = cfg.evaluate_render.lpips
+        lp = lpips_alg.source_files(lp_net) if lp_net is not None and not lpips_alg.unavailable(lp_net) else None
         results["evaluate_render"] = submit(
             evaluate_render, ctx, cfg.evaluate_render, splat=splat_m, rings=rings_m, rectify=a["rectify"],
             monodepth=a["monodepth"], background=list(cfg.splat.background), backend=cfg.splat.backend,
-            threads=threads, lpips_dir=lp, ingest=a["ingest"], track=cfg.splat, **_beta_inputs(cfg, a))
+            threads=threads, lpips_files=lp, ingest=a["ingest"], track=cfg.splat, **_beta_inputs(cfg, a))
     except UpstreamFailed as e:
         failed = next((s for s in STAGES if s not in results), STAGES[-1])
         results[failed] = Failed(failed, str(e.__cause__ or e))

@@ -521,25 +521,6 @@ def test_voxel_downsample_is_the_mean_per_voxel():
     np.testing.assert_allclose(cc[0], [0.5, 0, 0])
 
 
-def test_lpips_loads_local_weights_and_is_zero_on_equal_images(tmp_path):
-    from stages.splat.lpips import LPIPS, load_lpips
-
-    torch.manual_seed(0)
-    net = LPIPS()
-    torch.save({f"features.{k}": v for k, v in net.features.state_dict().items()}, tmp_path / "vgg16.pth")
-    torch.save({f"lin{i}.model.1.weight": l.weight.detach().abs() for i, l in enumerate(net.lins)},
-               tmp_path / "vgg.pth")
-    m = load_lpips(tmp_path)
-    a = torch.rand(32, 32, 3)
-    assert float(m(a, a)) == pytest.approx(0.0, abs=1e-7)
-    assert float(m(a, torch.rand(32, 32, 3))) > 0
-    (tmp_path / "vgg.pth").unlink()
-    with pytest.raises(StageError, match="linear layers"):
-        load_lpips(tmp_path)
-    with pytest.raises(StageError, match="not a folder"):
-        load_lpips(tmp_path / "nope")
-
-
 def test_reference_poses_without_a_reference_trajectory_say_what_to_do(tmp_path):
     from flows.nodes.splat_io import reference_T_world_cam
     from storage.survey import IngestedSurvey, SurveyMeta

@@ -6,6 +6,7 @@ test-time tracking), ``examples/ring<k>_<stem>.png`` (frame | render | error).
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -21,6 +22,7 @@ from stages.rectify import RectifySection
 from stages.splat.config import EvaluateRenderSection, SplatSection, UncertaintySection
 from stages.splat.evaluate import (distractor_figures, evaluate_frames, heldout_track_params, no_heldout_reason,
                                    render_figures, tracked_figures)
+from stages.splat import lpips as lpips_alg
 from stages.splat.gaussians import GaussianMap
 from stages.splat.ring_step import beta_params
 from stages.splat.uncertainty import BetaModel
@@ -34,22 +36,22 @@ logger = logging.getLogger(__name__)
 @stage("evaluate_render", version="1")
 def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, rings: Manifest, rectify: Manifest,
                     monodepth: Manifest, background: tuple, backend: str, threads: int,
-                    lpips_dir: Optional[Path] = None, ingest: Optional[Manifest] = None,
+                    lpips_files: Optional[list[Path]] = None, ingest: Optional[Manifest] = None,
                     ucfg: Optional[UncertaintySection] = None, features: Optional[Manifest] = None,
                     track: Optional[SplatSection] = None) -> dict:
     """PSNR / SSIM (/ LPIPS) of the final map on the training and the held-out frames; with
     ``cfg.track_heldout`` (and ``track``, the splat section whose tracking settings apply) after
     test-time tracking of the held-out frames; on a survey with distractor truth masks
-    (``truth/distractors/<stem>.png``) static-pixel PSNR and β's AUC (:mod:`stages.splat.evaluate`)."""
+    (``truth/distractors/<stem>.png``) static-pixel PSNR and β's AUC (:mod:`stages.splat.evaluate`).
+    ``lpips_files``: the installed weight files of LPIPS-``cfg.lpips`` (:func:`stages.splat.lpips.source_files`;
+    given so that their bytes key the artifact), None when LPIPS is off or not installed."""
     torch.set_num_threads(threads)
     rdf = formats.read_table(rings.path("rings.parquet"))
     T = poses_of(formats.read_table(splat.path("trajectory_map.parquet")))
     gmap, _ = GaussianMap.from_npz(splat.path("map.npz"))
-    lp, lp_reason = None, "n/a (no evaluate_render.lpips_weights folder: LPIPS needs pretrained VGG weights)"
-    if lpips_dir is not None:
-        from stages.splat.lpips import load_lpips
-
-        lp, lp_reason = load_lpips(lpips_dir), ""
+    lp, lp_reason = None, lpips_alg.unavailable(cfg.lpips) or "n/a (no LPIPS weight files given)"
+    if lpips_files is not None and cfg.lpips is not None:
+        lp, lp_reason = _Timed(lpips_alg.LPIPS(cfg.lpips)), ""
     frames = load_frames(rdf, np.flatnonzero(rdf["ring"].to_numpy() >= 0), rectify, monodepth, features)
     masks = distractor_masks(ingest, rectify, [f.name for f in frames])
     beta = (BetaModel.from_npz(splat.path("beta.npz"), beta_params(ucfg, 0))
@@ -75,7 +77,23 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
     logger.info("evaluate_render: PSNR %s dB / SSIM %s on %d training frames, %s dB / %s on %d held-out",
                 figs["psnr_db"], figs["ssim"], figs["frames"], figs["psnr_heldout_db"], figs["ssim_heldout"],
                 figs["heldout_frames"])
+    if lp is not None:
+        figs["timings"] = {"lpips_s": round(lp.seconds, 3)}
     return figs
+
+
+class _Timed:
+    """An LPIPS callable that adds up the wall time spent in it (a timing, never keyed)."""
+
+    def __init__(self, fn):
+        self.fn, self.seconds = fn, 0.0
+
+    def __call__(self, x, y):
+        t0 = time.perf_counter()
+        try:
+            return self.fn(x, y)
+        finally:
+            self.seconds += time.perf_counter() - t0
 
 
 def distractor_masks(ingest: Optional[Manifest], rectify: Manifest, names: list[str]) -> dict[str, dict]:
