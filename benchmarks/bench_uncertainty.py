@@ -1,7 +1,8 @@
 """Benchmark of uncertainty-aware mapping (issue 15) on this machine:
 
 - feature extraction throughput (frames/s) at a crop size: the patch-statistics fallback,
-  and DINOv2 ViT-S/14's architecture (``Dinov2Config`` defaults of dinov2-small: 384 wide,
+  the pretrained AlexNet / VGG16 taps (the default without DINOv2; ``--project`` channels after
+  the fixed random projection, 0 = all), and DINOv2 ViT-S/14's architecture (``Dinov2Config`` defaults of dinov2-small: 384 wide,
   12 layers, 6 heads) with random weights — the same arithmetic as the pretrained model,
   since no weights are on this machine (or ``--dinov2 DIR``: a local model folder);
 - the time a mapping step costs with β on against off (render + paper Eq. 3 + backward +
@@ -64,6 +65,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--input-width", type=int, default=322)
     ap.add_argument("--dinov2", default=None, help="a local Dinov2Model folder (default: ViT-S/14, random weights)")
+    ap.add_argument("--project", type=int, default=0, help="alex / vgg: random projection to this many channels")
     ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
@@ -71,6 +73,19 @@ def main(argv=None) -> int:
     rgb = np.random.default_rng(0).random((a.height, a.width, 3)).astype(np.float32)
     out = {"width": a.width, "height": a.height, "threads": a.threads, "load": os.getloadavg()[0]}
     out["patch_stats_frames_per_s"] = round(_rate(lambda: feat_alg.patch_stats(rgb, 8), a.repeats * 4), 1)
+    from stages import pretrained
+
+    pre = {}
+    for net in feat_alg.PRETRAINED:
+        why = feat_alg.pretrained_unavailable(net)
+        if why:
+            out[f"{net}_frames_per_s"] = f"n/a ({why})"
+            continue
+        bb = pretrained.load_backbone(net)
+        out[f"{net}_frames_per_s"] = round(_rate(lambda: feat_alg.pretrained_features(bb, net, rgb, 8, a.project),
+                                                 a.repeats), 2)
+        pre[net] = feat_alg.pretrained_features(bb, net, rgb, 8, a.project)
+        out[f"{net}_grid"] = list(pre[net].shape)
     model, which = _dinov2(a.dinov2)
     out["dinov2_model"] = which
     out["dinov2_frames_per_s"] = round(_rate(lambda: feat_alg.dinov2_features(model, rgb, a.input_width), a.repeats), 2)
@@ -82,7 +97,8 @@ def main(argv=None) -> int:
     arr = scene(a.gaussians)
     p = MapParams(densify_every=10**9, extent=4.0)
     for mode, feats in (("off", None), ("patch_stats", feat_alg.patch_stats(rgb, 8)),
-                        ("dinov2", np.random.default_rng(1).normal(size=grid).astype(np.float32))):
+                        ("dinov2", np.random.default_rng(1).normal(size=grid).astype(np.float32)),
+                        *pre.items()):
         gmap = GaussianMap(arr, LearningRates(1.6e-4 * 4, 5e-3, 5e-2, 2.5e-3))
         with torch.no_grad():
             tgt = render(gmap.detached(), cam, torch.as_tensor(np.linalg.inv(T_wc), dtype=torch.float32),
@@ -95,7 +111,7 @@ def main(argv=None) -> int:
         optimise(gmap, [f], {"f": np.linalg.inv(T_wc)}, a.steps, p, np.random.default_rng(0), 0, torch.zeros(3),
                  weights=w)
         out[f"map_step_ms_beta_{mode}"] = round(1e3 * (time.perf_counter() - t0) / a.steps, 1)
-    for mode in ("patch_stats", "dinov2"):
+    for mode in ("patch_stats", "dinov2", *pre):
         out[f"added_ms_per_step_{mode}"] = round(out[f"map_step_ms_beta_{mode}"] - out["map_step_ms_beta_off"], 1)
     if a.json:
         print(json.dumps(out, indent=1))

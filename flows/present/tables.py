@@ -344,12 +344,14 @@ def table2(src: Sources, spec: TablesSpec) -> Table:
             "ssim_heldout": src.figure(lab, er, "ssim_heldout", "high"),
             "lpips_heldout": src.figure(lab, er, "lpips_heldout", "low"),
             "psnr_heldout_tracked_db": src.figure(lab, er, "psnr_heldout_tracked_db", "high", 2),
+            "psnr_static_heldout_db": src.figure(lab, er, "psnr_static_heldout_db", "high", 2),
+            "beta_auc": src.figure(lab, er, "beta_auc", "high"),
             "ate_m": Cell(None, "the poses are the reference (an oracle row)") if _poses(src, lab) == "reference"
             else src.figure(lab, "splat", "ate_m"),
             "ate_truth_m": src.figure(lab, "splat", "ate_truth_m")}))
     return Table("table2", "Reconstruction quality per configuration (train views as the paper; held-out beside)",
                  ["configuration", "psnr_db", "ssim", "lpips", "psnr_heldout_db", "ssim_heldout", "lpips_heldout",
-                  "psnr_heldout_tracked_db", "ate_m", "ate_truth_m"], rows)
+                  "psnr_heldout_tracked_db", "psnr_static_heldout_db", "beta_auc", "ate_m", "ate_truth_m"], rows)
 
 
 def table4(src: Sources, spec: TablesSpec) -> Table:
@@ -443,7 +445,9 @@ HEAD = {"method": "Method", "configuration": "Configuration", "item": "Method / 
         "ate_tag_frame_truth_m": "Error in the tag frame vs truth [m]",
         "psnr_db": "PSNR [dB]", "ssim": "SSIM", "lpips": "LPIPS", "psnr_heldout_db": "PSNR held-out [dB]",
         "ssim_heldout": "SSIM held-out", "lpips_heldout": "LPIPS held-out",
-        "psnr_heldout_tracked_db": "PSNR held-out, tracked [dB]", "wall_s": "Wall time [s]",
+        "psnr_heldout_tracked_db": "PSNR held-out, tracked [dB]",
+        "psnr_static_heldout_db": "PSNR held-out, static pixels [dB]", "beta_auc": "β AUC (distractors)",
+        "wall_s": "Wall time [s]",
         "dem_rmse_m": "DEM RMSE [m]", "dem_bias_m": "DEM bias [m]", "site_rugosity_rel_error": "Site rugosity rel. error",
         "rugosity_cell_rmse": "Rugosity per-cell RMSE", "ortho_psnr_db": "Ortho PSNR [dB]",
         "valid_fraction": "Valid fraction"}
