@@ -99,8 +99,8 @@ def read_splats(splat: Manifest, max_gaussians: int) -> Splats:
     elif splat.path("map.ply").is_file():
         from stages.splat.ply import from_ply_fields
 
-        arrays = {k: np.asarray(v, np.float64)
-                  for k, v in from_ply_fields(formats.read_ply(splat.path("map.ply")), str(splat.path("map.ply"))).items()}
+        ply = splat.path("map.ply")
+        arrays = {k: np.asarray(v, np.float64) for k, v in from_ply_fields(formats.read_ply(ply), str(ply)).items()}
     else:
         raise ViewerError(f"the splat artifact {splat.root} has neither map.npz nor map.ply: rerun the splat stage")
     n = len(arrays["means"])
@@ -179,8 +179,9 @@ def load_scene(workdir: str | Path, run_id: str | None = None,
                           f"{RUN_FIRST.format(workdir=workdir)}")
     notes: list[str] = []
     splats = read_splats(splat, max_gaussians)
+    capped = len(splats.centers) < splats.total
     notes.append(f"{len(splats.centers)} of {splats.total} Gaussians"
-                 + (f" (the {max_gaussians} most opaque × largest; --max-gaussians)" if len(splats.centers) < splats.total else ""))
+                 + (f" (the {max_gaussians} most opaque × largest; --max-gaussians)" if capped else ""))
     trajs: dict[str, np.ndarray] = {}
     for name, stage, file in (("graph", "graph", "trajectory.parquet"), ("loop", "splat", "trajectory.parquet")):
         m = arts.get(stage)
@@ -201,7 +202,8 @@ def load_scene(workdir: str | Path, run_id: str | None = None,
     products = arts.get("products")
     if products is not None:
         ground = read_ground(products)
-        notes.append(f"ground layer: orthomosaic {ground.rgba.shape[1]}×{ground.rgba.shape[0]} px at z = {ground.z:.3f} m")
+        h, w = ground.rgba.shape[:2]
+        notes.append(f"ground layer: orthomosaic {w}×{h} px at z = {ground.z:.3f} m (the DEM's median)")
     else:
         notes.append("no ground layer (the run has no products stage)")
     return ViewerScene(arts.run_id, splats, trajs, fov_aspect, tag_size, ground, notes)
@@ -268,10 +270,12 @@ def populate(server, scene: ViewerScene) -> None:
         s.add_image("/products/orthomosaic", scene.ground.rgba, x1 - x0, y1 - y0, format="png",
                     wxyz=(0.0, 1.0, 0.0, 0.0), position=((x0 + x1) / 2, (y0 + y1) / 2, scene.ground.z),
                     cast_shadow=False, receive_shadow=False)
+    # the start view: from the south (-y), above the cameras, onto the middle of the site
     centre = (lo + hi) / 2.0
-    centre[2] = 0.0 if scene.ground is None else scene.ground.z
+    centre[2] = float(np.median(g.centers[:, 2])) if len(g.centers) else 0.0
+    above = max(0.0, float(hi[2] - centre[2]))
     server.initial_camera.look_at = tuple(centre)
-    server.initial_camera.position = tuple(centre + np.array([0.0, -0.9 * extent, 0.8 * extent]))
+    server.initial_camera.position = tuple(centre + np.array([0.0, -1.1 * extent, 0.9 * extent + above]))
     server.gui.add_markdown(f"**ReefMapGS run {scene.run_id}**\n\n" + "\n".join(f"- {n}" for n in scene.notes)
                             + "\n- graph: orange, loop: cyan; the tag at the origin")
 
