@@ -614,7 +614,7 @@ def _products(ctx: ReportContext) -> Section:
     ev = ctx.arts.get("evaluate_products")
     figs = ev.figures if ev is not None else {}
     rows: list[tuple[str, Any]] = [("grid", f"{W} x {H} cells of {gsd * 1000:.1f} mm"
-                                           + (f", shown every {step}th" if step > 1 else "")),
+                                           + (f", pictures decimated by {step}" if step > 1 else "")),
                                    ("site surface-area ratio (Jenness 2004)", _fmt(meta.get("site_surface_area_ratio"))),
                                    ("UTM", f"EPSG:{meta['utm_epsg']}" if meta.get("utm_epsg") else
                                     "n/a (survey.yaml gives no tag latitude/longitude)")]

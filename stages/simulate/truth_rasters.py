@@ -30,8 +30,9 @@ from storage.errors import SimulationError
 
 NODATA = -9999.0
 # a local engineering CRS: the tag frame, metres, x east and y north of the raster (GDAL LOCAL_CS)
-TAG_FRAME_WKT = ('LOCAL_CS["ReefMapGS tag frame",LOCAL_DATUM["AprilTag at the reef centre",32767],'
-                 'UNIT["metre",1,AUTHORITY["EPSG","9001"]],AXIS["X",EAST],AXIS["Y",NORTH]]')
+# (the same string as the products' rasters, stages/products/rasters.py LOCAL_CRS_WKT)
+TAG_FRAME_WKT = ('LOCAL_CS["ReefMapGS tag frame",LOCAL_DATUM["ReefMapGS AprilTag",32767],'
+                 'UNIT["metre",1,AUTHORITY["EPSG","9001"]],AXIS["x",EAST],AXIS["y",NORTH]]')
 
 
 @dataclass(frozen=True)
