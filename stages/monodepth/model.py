@@ -1,5 +1,6 @@
 """Depth Anything V2 through transformers: load from a local folder, or build a small model of
-the same class with random weights (docs/ARCHITECTURE.md "Models without a hub"); preprocessing and
+the same class with random weights (a folder of the pretrained-encoder network of
+``stages.monodepth.encoder`` loads too, as ``weights``) (docs/ARCHITECTURE.md "Models without a hub"); preprocessing and
 batched prediction at the working resolution.
 
 Metric head (DA-V2 metric_depth, Yang et al. 2024): depth = sigmoid(conv(features)) × max_depth,
@@ -73,6 +74,10 @@ def check_folder(path: str | Path, what: str) -> Path:
         mt = json.loads(cfg_p.read_text()).get("model_type")
     except ValueError as e:
         raise DepthError(f"monodepth.{what}: {cfg_p} is not valid JSON ({e})") from e
+    if mt == "reefmap_encoder_depth" and what == "weights":     # stages/monodepth/encoder.py
+        if not (p / "decoder.safetensors").is_file():
+            raise DepthError(f"monodepth.{what}: {p} has no decoder.safetensors (an encoder-depth model folder)")
+        return p
     if mt != "depth_anything":
         raise DepthError(f"monodepth.{what}: {cfg_p} has model_type {mt!r}; expected 'depth_anything' "
                          f"(a Depth Anything V2 folder)")
@@ -88,6 +93,10 @@ def load_folder(path: str | Path, what: str, as_metric_max_depth: int | None = N
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation
 
     p = check_folder(path, what)
+    from stages.monodepth import encoder as enc
+
+    if enc.is_folder(p):     # a pretrained-encoder model trained here (only as monodepth.weights)
+        return enc.load(p, what)
     try:
         kw = {}
         if as_metric_max_depth is not None:

@@ -9,6 +9,12 @@ any machine and under any load (a schedule that also followed the time budget ga
 gains of 16 %, 30 % and 37 % over the DVL plane in three runs of one config, measured).
 Early stopping on the validation SiLog keeps the best weights.
 
+A model with a frozen encoder (stages/monodepth/encoder.py: ``encode`` / ``decode``) has its
+encoder taps computed once per frame and flip variant before the first epoch (the augmentation
+flips the image before the encoder, exactly as the uncached path, so the four variants are
+cached); every step then runs the decoder alone. Same losses, schedule, early stop and random
+draws as the uncached path.
+
 The time budget is a guard, not a stop: when training has not finished (max_epochs or early
 stopping) within ``budget_s``, :func:`finetune` raises :class:`TrainingBudgetExceeded` naming
 the epochs done, and nothing is published. Stopping there and publishing the best weights so
@@ -77,8 +83,9 @@ def param_groups(model, lr_encoder: float, lr_head_factor: float, pretrained: bo
         return [{"params": [p for p in model.parameters() if p.requires_grad], "lr": lr_random_init, "name": "all"}]
     enc = [p for n, p in model.named_parameters() if n.startswith("backbone.") and p.requires_grad]
     rest = [p for n, p in model.named_parameters() if not n.startswith("backbone.") and p.requires_grad]
-    return [{"params": enc, "lr": lr_encoder, "name": "encoder"},
-            {"params": rest, "lr": lr_encoder * lr_head_factor, "name": "decoder"}]
+    groups = [{"params": enc, "lr": lr_encoder, "name": "encoder"},
+              {"params": rest, "lr": lr_encoder * lr_head_factor, "name": "decoder"}]
+    return [g for g in groups if g["params"]] or groups[1:]   # a frozen encoder has no group
 
 
 def init_head_bias(model, depth_m: np.ndarray, mask: np.ndarray) -> float:
@@ -92,6 +99,30 @@ def init_head_bias(model, depth_m: np.ndarray, mask: np.ndarray) -> float:
     with torch.no_grad():
         model.head.conv3.bias.fill_(float(np.log(p / (1 - p))))
     return med
+
+
+def frozen_encoder(model) -> bool:
+    """True for a model whose encoder is frozen and whose decoder runs on cached taps."""
+    return callable(getattr(model, "encode", None)) and callable(getattr(model, "decode", None)) and not any(
+        p.requires_grad for p in model.backbone.parameters())
+
+
+def encode_variants(model, X, flip: bool, chunk: int = 8) -> dict:
+    """{(hflip, vflip): [taps [N, C, h, w]]} of the frozen encoder on every frame of X, for the
+    flip variants the training draws ((0, 0) only without flips)."""
+    import torch
+
+    out = {}
+    for fh, fv in ([(0, 0), (1, 0), (0, 1), (1, 1)] if flip else [(0, 0)]):
+        parts = []
+        for i in range(0, len(X), chunk):
+            x = X[i:i + chunk]
+            x = x.flip(-1) if fh else x
+            x = x.flip(-2) if fv else x
+            with torch.no_grad():
+                parts.append(model.encode(x))
+        out[(fh, fv)] = [torch.cat([p[k] for p in parts], 0) for k in range(len(parts[0]))]
+    return out
 
 
 def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, val: np.ndarray, *,
@@ -120,6 +151,15 @@ def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, v
     opt = torch.optim.AdamW(groups, betas=(0.9, 0.999), weight_decay=weight_decay)
     steps_per_epoch = int(np.ceil(len(tr_idx) / batch_size))
     total_iters = max_epochs * steps_per_epoch
+    hw = tuple(X.shape[-2:])
+    feats = encode_variants(model, X, flip) if frozen_encoder(model) else None
+
+    def forward(j, fh: int = 0, fv: int = 0):
+        if feats is None:
+            x = X[j]
+            x = x.flip(-1) if fh else x
+            return model(pixel_values=x.flip(-2) if fv else x).predicted_depth
+        return model.decode([f[j] for f in feats[(fh, fv)]], hw)
 
     def evaluate(idx: np.ndarray) -> float:
         model.eval()
@@ -127,7 +167,7 @@ def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, v
         with torch.no_grad():
             for i in range(0, len(idx), 8):
                 j = idx[i:i + 8]
-                pred = model(pixel_values=X[j]).predicted_depth
+                pred = forward(j)
                 losses.append(float(silog_loss(pred, D[j], M[j], silog_lambda)))
                 w.append(len(j))
         return float(np.average(losses, weights=w)) if losses else float("nan")
@@ -157,15 +197,17 @@ def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, v
         for s in range(steps_per_epoch):
             guard(epoch)
             j = np.sort(order[s * batch_size:(s + 1) * batch_size])
-            x, d, m = X[j], D[j], M[j]
-            if flip and rng.random() < 0.5:
-                x, d, m = x.flip(-1), d.flip(-1), m.flip(-1)
-            if flip and rng.random() < 0.5:
-                x, d, m = x.flip(-2), d.flip(-2), m.flip(-2)
+            d, m = D[j], M[j]
+            fh = int(bool(flip and rng.random() < 0.5))
+            if fh:
+                d, m = d.flip(-1), m.flip(-1)
+            fv = int(bool(flip and rng.random() < 0.5))
+            if fv:
+                d, m = d.flip(-2), m.flip(-2)
             frac = min(1.0, it / total_iters)
             for g in opt.param_groups:
                 g["lr"] = g["lr0"] * (1.0 - frac) ** 0.9      # DA-V2 poly decay
-            loss = silog_loss(model(pixel_values=x).predicted_depth, d, m, silog_lambda)
+            loss = silog_loss(forward(j, fh, fv), d, m, silog_lambda)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
