@@ -235,3 +235,25 @@ def test_node_reads_the_artifacts_and_the_truth(tmp_path):
     assert abs(f["site_rugosity_rel_error"]) < 1e-4
     assert f["ortho_psnr_db"] > 40.0
     json.dumps(f)  # figures are plain JSON
+
+
+def test_hillshade_of_planes():
+    """gdaldem's shading: a flat floor at sin(altitude); a plane facing the sun at 1; NaN stays NaN."""
+    from flows.present.report import hillshade
+
+    flat = np.zeros((6, 6))
+    assert np.allclose(hillshade(flat, 0.1, altitude_deg=45.0), math.sin(math.radians(45.0)))
+    g = 0.1
+    X, Y = _grid_xy(8, 8, g)
+    # a plane falling towards the north-west sun (azimuth 315) at 45 degrees: its normal is the sun
+    s = math.tan(math.radians(45.0)) / math.sqrt(2)
+    facing = s * X - s * Y            # rises to the south-east
+    hs = hillshade(facing, g, azimuth_deg=315.0, altitude_deg=45.0)
+    assert np.allclose(hs[1:-1, 1:-1], 1.0, atol=1e-9)
+    holed = flat.copy()
+    holed[2, 2] = np.nan
+    assert np.isnan(hillshade(holed, g)[1:4, 1:4]).all()
+
+
+def _grid_xy(h: int, w: int, g: float):
+    return np.meshgrid((np.arange(w) + 0.5) * g, -(np.arange(h) + 0.5) * g)

@@ -555,6 +555,7 @@ def hillshade(dem: np.ndarray, gsd_m: float, azimuth_deg: float = 315.0, altitud
     az, alt = np.radians(azimuth_deg), np.radians(altitude_deg)
     light = np.array([np.sin(az) * np.cos(alt), np.cos(az) * np.cos(alt), np.sin(alt)])
     shade = (-dzdx * light[0] - dzdy * light[1] + light[2]) / np.sqrt(1 + dzdx ** 2 + dzdy ** 2)
+    shade[~np.isfinite(dem)] = np.nan       # Horn's kernel skips the centre: a hole stays a hole
     return np.clip(shade, 0.0, 1.0)
 
 
