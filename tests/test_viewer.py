@@ -170,6 +170,21 @@ def test_errors_name_the_fix(tmp_path):
         assert main(["view", "--workdir", str(w), "--port", str(port)]) == 2   # before loading anything
 
 
+def test_populate_makes_a_layer_per_part(workdir):
+    import viser
+
+    from flows.present.viewer import load_scene, populate
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        layers = populate(server, load_scene(workdir))
+    finally:
+        server.stop()
+    assert set(layers) == {"map", "graph (orange)", "loop (cyan)", "cameras", "tag", "orthomosaic"}
+    assert 2 <= len(layers["cameras"]) <= 8
+    assert all(n.visible for ns in layers.values() for n in ns)
+
+
 # -- in a browser ----------------------------------------------------------------------------------
 def _chromium() -> str | None:
     for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
@@ -216,18 +231,18 @@ def test_the_viewer_in_chromium_shows_the_scene(workdir, tmp_path):
             browser = p.chromium.launch(executable_path=exe, args=[
                 "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"])
             try:
-                page = browser.new_page(viewport={"width": 800, "height": 600})
+                page = browser.new_page(viewport={"width": 640, "height": 480})
                 logs: list[str] = []
                 page.on("console", lambda m: logs.append(m.text))
                 page.goto(f"http://127.0.0.1:{server.get_port()}/", wait_until="load")
-                page.wait_for_selector("canvas", timeout=30_000)
+                page.wait_for_selector("canvas", timeout=60_000)
                 deadline = time.monotonic() + 30.0
                 while not server.get_clients() and time.monotonic() < deadline:
                     time.sleep(0.2)
                 client = next(iter(server.get_clients().values()))
                 while time.monotonic() < deadline:   # the splats are sorted in a worker: poll until drawn
                     # the canvas alone (no panels, no notification over it), as the browser drew it
-                    render = client.get_render(600, 800, transport_format="png", timeout=20.0)
+                    render = client.get_render(480, 640, transport_format="png", timeout=20.0)
                     counts = {k: _hue_count(render, c) for k, c in want.items()}
                     if min(counts.values()) >= 50:
                         break

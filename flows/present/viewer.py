@@ -232,34 +232,38 @@ def _polyline(T: np.ndarray) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)   # [N-1, 2, 3] segments
 
 
-def populate(server, scene: ViewerScene) -> None:
-    """Add the scene's nodes to a viser server."""
+def populate(server, scene: ViewerScene) -> dict[str, list]:
+    """Add the scene's nodes to a viser server, and a checkbox per layer to the panel; returns
+    {layer label: its scene node handles}."""
     from stages.geometry import matrix_to_quat_wxyz
 
     s = server.scene
     s.set_up_direction("+z")
+    layers: dict[str, list] = {}   # the panel's checkbox label -> the scene nodes it shows or hides
     g = scene.splats
     if len(g.centers):
-        s.add_gaussian_splats("/map", centers=g.centers, covariances=g.covariances, rgbs=g.rgbs, opacities=g.opacities)
+        layers["map"] = [s.add_gaussian_splats(
+            "/map", centers=g.centers, covariances=g.covariances, rgbs=g.rgbs, opacities=g.opacities)]
     pts = [T[:, :3, 3] for T in scene.trajectories.values() if len(T)]
     every = np.concatenate(pts) if pts else (g.centers.astype(np.float64) if len(g.centers) else np.zeros((1, 3)))
     lo, hi = np.percentile(every, 2, axis=0), np.percentile(every, 98, axis=0)
     extent = float(max(np.max(hi - lo), 4.0 * scene.tag_size_m))
     for name, T in scene.trajectories.items():
         if len(T) >= 2:
-            s.add_line_segments(f"/trajectory/{name}", _polyline(T), COLOURS[name], thickness=3.0,
-                                thickness_units="screen")
+            layers[f"{name} ({'orange' if name == 'graph' else 'cyan'})"] = [s.add_line_segments(
+                f"/trajectory/{name}", _polyline(T), COLOURS[name], thickness=3.0, thickness_units="screen")]
     frusta = scene.trajectories.get("loop", scene.trajectories.get("graph"))
     if frusta is not None and len(frusta):
         fov, aspect = scene.fov_aspect
+        cams = layers.setdefault("cameras", [])
         for i in np.unique(np.linspace(0, len(frusta) - 1, N_FRUSTUMS).round().astype(int)):
             T = frusta[i]
-            s.add_camera_frustum(f"/cameras/{i}", fov=fov, aspect=aspect, scale=0.04 * extent,
-                                 color=COLOURS["loop" if "loop" in scene.trajectories else "graph"],
-                                 thickness=2.0, thickness_units="screen",
-                                 wxyz=matrix_to_quat_wxyz(T[:3, :3]), position=T[:3, 3])
+            cams.append(s.add_camera_frustum(
+                f"/cameras/{i}", fov=fov, aspect=aspect, scale=0.04 * extent,
+                color=COLOURS["loop" if "loop" in scene.trajectories else "graph"], thickness=2.0,
+                thickness_units="screen", wxyz=matrix_to_quat_wxyz(T[:3, :3]), position=T[:3, 3]))
     a = scene.tag_size_m
-    s.add_frame("/tag", axes_length=a, axes_radius=a / 40.0)
+    layers["tag"] = [s.add_frame("/tag", axes_length=a, axes_radius=a / 40.0)]
     c = np.array([[-a / 2, -a / 2, 0], [a / 2, -a / 2, 0], [a / 2, a / 2, 0], [-a / 2, a / 2, 0]], np.float32)
     s.add_line_segments("/tag/square", np.stack([c, np.roll(c, -1, axis=0)], axis=1), TAG_COLOUR,
                         thickness=3.0, thickness_units="screen")
@@ -267,17 +271,20 @@ def populate(server, scene: ViewerScene) -> None:
         x0, y0, x1, y1 = scene.ground.bounds
         # viser's image plane shows row 0 at local -y (its mesh is turned by pi about x); turning
         # the node by pi about x again puts row 0 at +y, the grid's largest y (north-up)
-        s.add_image("/products/orthomosaic", scene.ground.rgba, x1 - x0, y1 - y0, format="png",
-                    wxyz=(0.0, 1.0, 0.0, 0.0), position=((x0 + x1) / 2, (y0 + y1) / 2, scene.ground.z),
-                    cast_shadow=False, receive_shadow=False)
+        layers["orthomosaic"] = [s.add_image(
+            "/products/orthomosaic", scene.ground.rgba, x1 - x0, y1 - y0, format="png", wxyz=(0.0, 1.0, 0.0, 0.0),
+            position=((x0 + x1) / 2, (y0 + y1) / 2, scene.ground.z), cast_shadow=False, receive_shadow=False)]
     # the start view: from the south (-y), above the cameras, onto the middle of the site
     centre = (lo + hi) / 2.0
     centre[2] = float(np.median(g.centers[:, 2])) if len(g.centers) else 0.0
     above = max(0.0, float(hi[2] - centre[2]))
     server.initial_camera.look_at = tuple(centre)
     server.initial_camera.position = tuple(centre + np.array([0.0, -1.1 * extent, 0.9 * extent + above]))
-    server.gui.add_markdown(f"**ReefMapGS run {scene.run_id}**\n\n" + "\n".join(f"- {n}" for n in scene.notes)
-                            + "\n- graph: orange, loop: cyan; the tag at the origin")
+    server.gui.add_markdown(f"**ReefMapGS run {scene.run_id}**\n\n" + "\n".join(f"- {n}" for n in scene.notes))
+    for label, nodes in layers.items():
+        box = server.gui.add_checkbox(label, True)
+        box.on_update(lambda ev, nodes=nodes: [setattr(n, "visible", ev.target.value) for n in nodes])
+    return layers
 
 
 def start(scene: ViewerScene, host: str = "127.0.0.1", port: int = 8080):
