@@ -27,6 +27,9 @@ from scipy.ndimage import map_coordinates
 from stages.products.terrain import rugosity as chain_tape_rugosity
 
 
+RESAMPLE_ROWS = 512   # product rows resampled at a time
+
+
 @dataclass(frozen=True)
 class Grid:
     """A north-up raster grid: GDAL 6-tuple (x0, gsd, 0, y1, 0, -gsd) and its shape."""
@@ -64,11 +67,23 @@ def resample_to(grid: Grid, src: np.ndarray, src_transform, what: str) -> np.nda
 
     cols = index((xc - sx0) / sg - 0.5, w)        # src pixel (col, row) centre at (col + 0.5)·gsd
     rows = index((sy1 - yc) / sg - 0.5, h)
-    R, C = np.meshgrid(rows, cols, indexing="ij")
     a = np.asarray(src, np.float64)
     planes = [a] if a.ndim == 2 else [a[..., k] for k in range(a.shape[-1])]
-    out = [map_coordinates(p, [R, C], order=1, mode="constant", cval=np.nan, prefilter=False) for p in planes]
-    return out[0] if a.ndim == 2 else np.stack(out, axis=-1)
+    out = np.empty((grid.height, grid.width, len(planes)), np.float32)
+    for r0 in range(0, grid.height, RESAMPLE_ROWS):      # in row blocks: bounded memory on a large grid
+        R, C = np.meshgrid(rows[r0:r0 + RESAMPLE_ROWS], cols, indexing="ij")
+        for k, p in enumerate(planes):
+            out[r0:r0 + RESAMPLE_ROWS, :, k] = map_coordinates(p, [R, C], order=1, mode="constant", cval=np.nan,
+                                                               prefilter=False)
+    return out[..., 0] if a.ndim == 2 else out
+
+
+def dem_error(dem: np.ndarray, coverage: np.ndarray, grid: Grid, min_coverage: float,
+              truth_height: np.ndarray, truth_transform) -> np.ndarray:
+    """DEM - truth [m] per product cell ([H, W] float32), NaN where the figures leave a cell out."""
+    t = resample_to(grid, truth_height, truth_transform, "truth heightfield")
+    ok = (np.asarray(coverage) >= min_coverage) & np.isfinite(dem) & np.isfinite(t)
+    return np.where(ok, np.asarray(dem, np.float64) - t, np.nan).astype(np.float32)
 
 
 # sRGB transfer functions (IEC 61966-2-1)

@@ -228,6 +228,7 @@ def test_node_reads_the_artifacts_and_the_truth(tmp_path):
 
     f = node.fn(out, None, products=_Art(prod), ingest=_Art(ing))
     assert f["dem_rmse_m"].startswith("n/a (no truth/heightfield.tif")     # no truth rasters yet
+    assert not (out / "dem_error.tif").exists()
     write_truth_rasters(root / "truth", r)
     f = node.fn(out, None, products=_Art(prod), ingest=_Art(ing))
     assert f["dem_bias_m"] == pytest.approx(0.01, abs=1e-6) and f["dem_rmse_m"] == pytest.approx(0.01, abs=1e-6)
@@ -235,6 +236,10 @@ def test_node_reads_the_artifacts_and_the_truth(tmp_path):
     assert abs(f["site_rugosity_rel_error"]) < 1e-4
     assert f["ortho_psnr_db"] > 40.0
     json.dumps(f)  # figures are plain JSON
+    with rasterio.open(out / "dem_error.tif") as ds:
+        e = ds.read(1)
+        assert ds.nodata == NODATA and tuple(ds.transform.to_gdal()) == pytest.approx(r.transform)
+        assert (e[:3] == NODATA).all() and np.allclose(e[3:], 0.01, atol=1e-6)
 
 
 def test_hillshade_of_planes():

@@ -4,7 +4,8 @@ truth/heightfield.tif and truth/albedo.tif (``stages.evaluate_products``).
 Reads the ``products`` artifact's dem.tif, coverage.tif, orthomosaic.tif, rugosity.tif and
 products.json (grid, min_coverage, rugosity_cell_m, site_rugosity); nodata (-9999.0 on disk) is
 NaN in memory. A survey without the truth rasters still evaluates: those figures read "n/a (why)".
-Artifact: figures only.
+Artifact: ``dem_error.tif`` (DEM - truth [m] on the products' grid, nodata -9999.0; only with
+truth/heightfield.tif), and the figures.
 """
 from __future__ import annotations
 
@@ -39,6 +40,22 @@ def read_raster(path: Path) -> tuple[np.ndarray, tuple]:
     return (a[0] if a.shape[0] == 1 else np.moveaxis(a, 0, -1)), tf
 
 
+def write_error_raster(path: Path, err: np.ndarray, transform: tuple) -> None:
+    """dem_error.tif: DEM - truth [m], float32, nodata -9999.0, on the products' grid and CRS."""
+    import rasterio
+    from rasterio.crs import CRS
+    from rasterio.transform import Affine
+
+    from stages.simulate.truth_rasters import NODATA, TAG_FRAME_WKT
+
+    H, W = err.shape
+    with rasterio.open(path, "w", driver="GTiff", width=W, height=H, count=1, dtype="float32",
+                       crs=CRS.from_wkt(TAG_FRAME_WKT), transform=Affine.from_gdal(*transform), nodata=NODATA,
+                       tiled=True, blockxsize=256, blockysize=256, compress="deflate", predictor=3) as ds:
+        ds.write(np.where(np.isfinite(err), err, np.float32(NODATA)).astype(np.float32)[None])
+        ds.set_band_description(1, "dem_minus_truth_m")
+
+
 @stage("evaluate_products", version="1")
 def evaluate_products(out: Path, cfg, products: Manifest, ingest: Manifest) -> dict:
     """DEM RMSE / bias, rugosity error (site and per cell) and orthomosaic PSNR against truth/."""
@@ -64,6 +81,9 @@ def evaluate_products(out: Path, cfg, products: Manifest, ingest: Manifest) -> d
         ta, a_tf = read_raster(truth / "albedo.tif")
     figs = alg.evaluate_products(dem, np.nan_to_num(cov, nan=0.0), np.nan_to_num(ortho, nan=0.0), grid, min_cov,
                                  cell, rug, site, th, t_tf, ta, a_tf)
+    if th is not None:
+        write_error_raster(out / "dem_error.tif", alg.dem_error(dem, np.nan_to_num(cov, nan=0.0), grid, min_cov,
+                                                               th, t_tf), tf)
     logger.info("evaluate_products: DEM RMSE %s m, bias %s m over %s cells; site rugosity %s (truth %s, rel. "
                 "error %s); orthomosaic PSNR %s dB", figs["dem_rmse_m"], figs["dem_bias_m"],
                 figs.get("dem_cells", 0), figs["site_rugosity"], figs["site_rugosity_truth"],

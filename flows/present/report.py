@@ -614,6 +614,25 @@ def _products(ctx: ReportContext) -> Section:
     _save(fig, ctx.image("products.png"))
     ev = ctx.arts.get("evaluate_products")
     figs = ev.figures if ev is not None else {}
+    pics = _img("img/products.png", "orthomosaic, hillshaded DEM, rugosity map")
+    if ev is not None and ev.path("dem_error.tif").is_file():
+        err, etf = read_raster(ev.path("dem_error.tif"))
+        err = err[::step, ::step]
+        e_ok = np.abs(err[np.isfinite(err)])
+        lim = float(np.percentile(e_ok, 99)) if len(e_ok) else 0.05
+        fig = _figure(6.0, 4.6)
+        ax = fig.add_subplot(1, 1, 1)
+        im = ax.imshow(np.ma.masked_invalid(err), cmap="RdBu_r", vmin=-max(lim, 1e-3), vmax=max(lim, 1e-3),
+                       extent=ext, interpolation="nearest")
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label="DEM - truth [m]")
+        ax.plot([0], [0], marker="+", color="black", markersize=8)
+        ax.set_title("DEM error against truth/heightfield.tif", fontsize=9)
+        ax.set_xlabel("x [m] (tag frame)", fontsize=8)
+        ax.set_ylabel("y [m]", fontsize=8)
+        ax.tick_params(labelsize=7)
+        _save(fig, ctx.image("products_dem_error.png"))
+        pics += _img("img/products_dem_error.png", "DEM error map",
+                     caption="DEM - truth on the cells the figures use (colour scale: ±99th percentile of |error|)")
     rows: list[tuple[str, Any]] = [("grid", f"{W} x {H} cells of {gsd * 1000:.1f} mm"
                                            + (f", pictures decimated by {step}" if step > 1 else "")),
                                    ("site surface-area ratio (Jenness 2004)", _fmt(meta.get("site_surface_area_ratio"))),
@@ -629,8 +648,7 @@ def _products(ctx: ReportContext) -> Section:
              "gdaldem's (Horn 1981 gradient, Lambertian sun). The red + is the tag. The orthomosaic PSNR compares "
              "sRGB encodings after one least-squares gain per channel (exposure and white balance are not "
              "recoverable from the survey): it rates the pattern, not absolute colour."]
-    return Section(sid, title, _img("img/products.png", "orthomosaic, hillshaded DEM, rugosity map")
-                   + _kv_table(rows) + _notes(notes))
+    return Section(sid, title, pics + _kv_table(rows) + _notes(notes))
 
 
 @_titled("walltimes", "Wall times")
