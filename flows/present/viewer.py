@@ -128,7 +128,8 @@ def read_trajectory(path: Path) -> np.ndarray:
 
 def read_ground(products: Manifest, max_px: int = MAX_TEXTURE_PX) -> GroundLayer:
     """The orthomosaic (RGBA, read at most ``max_px`` on its longest side through its overviews) at
-    its grid bounds, at the median of the DEM's valid cells (0 when it has none)."""
+    its grid bounds, at the median of the DEM's valid cells (read as decimated; 0 when it has none
+    or no dem.tif)."""
     import rasterio
     from rasterio.enums import Resampling
 
@@ -148,8 +149,10 @@ def read_ground(products: Manifest, max_px: int = MAX_TEXTURE_PX) -> GroundLayer
     z = 0.0
     dem = products.path("dem.tif")
     if dem.is_file():
-        with rasterio.open(dem) as d:
-            h = d.read(1, masked=True).astype(np.float64)
+        with rasterio.open(dem) as d:   # decimated like the image: a median needs no full-resolution DEM
+            f = max(1.0, max(d.width, d.height) / max_px)
+            h = d.read(1, masked=True, out_shape=(max(1, round(d.height / f)), max(1, round(d.width / f))),
+                       resampling=Resampling.nearest).astype(np.float64)
         v = h.compressed()
         v = v[np.isfinite(v) & (v != DEM_NODATA)]
         if len(v):
