@@ -246,6 +246,15 @@ uncertainty:              # Uncertainty-aware mapping (paper Eq. 3-4): per-frame
   residual: "ssim"            # the data term of β's loss: ssim = paper Eq. 4's L'_SSIM (NeRF On-the-go) | l1 = NeRF-W's squared colour error
   examples_per_ring: 2        # β maps saved (PNG) per ring
 
+products:                 # Orthomosaic, DEM, slope and rugosity rendered from the final Gaussian map (stage products).
+  enabled: true               # plan the products and evaluate_products stages
+  gsd_m: null                 # [m] cell of every raster; null = the survey's mean ground pixel size (camera height above the map / fx of the images the map was trained on)
+  min_coverage: 0.5           # DEM (and slope, rugosity) nodata where the map's accumulated opacity straight down is below this
+  rugosity_cell_m: 1.0        # [m] cell of the chain-and-tape rugosity grid
+  max_pixels: 100000000       # refuse (before any work) a grid of more cells than this (about 32 B each in memory)
+  backend: "auto"             # rasteriser: cpu (C++ kernels), reference (pure PyTorch, slow), auto = cpu when it builds
+  utm: true                   # also write utm/*.tif when survey.yaml gives tag.latitude_deg / tag.longitude_deg
+
 baseline:                 # The COLMAP baseline (Table I / III). Off by default: it is slow.
   colmap: false               # run the baseline.colmap stage (configs/paper-tables.yaml turns it on)
   matching: "auto"            # pair selection (module docstring)

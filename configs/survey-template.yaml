@@ -20,3 +20,7 @@ water: {density_kg_m3: 1025.0, surface_pressure_pa: 101325.0}       # [kg/m³], 
 # ros:                             # optional: sensors from a ROS 1/2 bag instead of sensors/*.csv
 #   bag: sensors/survey.mcap
 #   topics: {imu: /imu/data, dvl: /dvl/twist, pressure: /pressure}
+# tag:                             # optional: where the tag is on Earth; the reef products are then also written in UTM
+#   latitude_deg: 18.3186          # [deg] WGS 84
+#   longitude_deg: -64.7225        # [deg] WGS 84
+#   heading_deg: 90.0              # [deg] azimuth of the tag frame's +x axis (the tag bitmap's right), clockwise from true north; default 90 (+x east)

@@ -19,6 +19,7 @@ from stages.baseline_colmap import BaselineSection
 from stages.develop import DevelopSection
 from stages.landmark import LandmarkSection
 from stages.monodepth.config import MonodepthSection
+from stages.products.config import ProductsSection
 from stages.rectify import RectifySection
 from stages.splat.config import EvaluateRenderSection, RingsSection, SplatSection, UncertaintySection
 from stages.ekf import EkfSection
@@ -77,6 +78,7 @@ class ReefMapConfig(Section):
     splat: SplatSection = SplatSection()
     evaluate_render: EvaluateRenderSection = EvaluateRenderSection()
     uncertainty: UncertaintySection = UncertaintySection()
+    products: ProductsSection = ProductsSection()
     baseline: BaselineSection = BaselineSection()
 
 

@@ -65,6 +65,11 @@ GRAPH: tuple[tuple[str, tuple[StageDecl, ...]], ...] = (
                   optional=("features",)),
         StageDecl("evaluate_render", ("splat", "rings", "rectify", "monodepth", "ingest", "features"),
                   "PSNR / SSIM / LPIPS of the final map on training and held-out frames", optional=("features",)))),
+    ("evaluate_products", (
+        StageDecl("products", ("splat", "ingest", "rectify"),
+                  "reef products of the final map: orthomosaic, DEM, slope, rugosity as GeoTIFFs (COG)"),
+        StageDecl("evaluate_products", ("products", "ingest"),
+                  "DEM RMSE / bias, rugosity error, orthomosaic PSNR against truth/"))),
     ("baseline.colmap", (
         StageDecl("baseline.colmap", ("ingest", "rectify"), "pycolmap SfM on the same frames (Table I / III baseline)"),)),
 )
@@ -73,6 +78,7 @@ GRAPH: tuple[tuple[str, tuple[StageDecl, ...]], ...] = (
 GROUP_SWITCHES: dict[str, Callable[[Any], bool]] = {
     "baseline.colmap": lambda cfg: cfg.baseline.colmap,
     "features": lambda cfg: cfg.uncertainty.mode() is not None,
+    "evaluate_products": lambda cfg: cfg.products.enabled,
 }
 RING_STAGE = "splat.ring"   # the stage the ring subflow runs once per ring
 

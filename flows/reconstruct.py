@@ -30,6 +30,8 @@ from flows.nodes.imaging import imaging  # noqa: E402
 from flows.nodes.ingest import ingest  # noqa: E402
 from flows.nodes.monodepth import monodepth_stages  # noqa: E402
 from flows.nodes.navigation import navigation  # noqa: E402
+from flows.nodes.evaluate_products import evaluate_products  # noqa: E402
+from flows.nodes.products import products, resolve_backend  # noqa: E402
 from flows.ring_loop import splat_group  # noqa: E402
 from flows.runs import RunContext, finish_run, mark_pid, new_run, run_status  # noqa: E402
 from flows.stage import (Failed, Skipped, UpstreamFailed, changed_sources, freeze_code_versions, outcome,  # noqa: E402
@@ -63,6 +65,13 @@ def _group(name: str, wire: Wire) -> Group:
     return Group(pipeline.group_needs(name), wire)
 
 
+def _products_group(ctx: RunContext, cfg: ReefMapConfig, a: Arts) -> Arts:
+    """The reef products of the final map, then their evaluation against the survey's truth/."""
+    p = submit(products, ctx, cfg.products, splat=a["splat"], ingest=a["ingest"], rectify=a["rectify"],
+               backend=resolve_backend(cfg.products))
+    return {"products": p, "evaluate_products": submit(evaluate_products, ctx, None, products=p, ingest=a["ingest"])}
+
+
 # One wiring per group of flows.pipeline.GRAPH, keyed by the group's name (its last stage, run.until's
 # names). What a group reads is declared there, not here; a new group is one entry there and one here.
 GROUPS: dict[str, Group] = {
@@ -81,6 +90,7 @@ GROUPS: dict[str, Group] = {
                              lambda ctx, cfg, survey, a: evaluation_depth(ctx, a["ingest"], a["rectify"], a)),
     "features": _group("features", lambda ctx, cfg, survey, a: features_stages(ctx, cfg.uncertainty, a["rectify"])),
     "evaluate_render": _group("evaluate_render", splat_group),
+    "evaluate_products": _group("evaluate_products", lambda ctx, cfg, survey, a: _products_group(ctx, cfg, a)),
     "baseline.colmap": _group("baseline.colmap", lambda ctx, cfg, survey, a: baseline(
         ctx, cfg.baseline, cfg.evaluate_trajectory.max_time_diff_s, ingest=a["ingest"], rectify=a["rectify"])),
 }

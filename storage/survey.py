@@ -130,6 +130,13 @@ class Water(_Strict):
     surface_pressure_pa: float = Field(101325.0, gt=0)
 
 
+class TagPosition(_Strict):
+    """Where the tag is on Earth (optional; only the products' UTM copies read it)."""
+    latitude_deg: float = Field(ge=-90.0, le=90.0)      # [deg] WGS 84 latitude of the tag centre
+    longitude_deg: float = Field(ge=-180.0, le=180.0)   # [deg] WGS 84 longitude
+    heading_deg: float | None = Field(None, ge=-360.0, le=360.0)  # [deg] azimuth of the tag frame's +x axis, clockwise from true north; null = 90 (+x east)
+
+
 class RosSource(_Strict):
     bag: str
     topics: dict[Literal["imu", "dvl", "pressure"], str]
@@ -143,6 +150,7 @@ class SurveyMeta(_Strict):
     landmark: Landmark = Landmark()
     water: Water = Water()
     ros: RosSource | None = None
+    tag: TagPosition | None = None
 
 
 @dataclass
