@@ -263,3 +263,22 @@ def test_the_node_refuses_a_grid_past_max_pixels_before_writing(tmp_path):
         products.run(ctx, ProductsSection(gsd_m=0.0005, max_pixels=1_000_000), splat=splat, ingest=ing,
                      rectify=rect, backend="cpu:test")
     assert not list((tmp_path / "work" / "artifacts").glob("products/*"))
+
+
+def test_export_copies_the_products_checked(tmp_path):
+    from flows.nodes.products import products
+    from flows.present.export import ExportReport, RunArtifacts, export_products
+    from flows.runs import new_run
+    from stages.products.config import ProductsSection
+
+    splat, rect, ing = _artifacts(tmp_path)
+    ctx = new_run(tmp_path / "work", "{}", ["products"], ["test"])
+    m = products.run(ctx, ProductsSection(gsd_m=0.01), splat=splat, ingest=ing, rectify=rect, backend="cpu:test")
+    rep = ExportReport("r1", str(tmp_path / "out"))
+    export_products(RunArtifacts("r1", {"products": m}, {}, {}), tmp_path / "out" / "products", rep)
+    names = sorted(p.name for p in (tmp_path / "out" / "products").iterdir())
+    assert names == ["coverage.tif", "dem.tif", "orthomosaic.tif", "products.json", "rugosity.tif", "slope.tif"]
+    assert not rep.missing   # no tag position in this survey: no utm/
+    rep2 = ExportReport("r2", str(tmp_path / "out2"))
+    export_products(RunArtifacts("r2", {}, {"products": "not run"}, {}), tmp_path / "out2", rep2)
+    assert "products" in rep2.missing[0] and "products.enabled" in rep2.missing[0]

@@ -6,7 +6,7 @@
     reefmap status   --workdir DIR [--json] [--run ID]
     reefmap tables   --survey DIR --workdir DIR [--config configs/paper-tables.yaml] [--set k=v ...]
     reefmap report   --workdir DIR [--run ID]          (W/report/index.html; `reefmap run` writes it too)
-    reefmap export   --workdir DIR --format ply,colmap,nerfstudio,tum,parquet --out DIR
+    reefmap export   --workdir DIR --format ply,colmap,nerfstudio,tum,parquet,products --out DIR
     reefmap view     --workdir DIR [--host 127.0.0.1] [--port 8080] [--max-gaussians N]   (viser, in a browser)
     reefmap server   start|stop|status --dir DIR [--host H --port P]
     reefmap serve    [--name NAME --cron CRON ...]    reefmap submit --survey DIR --workdir DIR
@@ -459,7 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("export", help="the latest run's map and poses as 3DGS PLY, COLMAP, nerfstudio, TUM, Parquet")
     e.add_argument("--workdir", required=True)
-    e.add_argument("--format", required=True, help="ply,colmap,nerfstudio,tum,parquet (comma-separated)")
+    e.add_argument("--format", required=True, help="ply,colmap,nerfstudio,tum,parquet,products (comma-separated)")
     e.add_argument("--out", required=True)
     e.add_argument("--run", default=None, help="a run id (default: the latest)")
     e.add_argument("--no-images", action="store_true", help="colmap / nerfstudio: do not copy the rectified crops")

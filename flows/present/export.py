@@ -36,6 +36,10 @@ keys its journal recorded, ``runs/<id>/events.jsonl``, looked up in the artifact
   (one row per stage figure), ``frames_<stage>.parquet`` (the per-frame figures of each
   per-item stage, from the journal) and the artifacts' own per-frame / per-method tables
   (``<stage>_<file>.parquet``).
+- ``products``: ``DIR/products/``, the ``products`` stage's rasters as they are (cloud-optimised
+  GeoTIFFs in the tag frame's engineering CRS: ``orthomosaic.tif``, ``dem.tif``, ``coverage.tif``,
+  ``slope.tif``, ``rugosity.tif``), ``products.json``, and ``utm/*.tif`` when the survey gives the
+  tag's latitude / longitude; each GeoTIFF checked with rasterio (CRS, transform) before it is copied.
 
 A missing artifact (no splat stage yet, a run stopped by ``run.until``, a failed stage)
 is named in :attr:`ExportReport.missing`, and everything that exists is exported.
@@ -58,7 +62,7 @@ from storage.store import ArtifactStore, Manifest
 
 logger = logging.getLogger(__name__)
 
-FORMATS = ("ply", "colmap", "nerfstudio", "tum", "parquet")
+FORMATS = ("ply", "colmap", "nerfstudio", "tum", "parquet", "products")
 POSE_COLS = ["x", "y", "z", "qw", "qx", "qy", "qz"]
 SH_C0 = 0.28209479177387814          # Y_0^0, the SH degree-0 constant (3DGS utils/sh_utils.py)
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])   # OpenCV camera axes -> OpenGL (flip y and z)
@@ -70,7 +74,7 @@ FIGURE_TABLES = (("landmark", "frames.parquet"), ("landmark", "detections.parque
 
 
 # the stages whose artifacts an export reads
-EXPORT_READS = ("ingest", "rectify", "landmark", "ekf", "graph", "evaluate_trajectory", "rings", "splat",
+EXPORT_READS = ("ingest", "rectify", "landmark", "ekf", "graph", "evaluate_trajectory", "rings", "splat", "products",
                 "evaluate_render")
 
 
@@ -574,9 +578,36 @@ def export_run(workdir: str | Path, fmts: str | Iterable[str], out: str | Path, 
                 shutil.copyfile(m.path(file), dst)
                 files.append(str(dst))
         rep.written["parquet"] = files
+    if "products" in fmts:
+        export_products(arts, out / "products", rep)
     for f in fmts:
         logger.info("export %s: %d file(s)", f, len(rep.written.get(f, [])))
     return rep
+
+
+def export_products(arts: RunArtifacts, out: Path, rep: ExportReport) -> None:
+    """The products artifact's GeoTIFFs (+ utm/) and products.json, each GeoTIFF opened with rasterio
+    first (a raster without a CRS or a transform is named in ``rep.missing``, not copied)."""
+    import rasterio
+
+    m = arts.get("products")
+    if m is None:
+        rep.missing.append(f"products: {why_missing(arts, 'products')} (products.enabled, run.until)")
+        return
+    files = []
+    for src in sorted(m.path("").rglob("*.tif")) + [m.path("products.json")]:
+        rel = src.relative_to(m.path(""))
+        if src.suffix == ".tif":
+            with rasterio.open(src) as ds:
+                if ds.crs is None or ds.transform.is_identity:
+                    rep.missing.append(f"products/{rel}: no CRS or geotransform in {src}")
+                    continue
+        (out / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, out / rel)
+        files.append(str(out / rel))
+    rep.written["products"] = files
+    rep.notes.append(f"products: {len(files)} file(s) from {m.root} (open the .tif in QGIS: Layer > Add Layer > "
+                     "Add Raster Layer)")
 
 
 def _export_cameras(out: Path, fmts: list[str], arts: RunArtifacts, trajs: dict[str, Trajectory],
