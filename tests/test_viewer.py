@@ -210,6 +210,21 @@ def _hue_count(rgba: np.ndarray, rgb, tol_deg: float = 15.0) -> int:
     return int(((dh <= tol_deg) & (px[:, 1] >= 90) & (px[:, 2] >= 90) & opaque).sum())
 
 
+def _north_west(rgba: np.ndarray) -> tuple[float, float] | None:
+    """Where (u, v) the orthomosaic's white corner is drawn, when it is in the upper-left quarter of
+    the purple ground's bounding box; None otherwise."""
+    pv, pu = np.nonzero(np.abs(rgba[..., :3].astype(int) - ORTHO_RGB).max(axis=-1) < 60)
+    if len(pu) < 50:
+        return None
+    u0, u1, v0, v1 = pu.min(), pu.max(), pv.min(), pv.max()
+    wv, wu = np.nonzero((rgba[..., :3] >= 230).all(axis=-1) & (rgba[..., 3] == 255))
+    inside = (wu >= u0) & (wu <= u1) & (wv >= v0) & (wv <= v1)
+    if inside.sum() < 20:
+        return None
+    u, v = float(wu[inside].mean()), float(wv[inside].mean())
+    return (u, v) if u < (u0 + u1) / 2 and v < (v0 + v1) / 2 else None
+
+
 def test_the_viewer_in_chromium_shows_the_scene(workdir, tmp_path):
     """viser served headless, opened in Chromium (software WebGL): within 30 s the screenshot shows
     the graph (orange) and loop (cyan) polylines, the magenta map and the purple ground layer."""
@@ -244,7 +259,7 @@ def test_the_viewer_in_chromium_shows_the_scene(workdir, tmp_path):
                     # the canvas alone (no panels, no notification over it), as the browser drew it
                     render = client.get_render(480, 640, transport_format="png", timeout=20.0)
                     counts = {k: _hue_count(render, c) for k, c in want.items()}
-                    if min(counts.values()) >= 50:
+                    if min(counts.values()) >= 50 and _north_west(render) is not None:
                         break
                     time.sleep(1.0)
                 shot = tmp_path / "view.png"
@@ -256,11 +271,9 @@ def test_the_viewer_in_chromium_shows_the_scene(workdir, tmp_path):
         server.stop()
     assert any("Connected" in m for m in logs), logs[-10:]
     assert float(img[..., :3].std()) > 10.0
-    assert min(counts.values()) >= 50, (counts, logs[-10:])
-    # north-up: the orthomosaic's white north-west corner is drawn far (up) and left of its middle,
-    # seen from the south
-    white = (render[..., :3] >= 230).all(axis=-1) & (render[..., 3] == 255)
-    ys, xs = np.nonzero(white)
-    pv, pu = np.nonzero(np.abs(render[..., :3].astype(int) - [120, 0, 220]).max(axis=-1) < 60)
-    assert len(xs) >= 20, "the orthomosaic's white corner is not drawn"
-    assert xs.mean() < pu.mean() and ys.mean() < pv.mean(), ((xs.mean(), ys.mean()), (pu.mean(), pv.mean()))
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "render.png"), cv2.cvtColor(render, cv2.COLOR_RGBA2BGRA))
+    assert min(counts.values()) >= 50, (counts, logs[-10:], tmp_path / "render.png")
+    # north-up: the orthomosaic's white north-west corner is drawn far (up) and left, seen from the south
+    assert _north_west(render) is not None, ("no white north-west corner on the orthomosaic", tmp_path / "render.png")
