@@ -172,3 +172,14 @@ def test_converted_backbone_cache_is_keyed_by_the_source_hash(monkeypatch, tmp_p
     sd3, _ = pretrained.backbone_state("alex")
     assert len(sorted(cache.glob("alex-*.pt"))) == 2
     assert torch.allclose(sd3["convs.4.bias"], sd1["convs.4.bias"] + 1.0)
+
+
+@pytest.mark.parametrize("net", pretrained.NETS)
+def test_the_smallest_image_lpips_takes(models, net):
+    m, side = models(net), lp.MIN_SIDE[net]
+    a = _img("frame_a.png")
+    assert float(m(a[:side, :side], a[:side, :side])) == 0.0      # every tap exists at the minimum
+    with pytest.raises(RuntimeError):
+        m(a[:side - 1, :40], a[:side - 1, :40])
+    assert lp.too_small(net, side, 40) == ""
+    assert lp.too_small(net, 24, 32).startswith(f"n/a (the 32x24 crop is too small for LPIPS-{net}") or side <= 24

@@ -53,6 +53,8 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
     if lpips_files is not None and cfg.lpips is not None:
         lp, lp_reason = _Timed(lpips_alg.LPIPS(cfg.lpips)), ""
     frames = load_frames(rdf, np.flatnonzero(rdf["ring"].to_numpy() >= 0), rectify, monodepth, features)
+    if lp is not None and frames and lpips_alg.too_small(cfg.lpips, *frames[0].rgb.shape[:2]):
+        lp, lp_reason = None, lpips_alg.too_small(cfg.lpips, *frames[0].rgb.shape[:2])
     masks = distractor_masks(ingest, rectify, [f.name for f in frames])
     beta = (BetaModel.from_npz(splat.path("beta.npz"), beta_params(ucfg, 0))
             if ucfg is not None and splat.path("beta.npz").is_file() else None)

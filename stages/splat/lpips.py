@@ -53,6 +53,19 @@ class LPIPS(nn.Module):
         return d[0] if x.dim() == 3 else d
 
 
+# the smallest image side each backbone's five taps exist for (AlexNet: conv 11/4 and two 3/2 pools;
+# VGG16: four 2/2 pools before relu5_3)
+MIN_SIDE = {"alex": 31, "vgg": 16}
+
+
+def too_small(net: str, height: int, width: int) -> str:
+    """"" when a [height, width] image is large enough for LPIPS-``net``, else the figure's "n/a (why)"."""
+    if min(height, width) >= MIN_SIDE[net]:
+        return ""
+    return (f"n/a (the {width}x{height} crop is too small for LPIPS-{net}: {MIN_SIDE[net]} px per side "
+            f"at least)")
+
+
 def unavailable(net: str | None) -> str:
     """"" when LPIPS with ``net`` can be computed, else the figure's "n/a (why)"."""
     if net is None:
