@@ -111,7 +111,16 @@ def test_pretrained_source_is_the_weight_files_sha256():
     assert feat_alg.pretrained_source("alex") == hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def test_beta_on_alex_features_finds_a_painted_fish(alex):
+@pytest.fixture
+def one_thread():
+    """Small tensors: torch's intra-op threads only contend (17x slower per step on a busy 2-core box)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_beta_on_alex_features_finds_a_painted_fish(alex, one_thread):
     """The β MLP (paper Eq. 4) trained against the clean frames puts β high on a red disk painted
     at a new place in each frame (the patch_stats twin of this test is in test_uncertainty.py)."""
     from tests.test_uncertainty import _scene_with_fish
