@@ -87,6 +87,7 @@ def test_config_picks_dinov2_then_the_pretrained_default(tmp_path):
     assert UncertaintySection(fallback="off").mode() is None
     assert UncertaintySection(dinov2_weights=str(tmp_path)).mode() == "dinov2"   # a folder wins
     assert UncertaintySection(enabled=False).mode() is None
+    assert UncertaintySection.model_validate({"fallback": False}).mode() is None   # YAML's bare `off`
 
 
 def test_missing_weights_turn_beta_off_and_say_why(monkeypatch):

@@ -228,6 +228,14 @@ class UncertaintySection(Section):
     residual: Literal["ssim", "l1"] = "ssim"  # the data term of β's loss: ssim = paper Eq. 4's L'_SSIM (NeRF On-the-go) | l1 = NeRF-W's squared colour error
     examples_per_ring: int = Field(2, ge=0)  # β maps saved (PNG) per ring
 
+    @model_validator(mode="before")
+    @classmethod
+    def _yaml_off(cls, data):
+        # YAML 1.1 reads a bare `off` as False (`--set uncertainty.fallback=off`): the same choice
+        if isinstance(data, dict) and data.get("fallback") is False:
+            data = {**data, "fallback": "off"}
+        return data
+
     def mode(self) -> str | None:
         """Which features feed β: "dinov2", "alex", "vgg", "patch_stats", or None (β off; also
         when the alex / vgg weights are not installed)."""
