@@ -238,7 +238,7 @@ uncertainty:              # Uncertainty-aware mapping (paper Eq. 3-4): per-frame
   patch_px: 8                 # [px] patch size of the patch_stats fallback
   hidden: 64                  # MLP width (WildGS-SLAM: 64)
   dropout: 0.1                # MLP dropout (WildGS-SLAM's MLP has one; 0.1 our choice)
-  beta_min: 0.1               # β clipped from below (NeRF On-the-go uncer_clip_min 0.1)
+  beta_min: 0.01              # β's soft floor (NeRF On-the-go uncer_clip_min is 0.1; here L'_SSIM is ~2e-5 on static pixels, so β* = sqrt(2 r / λ4) sits under 0.1 for fish too and β floored everywhere: fish AUC 0.75 at 0.1, 0.98 at 0.01 on demo-distractors)
   lr: 0.001                   # Adam lr of the MLP (our choice)
   lambda_var: 0.1             # λ3 of paper Eq. 4: variance of β among alike patches (NeRF On-the-go's regulariser)
   lambda_log: 0.5             # λ4 of paper Eq. 4: log β (NeRF On-the-go reg_mult 0.5)

@@ -220,7 +220,7 @@ class UncertaintySection(Section):
     patch_px: int = Field(8, ge=2)        # [px] patch size of the patch_stats fallback
     hidden: int = Field(64, ge=1)         # MLP width (WildGS-SLAM: 64)
     dropout: float = Field(0.1, ge=0, lt=1)  # MLP dropout (WildGS-SLAM's MLP has one; 0.1 our choice)
-    beta_min: float = Field(0.1, gt=0)    # β clipped from below (NeRF On-the-go uncer_clip_min 0.1)
+    beta_min: float = Field(0.01, gt=0)   # β's soft floor (NeRF On-the-go uncer_clip_min is 0.1; here L'_SSIM is ~2e-5 on static pixels, so β* = sqrt(2 r / λ4) sits under 0.1 for fish too and β floored everywhere: fish AUC 0.75 at 0.1, 0.98 at 0.01 on demo-distractors)
     lr: float = Field(1e-3, gt=0)         # Adam lr of the MLP (our choice)
     lambda_var: float = Field(0.1, ge=0)  # λ3 of paper Eq. 4: variance of β among alike patches (NeRF On-the-go's regulariser)
     lambda_log: float = Field(0.5, ge=0)  # λ4 of paper Eq. 4: log β (NeRF On-the-go reg_mult 0.5)
