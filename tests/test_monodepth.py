@@ -402,16 +402,21 @@ def _check_outputs(m, n):
     return df
 
 
-def test_nodes_end_to_end_short_training(tmp_path):
+@pytest.mark.parametrize("encoder", ["random", "alex"])
+def test_nodes_end_to_end_short_training(tmp_path, encoder):
     from flows.nodes.monodepth import monodepth
+    from stages import pretrained
 
+    if encoder != "random" and pretrained.available(encoder):
+        pytest.skip(pretrained.available(encoder))
     ctx, ing, rect = run_upstream(tmp_path, 24)
     cfg = MonodepthSection(train_budget_s=900.0, max_epochs=6, random_init_hidden=48, random_init_heads=2,
-                           input_width=112, split_block_frames=4)
+                           input_width=112, split_block_frames=4, encoder=encoder, encoder_missing="fail")
     m = monodepth(ctx, cfg, ing, rect)
     _check_outputs(m, 24)
     f = {**m.figures, **_evaluate_depth(ctx, cfg, ing, rect).figures}   # truth metrics: evaluate_depth
-    assert f["model_source"].startswith("random-init") and f["eval_frames"] >= 4
+    assert f["model_source"].startswith("random-init" if encoder == "random" else "pretrained AlexNet encoder")
+    assert f["eval_frames"] >= 4
     for k in ("absrel_plane", "absrel_pseudo_gt", "absrel_model", "delta1_model", "pseudo_gt_coverage"):
         assert f[k] is not None, k
     assert f["absrel_pseudo_gt"] < 0.02               # interpolated reference depth: ~1 cm points

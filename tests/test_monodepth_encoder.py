@@ -120,7 +120,7 @@ def test_switch_keeps_random_init_and_the_da_v2_path():
     assert isinstance(m, DepthAnythingForDepthEstimation) and source == node.RANDOM_INIT and not pretrained_flag
     # a DA-V2 folder wins over the encoder switch: no encoder file is looked up
     assert node._encoder_file(MonodepthSection(encoder="alex", relative_weights="/nowhere")) == (None, "")
-    assert MonodepthSection().encoder == "alex"
+    assert MonodepthSection().encoder == "random"    # the default: it beat the frozen encoders on the demo
 
 
 @needs_weights
