@@ -76,6 +76,8 @@ def test_random_projection_is_fixed_and_keeps_norms(alex):
 def test_too_small_a_crop_and_an_unknown_net_are_clear_errors(alex):
     with pytest.raises(StageError, match="too small.*31 px.*patch_stats"):
         feat_alg.pretrained_features(alex, "alex", _rgb(30, 200))
+    assert feat_alg.too_small("alex", 24, 32).startswith("the 32x24 crop is too small")   # the node's ok: False
+    assert feat_alg.too_small("alex", 31, 31) == "" and feat_alg.too_small("vgg", 8, 8) == ""
     with pytest.raises(StageError, match="alex, vgg"):
         feat_alg.pretrained_features(alex, "squeeze", _rgb(64, 64))
 

@@ -79,6 +79,9 @@ def features_frame(out: Path, cfg: UncertaintySection, rectified: Manifest, mode
         f = feat_alg.dinov2_features(_dinov2(str(model_dir)), rgb, cfg.input_width)
         source = "dinov2"
     elif cfg.fallback in feat_alg.PRETRAINED:
+        small = feat_alg.too_small(cfg.fallback, *rgb.shape[:2])
+        if small:   # the frame gets no features (β off for the loop, "n/a (no features)"), the run goes on
+            return {"ok": False, "reason": small}
         f = feat_alg.pretrained_features(_backbone(cfg.fallback), cfg.fallback, rgb, cfg.stride, cfg.project_dim)
         source = cfg.fallback
     elif cfg.fallback == "patch_stats":

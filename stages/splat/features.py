@@ -116,6 +116,14 @@ def patch_stats(rgb: np.ndarray, patch_px: int) -> np.ndarray:
     return f.reshape(-1, h, w).permute(1, 2, 0).contiguous().numpy()
 
 
+def too_small(net: str, height: int, width: int) -> str:
+    """"" when a ``width`` x ``height`` crop suits the ``net`` features, else why not."""
+    if min(int(height), int(width)) < MIN_SIDE[net]:
+        return (f"the {int(width)}x{int(height)} crop is too small for the {net} features ({MIN_SIDE[net]} px per "
+                f"side at least); use uncertainty.fallback: patch_stats")
+    return ""
+
+
 def pretrained_grid(height: int, width: int, stride: int) -> tuple[int, int]:
     """(h, w) of the pretrained features' grid: ceil(side / stride) cells, so the grid spans
     the whole crop (β is upsampled to the crop with align_corners=False, cell edges on the
@@ -146,9 +154,9 @@ def pretrained_features(model, net: str, rgb: np.ndarray, stride: int = 8, proje
     if net not in PRETRAINED:
         raise StageError(f"uncertainty.fallback {net!r}: pretrained features are one of {', '.join(PRETRAINED)}")
     H, W = rgb.shape[:2]
-    if min(H, W) < MIN_SIDE[net]:
-        raise StageError(f"uncertainty: the {W}x{H} crop is too small for the {net} features ({MIN_SIDE[net]} px "
-                         f"per side at least); use uncertainty.fallback: patch_stats")
+    why = too_small(net, H, W)
+    if why:
+        raise StageError(f"uncertainty: {why}")
     taps = TAPS[net]
     x = pretrained.imagenet_input(torch.as_tensor(np.ascontiguousarray(rgb, np.float32))[None])
     acts = model(x, depth=max(taps) + 1)
