@@ -34,7 +34,7 @@ import torch.nn.functional as F
 class BetaParams:
     hidden: int = 64            # WildGS-SLAM: 64
     dropout: float = 0.1        # WildGS-SLAM's MLP has dropout; 0.1 is our choice
-    beta_min: float = 0.1       # NeRF On-the-go uncer_clip_min
+    beta_min: float = 0.01      # soft floor; NeRF On-the-go's uncer_clip_min is 0.1 (see UncertaintySection.beta_min)
     lr: float = 1e-3            # Adam lr of the MLP (our choice; its output layer starts at β ≈ 1)
     lambda_var: float = 0.1     # λ3 of paper Eq. 4 (On-the-go's similarity variance term)
     lambda_log: float = 0.5     # λ4 of paper Eq. 4 (On-the-go reg_mult 0.5)
