@@ -402,7 +402,7 @@ def _check_outputs(m, n):
     return df
 
 
-@pytest.mark.parametrize("encoder", ["random", "alex"])
+@pytest.mark.parametrize("encoder", ["random", pytest.param("alex", marks=pytest.mark.slow)])   # alex: the encoder tests cover it fast
 def test_nodes_end_to_end_short_training(tmp_path, encoder):
     from flows.nodes.monodepth import monodepth
     from stages import pretrained
