@@ -282,3 +282,41 @@ def test_export_copies_the_products_checked(tmp_path):
     rep2 = ExportReport("r2", str(tmp_path / "out2"))
     export_products(RunArtifacts("r2", {}, {"products": "not run"}, {}), tmp_path / "out2", rep2)
     assert "products" in rep2.missing[0] and "products.enabled" in rep2.missing[0]
+
+
+def test_a_map_nothing_of_which_shows_gives_empty_products_not_a_failed_run(tmp_path):
+    """A degenerate map (every Gaussian under 1/255 opacity, as a 4-frame test survey's can be):
+    the products are empty rasters (coverage 0, DEM all nodata) on the grid of its means, the
+    ground pixel comes from the height above its median Gaussian, and evaluate_products says n/a."""
+    import rasterio
+
+    from flows.nodes.evaluate_products import read_raster
+    from flows.nodes.products import products
+    from flows.runs import new_run
+    from stages import evaluate_products as ev
+    from stages.products import ortho
+    from stages.products.config import ProductsSection
+    from stages.splat.gaussians import GaussianMap, logit
+
+    splat, rect, ing = _artifacts(tmp_path)
+    g, extra = GaussianMap.from_npz(splat.path("map.npz"))
+    n = g.num
+    npz = dict(np.load(splat.path("map.npz")))
+    npz["param/opacity_logits"] = np.full((n, 1), logit(0.001), np.float32)
+    np.savez(splat.path("map.npz"), **npz)
+    ctx = new_run(tmp_path / "work", "{}", ["products"], ["test"])
+    m = products.run(ctx, ProductsSection(), splat=splat, ingest=ing, rectify=rect, backend="cpu:test")
+    f = m.figures
+    assert f["valid_fraction"] == 0.0 and f["site_rugosity"] is None
+    assert f["gsd_m"] == pytest.approx(1.5 / 300, rel=0.2)   # cameras 1.5 m above the means' median z ~ 0
+    with rasterio.open(m.path("dem.tif")) as d:
+        assert (d.read(1) == -9999.0).all()
+    dem, tf = read_raster(m.path("dem.tif"))
+    cov, _ = read_raster(m.path("coverage.tif"))
+    rgba, _ = read_raster(m.path("orthomosaic.tif"))
+    rug, _ = read_raster(m.path("rugosity.tif"))
+    figs = ev.evaluate_products(dem, np.nan_to_num(cov), np.nan_to_num(rgba), ev.Grid(tf, dem.shape[1], dem.shape[0]),
+                                0.5, 1.0, rug, float("nan"), np.zeros(dem.shape, np.float32), tf, None, None)
+    assert str(figs["dem_rmse_m"]).startswith("n/a")
+    empty = ortho.grid_for(np.zeros((0, 3)), np.zeros(0), np.zeros(0), 0.01)   # no Gaussian at all: a cell at the tag
+    assert (empty.width, empty.height) == (1, 1) and [float(c[0]) for c in empty.col_row(np.zeros(1), np.zeros(1))] == [0.5, 0.5]

@@ -103,6 +103,8 @@ def products(out: Path, cfg: ProductsSection, splat: Manifest, ingest: Manifest,
     kind = backend.split(":")[0]
     if cfg.gsd_m is not None:
         gsd, source = float(cfg.gsd_m), "products.gsd_m"
+    elif len(means) == 0:   # nothing to measure a ground pixel on: the products are one empty cell at the tag
+        gsd, source = 0.01, "n/a (the map has no Gaussian; 1 cm for its one empty cell)"
     else:
         cam, fx = _cameras(splat, rectify)
         gp = ortho_alg.mean_ground_pixel(cam, fx, means, log_scales, opacity, colors, cfg.min_coverage, kind)

@@ -92,12 +92,19 @@ def grid_for(means: np.ndarray,  # [N, 3] tag frame, m
              opacity: np.ndarray,  # [N] in (0, 1)
              gsd_m: float) -> Grid:
     """The smallest grid of cells ``gsd_m`` (edges on multiples of it) holding every visible
-    Gaussian's footprint out to :func:`cutoff_radius_m` (+ half a cell: the edge cells are empty). StageError when no Gaussian shows."""
+    Gaussian's footprint out to :func:`cutoff_radius_m` (+ half a cell: the edge cells are empty).
+    A map none of whose Gaussians shows (opacity < 1/255: a degenerate reconstruction) gets the grid
+    of its means, which renders empty (coverage 0, every DEM cell nodata); a map with no Gaussian
+    at all (a run whose loop had no usable frame) gets one empty cell at the tag."""
+    if len(means) == 0:
+        logger.warning("products: the map has no Gaussian: the products are one empty cell at the tag")
+        return Grid(-0.5 * gsd_m, 0.5 * gsd_m, float(gsd_m), 1, 1)
     r = cutoff_radius_m(log_scales, opacity, gsd_m)
     vis = r > 0
     if not vis.any():
-        raise StageError("products: the map has no Gaussian with opacity >= 1/255: nothing to render "
-                         "(check the splat stage's map.npz)")
+        logger.warning("products: none of the map's %d Gaussians has opacity >= 1/255: the products are empty "
+                       "(coverage 0, DEM nodata)", len(means))
+        vis = np.ones(len(means), bool)
     m = np.asarray(means, np.float64)[vis]
     pad = r[vis, None] + 0.5 * gsd_m   # so that no edge pixel's centre is inside a footprint
     lo, hi = m[:, :2] - pad, m[:, :2] + pad
@@ -233,8 +240,16 @@ def mean_ground_pixel(cam_xyz: np.ndarray,  # [F, 3] camera centres, tag frame, 
     h = cam[:, 2] - ground
     use = np.isfinite(h) & (h > 0)
     if not use.any():
-        raise StageError(f"products: none of the {len(cam)} frames has the map (coverage >= {min_coverage}) "
-                         "below it, so the survey's ground pixel size cannot be found: set products.gsd_m [m]")
+        # no frame sees the map's first surface below it (a degenerate or a very sparse map): the
+        # camera's height above the median height of the map's Gaussians instead
+        z_map = float(np.median(np.asarray(means, np.float64)[:, 2])) if len(means) else 0.0   # else the tag's plane
+        h = cam[:, 2] - z_map
+        use = np.isfinite(h) & (h > 0)
+        if not use.any():
+            raise StageError(f"products: none of the {len(cam)} frames is above the map, so the survey's ground "
+                             "pixel size cannot be found: set products.gsd_m [m]")
+        logger.warning("products: no frame has the map (coverage >= %s) below it: ground pixel from the height "
+                       "above the map's median Gaussian height", min_coverage)
     gsd = float(np.mean(h[use] / np.asarray(fx_px, np.float64)[use]))
     logger.info("products: mean ground pixel %.2f mm from %d of %d frames (mean height %.2f m above the map)",
                 gsd * 1000, int(use.sum()), len(cam), float(h[use].mean()))
