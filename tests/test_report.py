@@ -26,6 +26,7 @@ import pytest
 
 from storage import formats
 from artifact_factory import publish_artifact
+from browser import chromium
 from test_export import build_workdir
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -304,18 +305,12 @@ def test_a_report_failure_does_not_change_the_runs_exit_code(nav_only, tmp_path,
 
 
 # -- a real browser -------------------------------------------------------------------------------
-def _chromium() -> str | None:
-    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
-        p = shutil.which(name)
-        if p:
-            return p
-    return None
 
 
 def browser_check(index: Path) -> dict:
     """Open the page in headless Chromium: each image's naturalWidth, console errors, page errors."""
     pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e '.[test]')")
-    exe = _chromium()
+    exe = chromium()
     if exe is None:
         pytest.skip("no chromium executable on PATH (Debian: apt-get install chromium); "
                     "`playwright install` is not used (it downloads a browser)")

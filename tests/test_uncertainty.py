@@ -103,18 +103,24 @@ def _scene_with_fish(n_frames=6, seed=0):
     return arrays, frames, clean, masks
 
 
+def train_beta_on_fish(frames, clean, masks, p: BetaParams, steps: int = 150):
+    """The β MLP trained ``steps`` steps (paper Eq. 4) against the clean frames of
+    :func:`_scene_with_fish`: (model, β per pixel of every frame, the fish mask per pixel)."""
+    model = BetaModel(frames[0].feats.shape[-1], p)
+    alpha = torch.ones(frames[0].rgb.shape[:2])
+    for step in range(steps):
+        f = frames[step % len(frames)]
+        model.step(f.feats, clean[step % len(frames)], f.rgb, alpha, step)
+    scores = np.concatenate([model.beta_image(f.feats, tuple(f.rgb.shape[:2])).numpy().ravel() for f in frames])
+    return model, scores, np.concatenate([m.ravel() for m in masks])
+
+
 def test_beta_learns_to_be_high_on_a_transient_and_round_trips(tmp_path):
     """The MLP trained by paper Eq. 4 against renders of the static map (here: the clean
     frames themselves) puts β higher on the painted fish than elsewhere."""
     _, frames, clean, masks = _scene_with_fish()
     p = BetaParams(lr=3e-3)
-    model = BetaModel(frames[0].feats.shape[-1], p)
-    alpha = torch.ones(frames[0].rgb.shape[:2])
-    for step in range(150):
-        f = frames[step % len(frames)]
-        model.step(f.feats, clean[step % len(frames)], f.rgb, alpha, step)
-    scores = np.concatenate([model.beta_image(f.feats, tuple(f.rgb.shape[:2])).numpy().ravel() for f in frames])
-    labels = np.concatenate([m.ravel() for m in masks])
+    model, scores, labels = train_beta_on_fish(frames, clean, masks, p)
     assert auc(scores, labels) > 0.85
     assert scores[labels].mean() > 2 * scores[~labels].mean()
     # state round trip: the same bytes, and training continues exactly as without the save
@@ -122,7 +128,7 @@ def test_beta_learns_to_be_high_on_a_transient_and_round_trips(tmp_path):
     again = BetaModel.from_npz(tmp_path / "b.npz", p)
     assert again.to_npz_bytes() == model.to_npz_bytes()
     for m in (model, again):
-        m.step(frames[0].feats, clean[0], frames[0].rgb, alpha, 999)
+        m.step(frames[0].feats, clean[0], frames[0].rgb, torch.ones(frames[0].rgb.shape[:2]), 999)
     assert again.to_npz_bytes() == model.to_npz_bytes()
 
 

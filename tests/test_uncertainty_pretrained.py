@@ -10,7 +10,7 @@ import torch
 from stages import pretrained
 from stages.splat import features as feat_alg
 from stages.splat.config import UncertaintySection
-from stages.splat.uncertainty import BetaModel, BetaParams, auc
+from stages.splat.uncertainty import BetaParams, auc
 from storage.errors import StageError
 
 pytestmark = pytest.mark.skipif(bool(feat_alg.pretrained_unavailable("alex")),
@@ -127,16 +127,10 @@ def one_thread():
 def test_beta_on_alex_features_finds_a_painted_fish(alex, one_thread):
     """The β MLP (paper Eq. 4) trained against the clean frames puts β high on a red disk painted
     at a new place in each frame (the patch_stats twin of this test is in test_uncertainty.py)."""
-    from tests.test_uncertainty import _scene_with_fish
+    from tests.test_uncertainty import _scene_with_fish, train_beta_on_fish
 
     _, frames, clean, masks = _scene_with_fish()
     for f in frames:
         f.feats = torch.as_tensor(feat_alg.pretrained_features(alex, "alex", f.rgb.numpy()))
-    model = BetaModel(frames[0].feats.shape[-1], BetaParams(lr=3e-3))
-    alpha = torch.ones(frames[0].rgb.shape[:2])
-    for step in range(150):
-        f = frames[step % len(frames)]
-        model.step(f.feats, clean[step % len(frames)], f.rgb, alpha, step)
-    scores = np.concatenate([model.beta_image(f.feats, tuple(f.rgb.shape[:2])).numpy().ravel() for f in frames])
-    labels = np.concatenate([m.ravel() for m in masks])
+    _, scores, labels = train_beta_on_fish(frames, clean, masks, BetaParams(lr=3e-3))
     assert auc(scores, labels) > 0.85

@@ -9,7 +9,6 @@ ingest (survey.json), graph (trajectory.parquet), splat (map.npz, trajectory.par
 """
 from __future__ import annotations
 
-import shutil
 import socket
 import time
 from pathlib import Path
@@ -19,6 +18,7 @@ import pandas as pd
 import pytest
 
 from artifact_factory import publish_artifact
+from browser import chromium
 from nav_synth import survey_json
 from stages.geometry import matrix_to_quat_wxyz
 
@@ -186,12 +186,6 @@ def test_populate_makes_a_layer_per_part(workdir):
 
 
 # -- in a browser ----------------------------------------------------------------------------------
-def _chromium() -> str | None:
-    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
-        p = shutil.which(name)
-        if p:
-            return p
-    return None
 
 
 def _hue_count(rgba: np.ndarray, rgb, tol_deg: float = 15.0) -> int:
@@ -229,7 +223,7 @@ def test_the_viewer_in_chromium_shows_the_scene(workdir, tmp_path):
     """viser served headless, opened in Chromium (software WebGL): within 30 s the screenshot shows
     the graph (orange) and loop (cyan) polylines, the magenta map and the purple ground layer."""
     pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e '.[test]')")
-    exe = _chromium()
+    exe = chromium()
     if exe is None:
         pytest.skip("no chromium executable on PATH (Debian: apt-get install chromium); "
                     "`playwright install` is not used (it downloads a browser)")
