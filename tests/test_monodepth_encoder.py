@@ -47,7 +47,7 @@ def test_encoder_is_the_shipped_backbone_frozen(net):
     assert got.keys() == ref.keys() and all(torch.equal(got[k], ref[k]) for k in ref)
     assert not any(p.requires_grad for p in m.backbone.parameters())
     assert any(p.requires_grad for p in m.parameters())            # the decoder trains
-    assert len(m.source_sha256) == 64 and m.source_sha256 == pretrained._sha256(enc.encoder_file(net))
+    assert len(m.source_sha256) == 64 and m.source_sha256 == pretrained.file_sha256(enc.encoder_file(net))
     assert train_mod.frozen_encoder(m)
     m.train()
     assert not m.backbone.training                                 # frozen: stays in eval mode
