@@ -191,11 +191,11 @@ def _write(path, bands: np.ndarray, tf: tuple, dtype: str, nodata=None) -> None:
     from rasterio.crs import CRS
     from rasterio.transform import Affine
 
-    from stages.simulate.truth_rasters import TAG_FRAME_WKT
+    from stages.products.rasters import LOCAL_CRS_WKT
 
     bands = bands[None] if bands.ndim == 2 else bands
     with rasterio.open(path, "w", driver="GTiff", width=bands.shape[2], height=bands.shape[1], count=bands.shape[0],
-                       dtype=dtype, crs=CRS.from_wkt(TAG_FRAME_WKT), transform=Affine.from_gdal(*tf),
+                       dtype=dtype, crs=CRS.from_wkt(LOCAL_CRS_WKT), transform=Affine.from_gdal(*tf),
                        nodata=nodata) as ds:
         ds.write(bands.astype(dtype))
 

@@ -41,19 +41,12 @@ def read_raster(path: Path) -> tuple[np.ndarray, tuple]:
 
 
 def write_error_raster(path: Path, err: np.ndarray, transform: tuple) -> None:
-    """dem_error.tif: DEM - truth [m], float32, nodata -9999.0, on the products' grid and CRS."""
-    import rasterio
-    from rasterio.crs import CRS
-    from rasterio.transform import Affine
+    """dem_error.tif: DEM - truth [m], float32, nodata -9999.0, on the products' grid and CRS
+    (written as the products' rasters are: :func:`stages.products.rasters.write_cog`)."""
+    from stages.products import rasters
 
-    from stages.simulate.truth_rasters import NODATA, TAG_FRAME_WKT
-
-    H, W = err.shape
-    with rasterio.open(path, "w", driver="GTiff", width=W, height=H, count=1, dtype="float32",
-                       crs=CRS.from_wkt(TAG_FRAME_WKT), transform=Affine.from_gdal(*transform), nodata=NODATA,
-                       tiled=True, blockxsize=256, blockysize=256, compress="deflate", predictor=3) as ds:
-        ds.write(np.where(np.isfinite(err), err, np.float32(NODATA)).astype(np.float32)[None])
-        ds.set_band_description(1, "dem_minus_truth_m")
+    rasters.write_cog(path, np.asarray(err, np.float32), transform, rasters.LOCAL_CRS_WKT, rasters.NODATA,
+                      "DEM - truth [m] on the evaluated cells", ("dem_minus_truth_m",))
 
 
 @stage("evaluate_products", version="1")

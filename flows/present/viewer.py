@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stages.products import rasters
 from storage import formats
 from storage.errors import ReefMapError
 from storage.store import Manifest
@@ -36,7 +37,6 @@ logger = logging.getLogger(__name__)
 SH_C0 = 0.28209479177387814      # Y_0^0, the SH degree-0 constant (3DGS utils/sh_utils.py)
 DEFAULT_MAX_GAUSSIANS = 300_000  # a laptop GPU sorts this many splats at an interactive rate
 MAX_TEXTURE_PX = 2048            # the ground layer's longest side sent to the browser (WebGL's safe texture size)
-DEM_NODATA = -9999.0             # the products stage's nodata value
 N_FRUSTUMS = 8
 COLOURS = {"graph": (255, 140, 0), "loop": (0, 200, 255)}   # orange, cyan: neither is an axis colour
 TAG_COLOUR = (255, 230, 0)
@@ -154,7 +154,7 @@ def read_ground(products: Manifest, max_px: int = MAX_TEXTURE_PX) -> GroundLayer
             h = d.read(1, masked=True, out_shape=(max(1, round(d.height / f)), max(1, round(d.width / f))),
                        resampling=Resampling.nearest).astype(np.float64)
         v = h.compressed()
-        v = v[np.isfinite(v) & (v != DEM_NODATA)]
+        v = v[np.isfinite(v) & (v != rasters.NODATA)]
         if len(v):
             z = float(np.median(v))
     return GroundLayer(np.ascontiguousarray(np.moveaxis(rgba, 0, -1).astype(np.uint8)),

@@ -26,13 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stages.products.rasters import LOCAL_CRS_WKT, NODATA   # the products' nodata and tag-frame CRS
 from storage.errors import SimulationError
-
-NODATA = -9999.0
-# a local engineering CRS: the tag frame, metres, x east and y north of the raster (GDAL LOCAL_CS)
-# (the same string as the products' rasters, stages/products/rasters.py LOCAL_CRS_WKT)
-TAG_FRAME_WKT = ('LOCAL_CS["ReefMapGS tag frame",LOCAL_DATUM["ReefMapGS AprilTag",32767],'
-                 'UNIT["metre",1,AUTHORITY["EPSG","9001"]],AXIS["x",EAST],AXIS["y",NORTH]]')
 
 
 @dataclass(frozen=True)
@@ -94,7 +89,7 @@ def write_truth_rasters(truth_dir: Path, r: TruthRasters) -> list[Path]:
     from rasterio.transform import Affine
 
     truth_dir = Path(truth_dir)
-    crs = CRS.from_wkt(TAG_FRAME_WKT)
+    crs = CRS.from_wkt(LOCAL_CRS_WKT)
     tf = Affine.from_gdal(*r.transform)
     H, W = r.height_m.shape
     opts = dict(driver="GTiff", width=W, height=H, dtype="float32", crs=crs, transform=tf, nodata=NODATA,
