@@ -33,7 +33,7 @@ from flows.stage import stage
 from stages.products import ortho as ortho_alg
 from stages.products import rasters, terrain
 from stages.products.config import ProductsSection
-from stages.splat.gaussians import SH_C0
+from stages.splat.gaussians import PARAMS, rendered_params
 from storage import formats
 from storage.artifacts import IngestArtifact
 from storage.errors import StageError
@@ -61,13 +61,9 @@ def resolve_backend(cfg: ProductsSection) -> str:
 
 
 def _map_arrays(splat: Manifest) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """means [N, 3] (tag frame), log scales [N], opacity [N], colour [N, 3] of the final map."""
     z = np.load(splat.path("map.npz"))
-    means = np.asarray(z["param/means"], np.float64)                     # [N, 3] m, tag frame
-    log_scales = np.asarray(z["param/log_scales"], np.float64)[:, 0]     # [N]
-    opacity = 1.0 / (1.0 + np.exp(-np.asarray(z["param/opacity_logits"], np.float64)[:, 0]))   # [N]
-    # the renderer's colour of an SH-degree-0 Gaussian (stages.splat.gaussians.GaussianMap.gaussians)
-    colors = np.clip(0.5 + SH_C0 * np.asarray(z["param/sh_dc"], np.float64), 0.0, 1.0)   # [N, 3]
-    return means, log_scales, opacity, colors
+    return rendered_params({k: z[f"param/{k}"] for k in PARAMS})
 
 
 def _cameras(splat: Manifest, rectify: Manifest) -> tuple[np.ndarray, np.ndarray]:

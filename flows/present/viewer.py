@@ -28,13 +28,13 @@ from pathlib import Path
 import numpy as np
 
 from stages.products import rasters
+from stages.splat.gaussians import PARAMS, rendered_params
 from storage import formats
 from storage.errors import ReefMapError
 from storage.store import Manifest
 
 logger = logging.getLogger(__name__)
 
-SH_C0 = 0.28209479177387814      # Y_0^0, the SH degree-0 constant (3DGS utils/sh_utils.py)
 DEFAULT_MAX_GAUSSIANS = 300_000  # a laptop GPU sorts this many splats at an interactive rate
 MAX_TEXTURE_PX = 2048            # the ground layer's longest side sent to the browser (WebGL's safe texture size)
 N_FRUSTUMS = 8
@@ -90,9 +90,8 @@ def read_splats(splat: Manifest, max_gaussians: int) -> Splats:
     """The splat artifact's final map (map.npz, else the 3DGS map.ply), at most ``max_gaussians``."""
     if splat.path("map.npz").is_file():
         z = np.load(splat.path("map.npz"))
-        try:   # the parameters GaussianMap.to_npz_bytes saves (stages/splat/gaussians.py PARAMS)
-            arrays = {k: np.asarray(z[f"param/{k}"], np.float64)
-                      for k in ("means", "log_scales", "opacity_logits", "sh_dc")}
+        try:   # the parameters GaussianMap.to_npz_bytes saves
+            arrays = {k: z[f"param/{k}"] for k in PARAMS}
         except KeyError as e:
             raise ViewerError(f"{splat.path('map.npz')} lacks {e} (not a map the splat stage wrote): rerun the "
                               "splat stage") from e
@@ -100,17 +99,14 @@ def read_splats(splat: Manifest, max_gaussians: int) -> Splats:
         from stages.splat.ply import from_ply_fields
 
         ply = splat.path("map.ply")
-        arrays = {k: np.asarray(v, np.float64) for k, v in from_ply_fields(formats.read_ply(ply), str(ply)).items()}
+        arrays = from_ply_fields(formats.read_ply(ply), str(ply))
     else:
         raise ViewerError(f"the splat artifact {splat.root} has neither map.npz nor map.ply: rerun the splat stage")
-    n = len(arrays["means"])
-    op = 1.0 / (1.0 + np.exp(-arrays["opacity_logits"].reshape(n)))
-    keep = select_gaussians(op, arrays["log_scales"], max_gaussians)
-    var = np.exp(2.0 * arrays["log_scales"].reshape(n)[keep])
-    cov = var[:, None, None] * np.eye(3)[None]
-    rgb = np.clip(0.5 + SH_C0 * arrays["sh_dc"].reshape(n, 3)[keep], 0.0, 1.0)
-    return Splats(arrays["means"][keep].astype(np.float32), cov.astype(np.float32), rgb.astype(np.float32),
-                  op[keep, None].astype(np.float32), n)
+    means, log_scales, op, rgb = rendered_params(arrays)
+    keep = select_gaussians(op, log_scales, max_gaussians)
+    cov = np.exp(2.0 * log_scales[keep])[:, None, None] * np.eye(3)[None]
+    return Splats(means[keep].astype(np.float32), cov.astype(np.float32), rgb[keep].astype(np.float32),
+                  op[keep, None].astype(np.float32), len(means))
 
 
 def read_trajectory(path: Path) -> np.ndarray:

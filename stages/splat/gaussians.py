@@ -28,6 +28,18 @@ def rgb_to_sh(rgb: np.ndarray) -> np.ndarray:
     return (np.asarray(rgb, np.float64) - 0.5) / SH_C0
 
 
+def rendered_params(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A saved map's parameters (``PARAMS``, as ``map.npz`` / ``map.ply`` hold them) as the renderer
+    sees them, float64: means [N, 3], log scale [N], opacity [N] = sigmoid(logit), colour [N, 3] =
+    clamp(0.5 + C0 f_dc, 0, 1) (:meth:`GaussianMap.gaussians`; 3DGS ``SH2RGB``)."""
+    means = np.asarray(arrays["means"], np.float64).reshape(-1, 3)
+    n = len(means)
+    log_scales = np.asarray(arrays["log_scales"], np.float64).reshape(n)
+    opacity = 1.0 / (1.0 + np.exp(-np.asarray(arrays["opacity_logits"], np.float64).reshape(n)))
+    colors = np.clip(0.5 + SH_C0 * np.asarray(arrays["sh_dc"], np.float64).reshape(n, 3), 0.0, 1.0)
+    return means, log_scales, opacity, colors
+
+
 def logit(p: float | np.ndarray) -> np.ndarray:
     p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
     return np.log(p / (1 - p))
