@@ -104,6 +104,16 @@ class VGG16Features(nn.Module):
         return out
 
 
+def min_side(net: str, depth: int = 5) -> int:
+    """The smallest image side for which the first ``depth`` taps of ``net`` all have a cell.
+    AlexNet: conv1 (11/4, pad 2) gives (s - 7) // 4 + 1 cells; each 3/2 max-pool (before taps 2
+    and 3) needs 3 cells and gives (c - 3) // 2 + 1: taps 1 / 2 / 3+ need s >= 7 / 15 / 31. VGG16:
+    a 2/2 max-pool before each of taps 2..5: s >= 2^(depth - 1)."""
+    if net == "alex":
+        return 7 if depth <= 1 else 15 if depth == 2 else 31
+    return 2 ** (max(depth, 1) - 1)
+
+
 def imagenet_input(rgb: torch.Tensor) -> torch.Tensor:
     """[..., H, W, 3] or [N, 3, H, W] RGB in [0, 1] -> [N, 3, H, W] as the backbones expect
     (LPIPS: 2x-1, then the ScalingLayer)."""

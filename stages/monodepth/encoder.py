@@ -42,8 +42,7 @@ DECODER_CHANNELS = (16, 32, 64, 128, 256)    # Monodepth2 num_ch_dec (width 16; 
 # taps used as skips (indices into the five relu taps of stages.pretrained)
 TAPS = {"alex": (0, 1, 4), "vgg": (1, 2, 3, 4)}   # the deepest tap of each stride
 # smallest input side the backbone's pooling leaves a pixel for at its deepest tap used
-# (AlexNet: conv 11/4 pad 2, two 3/2 max-pools: ((s + 4 - 11) // 4 + 1) >= 7; VGG16: four 2/2 pools)
-MIN_SIDE = {"alex": 31, "vgg": 16}
+MIN_SIDE = {net: pretrained.min_side(net, max(TAPS[net]) + 1) for net in TAPS}
 _MEAN = (0.485, 0.456, 0.406)    # the DA-V2 processor's normalisation (model.py MEAN_RGB / STD_RGB)
 _STD = (0.229, 0.224, 0.225)
 

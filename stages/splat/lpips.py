@@ -53,9 +53,8 @@ class LPIPS(nn.Module):
         return d[0] if x.dim() == 3 else d
 
 
-# the smallest image side each backbone's five taps exist for (AlexNet: conv 11/4 and two 3/2 pools;
-# VGG16: four 2/2 pools before relu5_3)
-MIN_SIDE = {"alex": 31, "vgg": 16}
+# the smallest image side each backbone's five taps exist for
+MIN_SIDE = {net: pretrained.min_side(net, 5) for net in pretrained.NETS}
 
 
 def too_small(net: str, height: int, width: int) -> str:
