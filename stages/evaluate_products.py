@@ -19,27 +19,15 @@ An unavailable figure is the string "n/a (why)".
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import map_coordinates
 
+from stages.products.ortho import Grid   # the products' north-up grid
 from stages.products.terrain import rugosity as chain_tape_rugosity
 
 
 RESAMPLE_ROWS = 512   # product rows resampled at a time
-
-
-@dataclass(frozen=True)
-class Grid:
-    """A north-up raster grid: GDAL 6-tuple (x0, gsd, 0, y1, 0, -gsd) and its shape."""
-    transform: tuple
-    width: int
-    height: int
-
-    @property
-    def gsd_m(self) -> float:
-        return float(self.transform[1])
 
 
 def _check_transform(t, what: str) -> tuple[float, float, float]:

@@ -315,7 +315,7 @@ def test_a_map_nothing_of_which_shows_gives_empty_products_not_a_failed_run(tmp_
     cov, _ = read_raster(m.path("coverage.tif"))
     rgba, _ = read_raster(m.path("orthomosaic.tif"))
     rug, _ = read_raster(m.path("rugosity.tif"))
-    figs = ev.evaluate_products(dem, np.nan_to_num(cov), np.nan_to_num(rgba), ev.Grid(tf, dem.shape[1], dem.shape[0]),
+    figs = ev.evaluate_products(dem, np.nan_to_num(cov), np.nan_to_num(rgba), ev.Grid.from_transform(tf, dem.shape[1], dem.shape[0]),
                                 0.5, 1.0, rug, float("nan"), np.zeros(dem.shape, np.float32), tf, None, None)
     assert str(figs["dem_rmse_m"]).startswith("n/a")
     empty = ortho.grid_for(np.zeros((0, 3)), np.zeros(0), np.zeros(0), 0.01)   # no Gaussian at all: a cell at the tag

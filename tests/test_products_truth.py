@@ -107,7 +107,7 @@ def _products_on(h_tag: np.ndarray, tf: tuple, rng: np.random.Generator, cell: f
     H, W = h_tag.shape
     alb = rng.uniform(0.05, 0.9, (H, W, 3))
     ortho = np.round(linear_to_srgb(0.5 * alb) * 255).astype(np.uint8)
-    return alb, ortho, Grid(tf, W, H)
+    return alb, ortho, Grid.from_transform(tf, W, H)
 
 
 def test_evaluation_zero_error_and_bias():
@@ -148,7 +148,7 @@ def test_evaluation_resamples_truth_onto_a_finer_product_grid():
     X, Y = np.meshgrid(-0.5 + (np.arange(W) + 0.5) * g, 0.5 - (np.arange(H) + 0.5) * g)
     dem = _f(X, Y) - 0.01
     ortho = np.zeros((H, W, 4), np.uint8)
-    f = evaluate_products(dem, np.ones((H, W)), ortho, Grid(tf, W, H), 0.5, 0.5, *rugosity(dem, g, 0.5),
+    f = evaluate_products(dem, np.ones((H, W)), ortho, Grid.from_transform(tf, W, H), 0.5, 0.5, *rugosity(dem, g, 0.5),
                           r.height_m, r.transform)
     assert f["dem_bias_m"] == pytest.approx(-0.01, abs=1e-3)    # bilinear of a smooth surface
     assert f["dem_rmse_m"] == pytest.approx(0.01, abs=1e-3)
@@ -157,7 +157,7 @@ def test_evaluation_resamples_truth_onto_a_finer_product_grid():
 def test_evaluation_without_truth_is_na():
     rng = np.random.default_rng(1)
     dem = rng.normal(0, 0.01, (20, 30))
-    grid = Grid((0.0, 0.1, 0.0, 2.0, 0.0, -0.1), 30, 20)
+    grid = Grid.from_transform((0.0, 0.1, 0.0, 2.0, 0.0, -0.1), 30, 20)
     f = evaluate_products(dem, np.ones((20, 30)), np.zeros((20, 30, 4), np.uint8), grid, 0.5, 1.0,
                           *rugosity(dem, 0.1, 1.0), None)
     for k in ("dem_rmse_m", "dem_bias_m", "site_rugosity_rel_error", "rugosity_cell_rmse"):

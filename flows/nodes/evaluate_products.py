@@ -64,7 +64,7 @@ def evaluate_products(out: Path, cfg, products: Manifest, ingest: Manifest) -> d
     cov, _ = read_raster(products.path("coverage.tif"))
     ortho, _ = read_raster(products.path("orthomosaic.tif"))
     rug, _ = read_raster(products.path("rugosity.tif"))
-    grid = alg.Grid(tf, dem.shape[1], dem.shape[0])
+    grid = alg.Grid.from_transform(tf, dem.shape[1], dem.shape[0])
     truth = IngestArtifact(ingest).survey.truth_dir
     th = ta = None
     t_tf = a_tf = None

@@ -57,6 +57,12 @@ class Grid:
     width: int     # [px] columns
     height: int    # [px] rows
 
+    @classmethod
+    def from_transform(cls, transform, width: int, height: int) -> "Grid":
+        """The grid of a north-up GDAL geotransform (x0, gsd, 0, y1, 0, -gsd) and a shape."""
+        t = tuple(float(v) for v in transform)
+        return cls(t[0], t[3], t[1], int(width), int(height))
+
     @property
     def transform(self) -> tuple[float, float, float, float, float, float]:
         """GDAL geotransform (x0, gsd, 0, y1, 0, -gsd)."""
