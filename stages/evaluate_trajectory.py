@@ -155,3 +155,46 @@ def uncertainty_distance_spearman(sigma_pos_m: np.ndarray, xyz_world: np.ndarray
     if ok.sum() < 3:
         return float("nan")
     return float(spearmanr(sigma_pos_m[ok], d[ok])[0])
+
+
+@dataclass(frozen=True)
+class Nees:
+    """Normalised estimation error squared of poses against the truth, with their marginals: per pose
+    e Σ⁻¹ e over ``dof`` components; a consistent estimator's mean is ``dof`` (χ²_dof; Bar-Shalom et al.
+    2001, "Estimation with Applications to Tracking and Navigation", Sec. 5.4.2)."""
+
+    position: np.ndarray   # [K] the camera centre's error in the world frame, dof 3
+    pose: np.ndarray       # [K] the pose's error in the graph's tangent, dof 6
+
+    def figures(self, prefix: str) -> dict:
+        ok_p, ok_q = np.isfinite(self.position), np.isfinite(self.pose)
+        if not ok_p.any():
+            return {f"{prefix}nees_pos": "n/a (no pose with a finite covariance matched the truth)"}
+        return {f"{prefix}nees_pos": round(float(np.mean(self.position[ok_p])), 3), f"{prefix}nees_pos_dof": 3,
+                f"{prefix}nees_pose": round(float(np.mean(self.pose[ok_q])), 3) if ok_q.any() else None,
+                f"{prefix}nees_pose_dof": 6, f"{prefix}nees_frames": int(ok_p.sum())}
+
+
+def nees(T_est: np.ndarray, cov: np.ndarray, T_true: np.ndarray) -> Nees:
+    """NEES of the poses ``T_est`` [K, 4, 4] (T_world_cam) with marginal covariances ``cov`` [K, 6, 6] in
+    GTSAM's tangent order (rot, trans; right perturbation X · Exp(ξ), so the centre moves by R v) against
+    ``T_true`` [K, 4, 4] in the same frame (the tag's: no alignment, since the marginals are in it).
+    Position: e = c_true − c_est, Σ_world = R Σ_trans Rᵀ. Pose: ξ = Log(X_est⁻¹ X_true) (the SE(3) log,
+    as GTSAM's Pose3::Logmap), ξᵀ Σ⁻¹ ξ. A singular or non-finite covariance gives NaN."""
+    from stages.geometry import se3_log
+
+    K = len(T_est)
+    pos, pose = np.full(K, np.nan), np.full(K, np.nan)
+    for k in range(K):
+        C = np.asarray(cov[k], np.float64)
+        if not np.all(np.isfinite(C)):
+            continue
+        R = T_est[k][:3, :3]
+        e = T_true[k][:3, 3] - T_est[k][:3, 3]
+        try:
+            pos[k] = float(e @ np.linalg.solve(R @ C[3:, 3:] @ R.T, e))
+            xi = se3_log(np.linalg.inv(T_est[k]) @ T_true[k])
+            pose[k] = float(xi @ np.linalg.solve(C, xi))
+        except np.linalg.LinAlgError:
+            continue
+    return Nees(pos, pose)

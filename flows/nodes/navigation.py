@@ -163,6 +163,28 @@ def graph(out: Path, cfg: graph_alg.GraphSection, ingest: Manifest, ekf: Manifes
 
 
 # -- evaluate_trajectory ------------------------------------------------------------------
+def per_frame_cov(df: pd.DataFrame, frames: pd.DataFrame) -> np.ndarray:
+    """[F, 6, 6] an estimate's ``cov_6x6`` column over the frames (NaN where missing), as :func:`_per_frame`."""
+    row = pd.Series(np.arange(len(df)), index=df["name"].astype(str).to_numpy())
+    row = row[~row.index.duplicated()]
+    j = row.reindex(frames["name"].astype(str).to_numpy()).to_numpy(float)
+    out = np.full((len(frames), 6, 6), np.nan)
+    for k in np.flatnonzero(np.isfinite(j)):
+        out[k] = np.asarray(df["cov_6x6"].iloc[int(j[k])], float).reshape(6, 6)
+    return out
+
+
+def graph_nees(traj: pd.DataFrame, frames: pd.DataFrame, fi: np.ndarray, truth_tag: ev_alg.Traj) -> dict:
+    """``graph.nees_*``: the graph's marginals against the truth in the tag frame (frames ``fi``, the rows of
+    ``truth_tag``), :func:`stages.evaluate_trajectory.nees`."""
+    from stages.geometry import T_from_xyz_quat
+
+    X, Q = _per_frame(traj, frames, traj[["x", "y", "z"]].to_numpy(float), traj[["qw", "qx", "qy", "qz"]].to_numpy(float))
+    T_est = T_from_xyz_quat(X[fi], Q[fi])
+    T_true = T_from_xyz_quat(np.asarray(truth_tag.xyz, np.float64), np.asarray(truth_tag.q_wxyz, np.float64))
+    return ev_alg.nees(T_est, per_frame_cov(traj, frames)[fi], T_true).figures("graph.")
+
+
 def _per_frame(df: pd.DataFrame, frames: pd.DataFrame, xyz: np.ndarray, q_wxyz: np.ndarray):
     """Rows of an estimate ([E] by ``name``) as arrays over the frames ([F, 3], [F, 4]; NaN where missing)."""
     row = pd.Series(np.arange(len(df)), index=df["name"].astype(str).to_numpy())
@@ -272,6 +294,7 @@ def evaluate_trajectory(out: Path, cfg: ev_alg.EvaluateTrajectorySection, ingest
                              "matched": u.matched, "path_length_m": u.path_length_m,
                              "ref_path_length_m": u.ref_path_length_m, "scale": 1.0})
                 figures["graph.ate_tag_frame_truth_m"] = round(u.ate_rmse_m, 4)
+                figures.update(graph_nees(traj, frames, fi, ev_alg.in_frame(ref, T_tag_world)))
         g = next(r for r in reversed(rows) if r["method"] == "graph" and r["against"] == against)
         figures[f"graph.path_length_error{suffix}_pct"] = round(
             100 * (g["path_length_m"] - g["ref_path_length_m"]) / max(g["ref_path_length_m"], 1e-9), 3)

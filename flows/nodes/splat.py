@@ -192,7 +192,8 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
     base = {"stamp_s": poses["stamp_s"], "name": poses["name"], "status": poses["status"], "ring": poses["ring"],
             "heldout": poses["heldout"]}
     formats.write_table(out / "trajectory.parquet", pd.DataFrame({**base, **ekf_alg.pose_rows(res.T_loop),
-                                                                  "sigma_pos_m": res.sigma_pos}))
+                                                                  "sigma_pos_m": res.sigma_pos,
+                                                                  "cov_6x6": [c.ravel().tolist() for c in res.cov]}))
     io.write_tum(out / "trajectory.tum", stamps, res.T_loop)
     formats.write_table(out / "trajectory_map.parquet", pd.DataFrame({**base, **{c: poses[c] for c in POSE_COLS}}))
     io.write_tum(out / "trajectory_map.tum", stamps, res.T_map)
@@ -205,6 +206,9 @@ def splat_final(out: Path, cfg: SplatSection, last: Manifest, rings: Manifest, r
             "uncertainty": (features.figures.get("source") if features is not None and res.state.beta is not None
                             else (beta_off or "n/a (no features)")), **beta_figures(res.weighting)}
     figs.update(_ate_figures(ate_rows))
+    figs.update(io.loop_nees(IngestArtifact(ingest).survey, poses["name"].astype(str).to_numpy(), stamps, res.T_loop,
+                             res.cov, max_time_diff_s) if cfg.reopt else
+                {"nees_pos": "n/a (reopt off: the map's poses have no marginals)"})
     # where the time went (timings: never keyed): the rings' phases and this final pass
     tot: dict = {}
     for m in ring_artifacts:

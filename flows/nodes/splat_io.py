@@ -245,3 +245,21 @@ def trajectory_ate(survey: IngestedSurvey, names: np.ndarray, stamps: np.ndarray
                 u = tag_frame_error(est, ref, T_tag_world, max_diff_s)
                 rows.append({"method": method, "against": TAG_FRAME, "ate_m": u.ate_rmse_m, "matched": u.matched})
     return rows
+
+
+def loop_nees(survey: IngestedSurvey, names: np.ndarray, stamps: np.ndarray, T: np.ndarray, cov: np.ndarray,
+              max_diff_s: float) -> dict:
+    """``nees_*``: the loop's final marginals ``cov`` [N, 6, 6] at ``T`` [N, 4, 4] against the truth in the tag
+    frame (as ``graph.nees_*``; :func:`stages.evaluate_trajectory.nees`); n/a without truth/trajectory.csv."""
+    from stages.geometry import T_from_xyz_quat
+
+    refs = reference_trajectories(survey)
+    if "truth" not in refs:
+        return {"nees_pos": "n/a (the survey has no truth/trajectory.csv)"}
+    path, df, offset = refs["truth"]
+    a = associate_reference("truth", path, df, offset, pd.DataFrame({"name": names, "stamp_s": stamps}), max_diff_s)
+    ref = ev_alg.in_frame(ev_alg.Traj(stamps[a.frame_index], df[["x", "y", "z"]].to_numpy(float)[a.ref_index],
+                                      df[["qw", "qx", "qy", "qz"]].to_numpy(float)[a.ref_index]),
+                          truth_T_tag_world(survey)[0])
+    T_true = T_from_xyz_quat(np.asarray(ref.xyz, np.float64), np.asarray(ref.q_wxyz, np.float64))
+    return ev_alg.nees(T[a.frame_index], cov[a.frame_index], T_true).figures("")

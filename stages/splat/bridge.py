@@ -107,3 +107,40 @@ def tracked_prior_covariances(cov_x: list, dof: str, R_world_cam: np.ndarray, si
         C = A @ (d[:, None] * np.asarray(cov_x[k], np.float64) * d[None, :]) @ A.T + P @ fixed @ P
         out[k] = 0.5 * (C + C.T)
     return out
+
+
+def graph_cov_to_tracked(cov: np.ndarray, dof: str, R_world_cam: np.ndarray) -> np.ndarray:
+    """[n, n] the covariance of tracking's parameters x (``dof``) of a graph marginal ``cov`` [6, 6] (GTSAM
+    tangent order, at the pose with rotation ``R_world_cam``): x = Aᵀ xi with A of
+    :func:`tracked_to_graph_jacobian` (orthonormal columns), so Σ_x = Aᵀ Σ A, the marginal along the
+    refined directions."""
+    A = tracked_to_graph_jacobian(dof, R_world_cam)
+    C = A.T @ np.asarray(cov, np.float64) @ A
+    return 0.5 * (C + C.T)
+
+
+def floor_cov(dof: str, floor_m: float, floor_rad: float) -> np.ndarray:
+    """[n, n] the floor added to each measured factor covariance of x: ``floor_m``² on the translation
+    parameters, ``floor_rad``² on the rotation ones (an independent error, added in quadrature)."""
+    n = len(_DOF_T[dof]) + len(_DOF_R[dof])
+    d = np.zeros(n)
+    d[list(_DOF_T[dof])], d[list(_DOF_R[dof])] = floor_m ** 2, floor_rad ** 2
+    return np.diag(d)
+
+
+def measured_prior_covariances(cov_x: list, dof: str, R_world_cam: np.ndarray, sigma_rot_rad: float,
+                               sigma_trans_m: float) -> np.ndarray:
+    """[K, 6, 6] prior covariances (graph tangent order) of K 3DGS factors whose covariances of x ``cov_x``
+    [K] (n × n, ``dof``) were measured by MAP tracking (:func:`stages.splat.track.screen`): Σ = A Σ_x Aᵀ in
+    the refined directions, unscaled, and the paper's fixed Σ_3DGS (``sigma_*``) in the others, as
+    :func:`tracked_prior_covariances`. A missing ``cov_x`` keeps the fixed Σ_3DGS."""
+    fixed = np.diag(sigma3dgs(sigma_rot_rad, sigma_trans_m) ** 2)
+    out = np.broadcast_to(fixed, (len(cov_x), 6, 6)).copy()
+    for k, C in enumerate(cov_x):
+        if C is None:
+            continue
+        A = tracked_to_graph_jacobian(dof, R_world_cam[k])
+        P = np.eye(6) - A @ A.T
+        S = A @ np.asarray(C, np.float64) @ A.T + P @ fixed @ P
+        out[k] = 0.5 * (S + S.T)
+    return out

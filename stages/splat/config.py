@@ -47,7 +47,7 @@ class TrackSection(Section):
     lr_trans: float = Field(1e-3, gt=0)        # [m] adam: lr of the translation part (MonoGS: 0.001)
     min_alpha: float = Field(0.95, gt=0, lt=1)  # pixels whose rendered alpha is below this are ignored
     min_pixels: int = Field(500, ge=1)         # fewer opaque pixels than this: no refinement (rejected)
-    min_coverage: float = Field(0.25, ge=0, le=1)  # the map covers less of the frame than this fraction: rejected (with factors.sigma tracked, against 0.5 fixed, loop ATE vs truth: tektite 0.0783 vs 0.0869 m, demo 0.0230 vs 0.0273, demo-hard 0.0635 vs 0.0592; with fixed σ's 0.25 lets through wrong corrections: tektite 0.1705 vs 0.1569 m)
+    min_coverage: float = Field(0.0, ge=0, le=1)  # the map covers less of the frame than this fraction: rejected (prior: none needed 0.25 to stop wrong corrections: tektite 0.1705 vs 0.1569 m with fixed σ's; MAP tracking weighs a sparse view by its own information instead)
     downscale: int = Field(2, ge=1, le=8)      # coarsest level (gauss_newton: then halved to full resolution; adam: the only one)
     converged: float = Field(1e-4, gt=0)       # stop when a step moves the pose by less than this [m, rad] (MonoGS)
     max_step_m: float = Field(0.5, gt=0)       # [m] a correction larger than this is implausible: rejected
@@ -55,12 +55,19 @@ class TrackSection(Section):
     gate_sigmas: float = Field(3.0, ge=0)      # a correction beyond this many graph σ_pos of the frame is rejected (innovation gate); 0 = off
     jacobian: Literal["render", "image"] = "render"  # gauss_newton: render (forward differences of renders, n + 1 renders per linearisation) | image (image gradient x the rendered depth's pixel flow, no extra render: tektite ring 10 tracked in 30 s instead of 62 s, ending 5 mm farther from the truth)
     abort_factor: float = Field(1.5, ge=0)     # gauss_newton: abandon (reject) a solve once its correction passes this × the largest one that can be accepted (max step, gate); 0 = off, else >= 1 (tektite ring 10: tracking 320 -> 189 s, no frame's outcome changed; 1.2 lost one accepted frame)
+    prior: Literal["graph", "none"] = "graph"  # gauss_newton: graph = MAP tracking, the graph's marginal of the pose as a prior (its Mahalanobis term beside the photometric cost), screened by outlier_p, in place of gate_sigmas | none = maximum likelihood with the gate (the loop before MAP tracking)
+    hac_bandwidth_px: float = Field(16.0, ge=0)  # gauss_newton: [full-resolution px] Bartlett bandwidth of the correlated-pixel correction of the photometric covariance (Newey-West / Conley HAC; 0 = pixels independent)
+    alpha_weight: bool = True                  # gauss_newton: weight each pixel's residuals by its rendered alpha (a partly covered pixel is partly background)
+    outlier_p: float = Field(0.999, gt=0, lt=1)  # prior graph: a frame whose photometric estimate is beyond this χ² quantile (its dof) of the graph's marginal gives no factor (gross-outlier test)
 
     @model_validator(mode="after")
     def _check(self):
         if 0 < self.abort_factor < 1:
             raise ValueError(f"abort_factor {self.abort_factor:g} would abandon solves that can still be "
                              "accepted; use 0 (off) or a factor >= 1 (e.g. 2)")
+        if self.prior == "graph" and self.optimizer != "gauss_newton":
+            raise ValueError("track.prior=graph (the default) is gauss_newton's MAP solve (adam takes no prior); set "
+                             "splat.track.prior=none with splat.track.optimizer=adam")
         if self.jacobian != "render" and self.optimizer != "gauss_newton":
             raise ValueError(f"jacobian={self.jacobian} is gauss_newton's linearisation (adam takes the "
                              "renderer's gradient); use splat.track.optimizer=gauss_newton or splat.track.jacobian=render")
@@ -105,7 +112,11 @@ class FactorsSection(Section):
 
     sigma_rot_rad: float = Field(0.01, gt=0)      # [rad] Σ_3DGS rotation std of a refined-pose prior
     sigma_m: float = Field(0.02, gt=0)            # [m] Σ_3DGS translation std of a refined-pose prior (loop ATE at 0.01 / 0.02 / 0.05: tektite 0.161 / 0.169 / 0.192 m, demo 0.0285 / 0.0273 / 0.0255 m)
-    sigma: Literal["fixed", "tracked"] = "tracked"  # fixed = the σ's above for every prior (paper Eq. 1-2) | tracked = each prior's own covariance from tracking's Gauss-Newton Hessian, scaled so a ring's median frame has the σ's above (gauss_newton only; stages/splat/bridge.py)
+    sigma: Literal["fixed", "tracked", "measured"] = "measured"  # fixed = the σ's above for every prior (paper Eq. 1-2) | tracked = each prior's own covariance from tracking's Gauss-Newton Hessian, scaled so a ring's median frame has the σ's above | measured = tracking's photometric covariance as measured (correlated-pixel sandwich, the graph prior's information left out), floored below; the σ's above only in the directions tracking does not refine (gauss_newton only; stages/splat/bridge.py)
+    sigma_floor_m: float = Field(0.005, ge=0)     # [m] measured: added in quadrature to each factor's translation σ (the map's own registration error)
+    sigma_floor_rad: float = Field(0.002, ge=0)   # [rad] measured: ... and to its rotation σ
+    sigma_cap_m: float = Field(0.25, gt=0)        # [m] measured: a factor weaker than this in a refined translation is not made (the view says too little)
+    sigma_cap_deg: float = Field(5.0, gt=0)       # [deg] measured: ... or in a refined rotation
 
 
 class ResolveSection(Section):
@@ -182,8 +193,8 @@ class SplatSection(Section):
 
     @model_validator(mode="after")
     def _check(self):
-        if self.factors.sigma == "tracked" and self.track.optimizer != "gauss_newton":
-            raise ValueError("factors.sigma=tracked (the default) needs track.optimizer=gauss_newton (the covariance "
+        if self.factors.sigma != "fixed" and self.track.optimizer != "gauss_newton":
+            raise ValueError(f"factors.sigma={self.factors.sigma} needs track.optimizer=gauss_newton (the covariance "
                              "is its Hessian; adam has none); set splat.factors.sigma=fixed with adam")
         return self
 

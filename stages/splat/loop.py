@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Optional, Sequence
 
 import numpy as np
@@ -23,7 +23,8 @@ from .config import SplatSection
 from .frames import Frame
 from .gaussians import GaussianMap, LearningRates, init_arrays, voxel_downsample
 from .mapping import MapParams, MapReport, Weights, grow_from_depth, optimise
-from .track import TrackParams, TrackResult, abort_bounds, gate, track_frame
+from . import bridge
+from .track import TrackParams, TrackResult, abort_bounds, gate, screen, track_frame
 
 logger = logging.getLogger(__name__)
 
@@ -41,7 +42,15 @@ def track_params(sp: SplatSection, backend: str) -> TrackParams:
     return TrackParams(sp.track.iterations, sp.track.lr_rot, sp.track.lr_trans, sp.track.min_alpha,
                        sp.track.min_pixels, sp.track.downscale, sp.track.converged, sp.track.max_step_m,
                        sp.track.max_step_deg, backend, sp.track.optimizer, sp.track.dof, sp.track.min_coverage,
-                       jacobian=sp.track.jacobian)
+                       jacobian=sp.track.jacobian, hac_bandwidth_px=sp.track.hac_bandwidth_px,
+                       alpha_weight=sp.track.alpha_weight)
+
+
+def outlier_chi2(sp: SplatSection) -> float:
+    """The gross-outlier threshold of MAP tracking: the ``outlier_p`` quantile of χ² with the refined dof."""
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(sp.track.outlier_p, {"xy_yaw": 3, "xyz_yaw": 4}.get(sp.track.dof, 6)))
 
 
 def learning_rates(sp: SplatSection, extent: float) -> LearningRates:
@@ -97,13 +106,15 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
                    mapped_frames: Sequence[Frame], T_world_cam_init: dict[str, np.ndarray],
                    T_world_cam_mapped: dict[str, np.ndarray], sp: SplatSection, extent: float, backend: str,
                    progress: Optional[Callable] = None, weights: Weights = None,
-                   sigma_pos: Optional[dict[str, float]] = None,
+                   sigma_pos: Optional[dict[str, float]] = None, prior_cov: Optional[dict[str, np.ndarray]] = None,
                    resolve: Optional[Callable[[dict[str, TrackResult]], Optional[dict[str, np.ndarray]]]] = None
                    ) -> RingOutcome:
     """Track, grow and map for one ring. ``new_frames``: the ring's frames (held-out ones
     are tracked only); ``mapped_frames``: the frames of earlier rings, mapped at
     ``T_world_cam_mapped``; ``T_world_cam_init``: the current graph pose of each new frame;
-    ``sigma_pos``: its graph position σ [m], for the gate (``track_gate_sigmas``).
+    ``sigma_pos``: its graph position σ [m], for the gate (``track_gate_sigmas``); ``prior_cov``: its graph
+    marginal [6, 6] (GTSAM tangent order), the prior of MAP tracking (``splat.track.prior: graph``), which
+    replaces the gate with :func:`stages.splat.track.screen`.
 
     ``resolve``: called with the tracking results before the map grows; when it returns poses
     (name -> T_world_cam, the pose graph re-solved with the ring's 3DGS priors), the ring's and
@@ -114,13 +125,23 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
     out = RingOutcome()
     g = gmap.detached()
     t0 = time.perf_counter()
+    floor = bridge.floor_cov(sp.track.dof, sp.factors.sigma_floor_m, sp.factors.sigma_floor_rad)
+    chi2 = outlier_chi2(sp)
     for f in new_frames:
         w = weights.weight(f) if weights is not None and not isinstance(weights, dict) else None
         sig = float(sigma_pos.get(f.name, float("nan"))) if sigma_pos is not None else float("nan")
-        tpf = abort_bounds(tp, sp.track.abort_factor, sig, sp.track.gate_sigmas)
-        r = track_frame(g, f.camera, inv(T_world_cam_init[f.name]), f.rgb, bg, tpf, weight=w)
-        if sigma_pos is not None:
-            r = gate(r, inv(T_world_cam_init[f.name]), sig, sp.track.gate_sigmas)
+        T0 = inv(T_world_cam_init[f.name])
+        Sx = None if prior_cov is None or f.name not in prior_cov else bridge.graph_cov_to_tracked(
+            prior_cov[f.name], sp.track.dof, T_world_cam_init[f.name][:3, :3])
+        if Sx is None:
+            tpf = abort_bounds(tp, sp.track.abort_factor, sig, sp.track.gate_sigmas)
+            r = track_frame(g, f.camera, T0, f.rgb, bg, tpf, weight=w)
+            if sigma_pos is not None:
+                r = gate(r, T0, sig, sp.track.gate_sigmas)
+        else:
+            r = track_frame(g, f.camera, T0, f.rgb, bg, replace(abort_bounds(tp, sp.track.abort_factor), prior_cov=Sx),
+                            weight=w)
+            r = screen(r, T0, Sx, floor, chi2, sp.factors.sigma_cap_m, sp.factors.sigma_cap_deg)
         out.tracks[f.name] = r
         out.T_world_cam[f.name] = inv(r.T_cam_world)
         if progress is not None:

@@ -47,19 +47,19 @@ def reopt_enabled(sp: SplatSection) -> bool:
 
 def resolve_graph(problem: GraphProblem, estimate: np.ndarray, prior_index: np.ndarray, prior_T: np.ndarray,
                   prior_cov: np.ndarray, sp: SplatSection) -> Resolved:
-    """The graph with every 3DGS prior so far (Σ_3DGS, paper Eq. 1-2; with ``splat.factors.sigma: tracked``
-    each its own covariance ``prior_cov`` [P, 6, 6]), warm-started from ``estimate`` [N, 4, 4], solved with
+    """The graph with every 3DGS prior so far (Σ_3DGS, paper Eq. 1-2; with ``splat.factors.sigma`` tracked or
+    measured each its own covariance ``prior_cov`` [P, 6, 6]), warm-started from ``estimate`` [N, 4, 4], solved with
     marginals. With ``splat.resolve.odom_scale`` the odometry's horizontal scale is estimated first
     (profile likelihood, :mod:`stages.splat.odom_scale`) and the graph is solved at it."""
     if problem.poses != len(estimate):
         raise StageError(f"splat: the graph has {problem.poses} poses, the loop state {len(estimate)}; the graph "
                          "artifact changed under the loop (recompute from the rings stage)")
-    if sp.factors.sigma == "tracked" and len(prior_cov) != len(prior_index):
+    if sp.factors.sigma != "fixed" and len(prior_cov) != len(prior_index):
         raise StageError(f"splat: {len(prior_index)} pose priors but {len(prior_cov)} covariances in the loop "
                          "state; it was written with splat.factors.sigma: fixed (recompute from the rings stage)")
 
     def add_priors(pg) -> None:
-        if sp.factors.sigma == "tracked":
+        if sp.factors.sigma != "fixed":
             pg.add_pose_priors(prior_index, prior_T, covariances=prior_cov)
         else:
             pg.add_pose_priors(prior_index, prior_T, bridge.sigma3dgs(sp.factors.sigma_rot_rad, sp.factors.sigma_m))

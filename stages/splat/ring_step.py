@@ -38,7 +38,8 @@ Progress = Optional[Callable[..., None]]   # progress(k, **postfix): k steps don
 GraphLoader = Callable[[], GraphProblem]    # reads the graph's inputs when a re-solve needs them
 
 TRACK_COLUMNS = ["name", "index", "heldout", "accepted", "reason", "loss_initial", "loss_final", "iterations",
-                 "pixels", "correction_m", "correction_deg", "prior_sigma_xy_m", "prior_sigma_yaw_deg"]
+                 "pixels", "coverage", "correction_m", "correction_deg", "prior_sigma_xy_m", "prior_sigma_yaw_deg",
+                 "graph_sigma_xy_m", "graph_sigma_yaw_deg", "outlier_d2", "inflation"]
 
 
 def r5(x: float, nd: int = 5):
@@ -159,9 +160,13 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
         if not (reopt_enabled(sp) and acc):
             return None
         solved["prior_index"] = np.concatenate([st.prior_index, np.array([f.index for f in acc], np.int64)])
-        T_acc = np.stack([inv(tracks[f.name].T_cam_world) for f in acc])
+        T_acc = np.stack([inv(tracks[f.name].factor_pose(inv(T_init[f.name]))) for f in acc])
         solved["prior_T"] = np.concatenate([st.prior_T, T_acc])
-        if sp.factors.sigma == "tracked":
+        if sp.factors.sigma == "measured":
+            solved["prior_cov"] = np.concatenate([st.prior_cov, bridge.measured_prior_covariances(
+                [_measured_cov(tracks[f.name], sp) for f in acc], sp.track.dof, T_acc[:, :3, :3],
+                sp.factors.sigma_rot_rad, sp.factors.sigma_m)])
+        elif sp.factors.sigma == "tracked":
             solved["prior_cov"] = np.concatenate([st.prior_cov, bridge.tracked_prior_covariances(
                 [tracks[f.name].cov_x for f in acc], sp.track.dof, T_acc[:, :3, :3],
                 sp.factors.sigma_rot_rad, sp.factors.sigma_m)])
@@ -174,9 +179,11 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
             return None
         return {f.name: solved["estimate"][f.index] for f in loaded}
 
+    prior_cov = {f.name: st.cov[f.index] for f in new_frames} if sp.track.prior == "graph" else None
     res = ring_iteration(st.gmap, st.step, ring, new_frames, mapped_frames, T_init, st.mapped_T(), sp, extent,
                          sp.backend, progress=progress, weights=weighting,
-                         sigma_pos={f.name: float(st.sigma_pos[f.index]) for f in new_frames}, resolve=resolve)
+                         sigma_pos={f.name: float(st.sigma_pos[f.index]) for f in new_frames}, prior_cov=prior_cov,
+                         resolve=resolve)
     poses = st.poses.copy()
     rows = np.array([f.index for f in new_frames], np.int64)
     if len(rows):
@@ -188,6 +195,7 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
         heldout_follow(poses, solved["estimate"], ring)
     prior_sig = _prior_sigmas(solved["prior_index"][len(st.prior_index):], solved["prior_T"][len(st.prior_index):],
                               solved["prior_cov"][len(st.prior_cov):])
+    graph_sig = _prior_sigmas(rows, st.estimate[rows], st.cov[rows]) if len(rows) else {}
     tracks = []
     for f in new_frames:
         r = res.tracks[f.name]
@@ -196,10 +204,13 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
             r.correction_m, r.correction_deg, r.loss_initial, r.loss_final]
         poses.loc[f.index, "iterations"] = r.iterations
         sig = prior_sig.get(f.index, (np.nan, np.nan))
+        gsig = graph_sig.get(f.index, (np.nan, np.nan))
         tracks.append({"name": f.name, "index": f.index, "heldout": f.heldout, "accepted": r.accepted,
                        "reason": r.reason, "loss_initial": r.loss_initial, "loss_final": r.loss_final,
-                       "iterations": r.iterations, "pixels": r.pixels, "correction_m": r.correction_m,
-                       "correction_deg": r.correction_deg, "prior_sigma_xy_m": sig[0], "prior_sigma_yaw_deg": sig[1]})
+                       "iterations": r.iterations, "pixels": r.pixels, "coverage": r.coverage,
+                       "correction_m": r.correction_m, "correction_deg": r.correction_deg,
+                       "prior_sigma_xy_m": sig[0], "prior_sigma_yaw_deg": sig[1], "graph_sigma_xy_m": gsig[0],
+                       "graph_sigma_yaw_deg": gsig[1], "outlier_d2": r.outlier_d2, "inflation": r.inflation})
     tdf = pd.DataFrame(tracks, columns=TRACK_COLUMNS)
     acc = tdf[tdf["accepted"]] if len(tdf) else tdf
     resolved = solved["resolved"]
@@ -226,6 +237,16 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
     return StepResult(nxt, figs, tdf, timings)
 
 
+def _measured_cov(r, sp: SplatSection) -> Optional[np.ndarray]:
+    """A frame's measured factor covariance of x: MAP tracking's (floored by its screen), else cov_x floored."""
+    if r.factor_cov_x is not None:
+        return r.factor_cov_x
+    if r.cov_x is None:
+        return None
+    return np.asarray(r.cov_x, np.float64) + bridge.floor_cov(sp.track.dof, sp.factors.sigma_floor_m,
+                                                             sp.factors.sigma_floor_rad)
+
+
 def _prior_sigmas(index: np.ndarray, T: np.ndarray, cov: np.ndarray) -> dict[int, tuple[float, float]]:
     """frame index -> (horizontal translation σ [m], yaw σ [deg]) of each new prior in the world frame:
     what its covariance [6, 6] (GTSAM order: rot, trans; body frame) weighs."""
@@ -247,6 +268,7 @@ class FinalResult:
     T_map: np.ndarray          # [N, 4, 4] the poses the map is built and rendered with
     T_loop: np.ndarray         # [N, 4, 4] the loop's trajectory (the final re-solve with reopt, else T_map)
     sigma_pos: np.ndarray      # [N] its position σ
+    cov: np.ndarray            # [N, 6, 6] its marginals (GTSAM order; NaN without reopt: the map's poses have none)
     figures: dict
     weighting: Optional[BetaWeighting] = None
 
@@ -277,11 +299,13 @@ def final_pass(state: RingState, frames: list[Frame], sp: SplatSection, extent: 
     step, rep = optimise(st.gmap, frames, {f.name: inv(T_final[f.index]) for f in frames},
                          sp.final.iterations_per_frame * len(frames), map_params(sp, extent, sp.backend),
                          np.random.default_rng([sp.seed, 10**6]), st.step, bg, weights=weighting, progress=progress)
-    estimate, sigma, scale_fit = st.estimate, st.sigma_pos, None
+    estimate, sigma, cov, scale_fit = st.estimate, st.sigma_pos, st.cov, None
     if reopt_enabled(sp) and len(st.prior_index) and graph is not None:
         r = resolve_graph(graph(), st.estimate, st.prior_index, st.prior_T, st.prior_cov, sp)
-        estimate, sigma, scale_fit = r.T_world_cam, r.sigma_pos_m, r.scale
+        estimate, sigma, cov, scale_fit = r.T_world_cam, r.sigma_pos_m, r.cov, r.scale
     T_loop = estimate if reopt_enabled(sp) else T_final
+    if not reopt_enabled(sp):
+        cov = np.full((len(T_final), 6, 6), np.nan)
     acc = poses[poses["status"] == "refined"]
     figs = {"reopt_count": st.resolves,
             "frames_refined": int(len(acc)), "frames_rejected": int((poses["status"] == "rejected").sum()),
@@ -291,4 +315,4 @@ def final_pass(state: RingState, frames: list[Frame], sp: SplatSection, extent: 
             "gaussians": st.gmap.num, "final_steps": rep.steps, "final_mean_l1": r5(rep.mean_l1),
             "priors": int(len(st.prior_index)), **scale_figures(scale_fit, sp), "schedule": sp.schedule,
             "reopt": reopt_enabled(sp), "poses": sp.poses, "init": sp.init}
-    return FinalResult(st, step, rep, poses, T_final, T_loop, sigma, figs, weighting)
+    return FinalResult(st, step, rep, poses, T_final, T_loop, sigma, cov, figs, weighting)

@@ -59,7 +59,7 @@ import torch
 
 from stages.render import Camera, Gaussians, render, se3_exp
 
-from .bridge import DOF_AXES
+from .bridge import _DOF_R, _DOF_T, DOF_AXES
 from .frames import downscale_camera, downscale_image
 from .losses import l1
 
@@ -82,6 +82,10 @@ class TrackParams:
     abort_m: float = math.inf         # gauss_newton: abandon the solve once its correction passes this [m] ...
     abort_deg: float = math.inf       # ... or this [deg] (abort_bounds: a multiple of what can be accepted)
     jacobian: str = "render"          # gauss_newton: render (forward differences of renders) | image (_image_jacobian)
+    prior_cov: np.ndarray | None = None  # gauss_newton: [n, n] covariance of x (the graph's marginal): MAP tracking
+    hac_bandwidth_px: float = 0.0     # gauss_newton: Bartlett bandwidth [full-resolution px] of the correlated-pixel
+                                      # correction of the photometric covariance (0: pixels independent; _meat)
+    alpha_weight: bool = False        # gauss_newton: weight each pixel's residuals by its rendered alpha
 
 
 @dataclass(frozen=True)
@@ -96,22 +100,40 @@ class TrackResult:
     pixels: int                # covered pixels at the initial pose (tracking resolution)
     correction_m: float        # |translation| of the correction of the camera centre [m]
     correction_deg: float      # rotation angle of the correction [deg]
-    cov_x: np.ndarray | None = None  # [n, n] gauss_newton: Laplace covariance of the refined parameters (see _gn_level)
+    cov_x: np.ndarray | None = None  # [n, n] gauss_newton: covariance of the photometric estimate of the parameters
+                                     # (see _gn_level: Laplace, or the sandwich with the correlated-pixel correction)
     dof: str = ""                    # the parameters of cov_x (TrackParams.dof); "" with adam
+    coverage: float = math.nan       # fraction of the frame the map covers at the initial pose
+    x_photo: np.ndarray | None = None  # MAP tracking: [n] the photometric evidence's own estimate of x (the prior's
+                                       # pull taken out, map_factor): where the 3DGS factor is put
+    factor_cov_x: np.ndarray | None = None  # MAP tracking: [n, n] the 3DGS factor's covariance of x (cov_x floored)
+    outlier_d2: float = math.nan     # MAP tracking: Mahalanobis² of x_photo against the graph's marginal (screen)
+    inflation: float = math.nan      # gauss_newton: the photometric noise level with correlated pixels over the one
+                                     # with independent ones (tr(M H⁻¹) / (n σ̂²); 1 = independent)
+
+    def factor_pose(self, T_cam_world0: np.ndarray) -> np.ndarray:
+        """T_cam_world [4, 4] where the frame's 3DGS pose factor goes: the photometric estimate (MAP tracking),
+        else the refined pose."""
+        if self.x_photo is None:
+            return self.T_cam_world
+        return _pose(np.linalg.inv(np.asarray(T_cam_world0, np.float64)), self.x_photo, self.dof)
 
 
 # why tracking rejected a frame, from its reason (the messages below): the splat figures count them
-REJECTIONS = ("coverage", "loss", "step", "gate", "abandoned", "other")
+REJECTIONS = ("coverage", "loss", "step", "gate", "abandoned", "outlier", "weak", "other")
 
 
 def rejection_kind(reason: str) -> str:
     """The kind of a rejected frame's ``reason`` (one of REJECTIONS; "" when accepted): coverage (the
     map covers too little of the view), loss (no lower photometric loss), step (an implausible
-    correction), gate (beyond track_gate_sigmas × the graph's σ), abandoned (past the abort limits)."""
+    correction), gate (beyond track_gate_sigmas × the graph's σ), abandoned (past the abort limits), outlier
+    (MAP tracking's photometric estimate disagrees grossly with the graph), weak (its factor's σ beyond the
+    cap: the view says too little)."""
     if not reason:
         return ""
     for prefix, kind in (("map covers", "coverage"), ("fewer than track_min_pixels", "coverage"),
-                         ("final loss", "loss"), ("abandoned", "abandoned")):
+                         ("final loss", "loss"), ("abandoned", "abandoned"), ("gross outlier", "outlier"),
+                         ("factor sigma", "weak")):
         if reason.startswith(prefix):
             return kind
     if reason.startswith("correction"):
@@ -284,7 +306,7 @@ def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: to
     T_wc0 = np.linalg.inv(np.asarray(T_cam_world0, np.float64))
     n = {"xy_yaw": 3, "xyz_yaw": 4}.get(p.dof, 6)
     x = np.zeros(n)
-    levels = []
+    levels: list[int] = []
     s = max(1, p.downscale)
     while s >= 1:
         levels.append(s)
@@ -295,33 +317,88 @@ def _track_gn(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: to
     # mean); a solve that goes beyond them rebuilds it where it is
     lm, ld = min(p.max_step_m, LOCAL_STEP_M), min(p.max_step_deg, LOCAL_STEP_DEG)
     local = _LocalMap(g, camera, T_cam_world0, p.dof, lm, ld) if cull else None
+    prior_info = None if p.prior_cov is None else np.linalg.inv(np.asarray(p.prior_cov, np.float64))
     for lvl in levels:
         wl = None if weight is None else downscale_image(weight[..., None], lvl)[..., 0]
         res = _gn_level(g, downscale_camera(camera, lvl), downscale_image(target, lvl), T_wc0, x, background, p, lvl,
-                        wl, local)
-        if res[0] is None:        # too few covered pixels: nothing to refine
+                        wl, local, prior_info)
+        if res.x is None:         # too few covered pixels: nothing to refine
             break
-        x = res[0]
-        its += res[3]
-        if res[6]:                # abandoned: the correction passed the abort limits
+        x = res.x
+        its += res.iterations
+        if res.aborted:           # abandoned: the correction passed the abort limits
             break
-    if res[0] is None:
-        _, loss0, _, _, pix0, _, _ = res
-        frac = pix0 / float(target.shape[0] * target.shape[1])
+    frac = res.pixels / float(target.shape[0] * target.shape[1])
+    if res.x is None:
         return TrackResult(np.asarray(T_cam_world0, np.float64), np.zeros(6), False,
-                           f"map covers {pix0} px ({100 * frac:.0f} % of the frame) < track_min_pixels {p.min_pixels}"
-                           f" or track_min_coverage {p.min_coverage:g}", loss0, loss0, 0, pix0, 0.0, 0.0)
+                           f"map covers {res.pixels} px ({100 * frac:.0f} % of the frame) < track_min_pixels "
+                           f"{p.min_pixels} or track_min_coverage {p.min_coverage:g}", res.loss_start, res.loss_start,
+                           0, res.pixels, 0.0, 0.0, coverage=frac)
     # the initial and final loss at full resolution, on the pixels covered at each pose
-    _, loss0_full, loss1, _, pix0, cov_x, aborted = res
     T1 = _pose(T_wc0, x, p.dof)
     E = T1 @ T_wc0                      # Exp(delta) = T_cw1 T_cw0^-1
-    r = replace(_result(T_cam_world0, T1, E, loss0_full, loss1, its, pix0, p), cov_x=cov_x, dof=p.dof)
-    if aborted:
+    r = replace(_result(T_cam_world0, T1, E, res.loss_start, res.loss, its, res.pixels, p,
+                        map_mode=prior_info is not None),
+                cov_x=res.cov_x, dof=p.dof, coverage=frac, inflation=res.inflation)
+    if prior_info is not None and res.hessian is not None:
+        r = replace(r, x_photo=photometric_estimate(x, res.hessian, prior_info))
+    if res.aborted:
         r = replace(r, T_cam_world=np.asarray(T_cam_world0, np.float64), accepted=False,
                     reason=f"abandoned at iteration {its}: correction {r.correction_m:.3f} m / {r.correction_deg:.2f} "
                            f"deg passed the abort limits {p.abort_m:.3f} m / {p.abort_deg:.1f} deg "
                            f"(splat.track.abort_factor x the largest correction that can be accepted)")
     return r
+
+
+def photometric_estimate(x: np.ndarray, hessian: np.ndarray, prior_info: np.ndarray) -> np.ndarray:
+    """The photometric evidence's own estimate of x, from the MAP solve's optimum ``x`` (prior N(0, Λp⁻¹)):
+    at the optimum the photometric gradient balances the prior's, ∇f_photo(x) = −Λp x, so the linearised
+    photometric-only optimum is x + H⁻¹ Λp x (``hessian`` H, the photometric term's Gauss-Newton Hessian
+    in the solve's scaling). Fusing it back, N(μ, H⁻¹) × N(0, Λp⁻¹) has its mean at x again: the graph that
+    receives the factor (μ, its photometric covariance) and holds the prior itself ends where tracking did,
+    counting the prior once (Bayes' rule for Gaussians: Bishop 2006, "Pattern Recognition and Machine
+    Learning", Sec. 2.3.3)."""
+    return np.asarray(x, np.float64) + np.linalg.solve(hessian, prior_info @ np.asarray(x, np.float64))
+
+
+@dataclass
+class _Level:
+    """One resolution level's solve (_gn_level)."""
+
+    x: np.ndarray | None            # the parameters at the end; None: fewer than min_pixels covered
+    loss_start: float               # L1 at the level's start pose (T_wc0 itself on the first level, else x0) ...
+    loss: float                     # ... and at x, both on the pixels covered at both poses
+    iterations: int
+    pixels: int                     # covered pixels at the start, full resolution
+    cov_x: np.ndarray | None = None  # covariance of the photometric estimate (last linearisation)
+    aborted: bool = False
+    hessian: np.ndarray | None = None  # MAP: the photometric term's Hessian in the solve's scaling (H / s)
+    inflation: float = math.nan     # tr(M H⁻¹) / (n σ̂²): correlated over independent pixels' noise level
+
+
+def _meat(J: torch.Tensor, wr: torch.Tensor, mask: torch.Tensor, bandwidth: float) -> torch.Tensor:
+    """[n, n] the "meat" M = Σ_u Σ_v k(u − v) g_u g_vᵀ of the sandwich covariance H⁻¹ M H⁻¹ of the
+    photometric estimate, g_u = Σ_c w r ∂r/∂x the score of pixel u (its three residuals, rows of ``J`` /
+    ``wr`` in ``mask``'s order). Neighbouring pixels' residuals are correlated (the map's blur, the
+    footprints, the image's own texture), so treating them as independent (M = Σ g gᵀ) makes a pose
+    look many times more certain than it is. k is the product Bartlett (triangle) kernel of half-width
+    ``bandwidth`` px: the heteroskedasticity-and-autocorrelation-consistent estimator of Newey & West
+    1987 (Econometrica 55(3)) on the image lattice, as Conley 1999 ("GMM estimation with cross sectional
+    dependence", J. Econometrics 92) extends it to space; the triangle's Fourier transform is
+    non-negative, so M is positive semi-definite. ``bandwidth`` < 1: independent pixels."""
+    n = J.shape[1]
+    g = (J * wr[:, None]).reshape(-1, 3, n).sum(1)                           # [M, n]
+    L = int(round(bandwidth))
+    if L < 1:
+        return g.T @ g
+    H, W = mask.shape
+    img = torch.zeros((n, 1, H, W), dtype=torch.float64)
+    img[:, 0, mask] = g.T
+    k = (1.0 - torch.arange(-(L - 1), L, dtype=torch.float64).abs() / L)
+    sm = torch.nn.functional.conv2d(img, k.view(1, 1, 1, -1), padding=(0, L - 1))
+    sm = torch.nn.functional.conv2d(sm, k.view(1, 1, -1, 1), padding=(L - 1, 0))
+    M = g.T @ sm[:, 0, mask].T
+    return 0.5 * (M + M.T)
 
 
 @torch.no_grad()
@@ -365,30 +442,42 @@ def _image_jacobian(col: torch.Tensor, alpha: torch.Tensor, depth: torch.Tensor,
 @torch.no_grad()
 def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x0: np.ndarray,
               background: torch.Tensor, p: TrackParams, level: int, pix_w: torch.Tensor | None = None,
-              local: "_LocalMap | None" = None):
-    """Levenberg-Marquardt at one resolution from x0. Returns (x, loss at the level's start
-    (T_wc0 itself on the first level, else x0), loss at x, iterations, covered pixels at the start,
-    covariance of x, abandoned); x is None when fewer than min_pixels (full-resolution pixels) are
-    covered; abandoned when a step took the correction beyond ``p.abort_m`` / ``p.abort_deg``.
-    With ``p.jacobian == "image"`` the residuals are those of the pixels ``_image_jacobian`` is
-    defined at (covered, with covered neighbours), and each linearisation reuses the render of the
-    step that was accepted.
+              local: "_LocalMap | None" = None, prior_info: np.ndarray | None = None) -> _Level:
+    """Levenberg-Marquardt at one resolution from x0 (a :class:`_Level`; x None when fewer than min_pixels,
+    full-resolution pixels, are covered; aborted when a step took the correction beyond ``p.abort_m`` /
+    ``p.abort_deg``). With ``p.jacobian == "image"`` the residuals are those of the pixels
+    ``_image_jacobian`` is defined at (covered, with covered neighbours), and each linearisation reuses
+    the render of the step that was accepted.
 
-    The covariance is the Laplace (Gauss-Newton) approximation of the last linearisation,
-    σ̂² (JᵀWJ)⁻¹ with σ̂² = Σ w r² / (m − n), the IRLS estimate of a robust M-estimator's
-    covariance (Huber 1981, "Robust Statistics", Sec. 7.6; Hartley & Zisserman 2004, Sec. 5.2.3);
-    None when no step was linearised. It treats pixels as independent, so its size is far
-    below the pose's true error; its shape and its relative size across frames carry the
-    information (how covered and how textured the view is)."""
+    ML (``prior_info`` None): minimises the Huber-weighted photometric cost Σ w r² (IRLS). MAP
+    (``prior_info`` Λp, the information of the graph's marginal of the pose, prior mean x = 0): minimises
+    Σ w r² / s + xᵀ Λp x, the photometric negative log-likelihood in units of its own measured noise
+    level s plus the prior's Mahalanobis term (the MAP estimate of a Laplace/Gauss-Newton problem with a
+    Gaussian prior: Bishop 2006, Sec. 4.4; the pose prior of a constant-velocity tracker in a
+    photometric SLAM front end, as DSO's and MonoGS' tracking take their initial pose from motion). s =
+    tr(M H⁻¹) / n (``_meat``: correlated pixels; with independent pixels it is σ̂², the residual
+    variance), re-estimated at every linearisation as IRLS re-estimates its scale: far from the optimum
+    the residual holds the misalignment itself, which a scale fixed there would count as noise.
+
+    The covariance of the photometric estimate is the Laplace (Gauss-Newton) approximation of the last
+    linearisation: σ̂² (JᵀWJ)⁻¹ with σ̂² = Σ w r² / (m − n), the IRLS estimate of a robust M-estimator's
+    covariance (Huber 1981, "Robust Statistics", Sec. 7.6; Hartley & Zisserman 2004, Sec. 5.2.3), when
+    pixels are taken as independent (ML, ``p.hac_bandwidth_px`` 0), else the sandwich H⁻¹ M H⁻¹ of
+    ``_meat``; None when no step was linearised."""
     n = len(x0)
     eps = 1e-3  # [m, rad] forward-difference step (~0.3 px at 2 m for the demo's crop)
     image_j = p.jacobian == "image"
+    measured = prior_info is not None or p.hac_bandwidth_px > 0
+    bandwidth = p.hac_bandwidth_px / level
 
     def render_at(x):
         gm = g if local is None else local.at(x)
         out = render(gm, cam, torch.as_tensor(_pose(T_wc0, x, p.dof), dtype=torch.float32), background,
                      backend=p.backend)
         return out.color, out.alpha, out.depth
+
+    def prior_cost(x):
+        return 0.0 if prior_info is None else float(x @ prior_info @ x)
 
     x = np.array(x0, np.float64)
     col0, alpha0, dep0 = render_at(np.zeros(n))
@@ -397,10 +486,13 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     loss0 = float(l1(col0, tgt, mask0.to(tgt.dtype)))
     col, alpha, dep = (col0, alpha0, dep0) if not x.any() else render_at(x)
     if pix0 < p.min_pixels or pix0 < p.min_coverage * tgt.shape[0] * tgt.shape[1] * level * level:
-        return None, loss0, loss0, 0, pix0, None, False
+        return _Level(None, loss0, loss0, 0, pix0)
     lam = 1e-3
     it = 0
     cov_x = None
+    hess = None
+    infl = math.nan
+    s_level = None
     aborted = False
     for it in range(1, p.iterations + 1):
         if image_j:
@@ -423,20 +515,42 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
         if pix_w is not None:    # per-pixel weights (3 residuals a pixel), mean 1 over the covered pixels
             pw = pix_w[m].double()
             w = w * (pw / pw.mean().clamp_min(1e-12)).repeat_interleave(3)
+        if p.alpha_weight:       # a partly transparent pixel's colour is partly the background's
+            w = w * alpha[m].double().repeat_interleave(3)
         H = J.T @ (w[:, None] * J)
         b = J.T @ (w * r)
         cost = float((w * r * r).sum())
+        scale = 1.0
         if r.numel() > n:
             try:
-                cov_x = (cost / (r.numel() - n)) * torch.linalg.inv(H).numpy()
+                Hinv = torch.linalg.inv(H)
+                sig2 = cost / (r.numel() - n)
+                if measured:
+                    Mt = _meat(J, w * r, m, bandwidth)
+                    cov_x = (Hinv @ Mt @ Hinv).numpy()
+                    noise = float(torch.trace(Mt @ Hinv)) / n
+                    infl = noise / max(sig2, 1e-30)
+                    s_level = max(noise, 1e-30)
+                else:
+                    cov_x = sig2 * Hinv.numpy()
             except RuntimeError:    # singular normal matrix: no covariance from this linearisation
                 cov_x = None
+        if prior_info is not None:
+            if s_level is None:     # no noise level measured yet (singular first linearisation): no prior step
+                break
+            scale = s_level
+            hess = H.numpy() / scale
+            Hs = torch.as_tensor(hess + prior_info)
+            bs = b / scale + torch.as_tensor(prior_info @ x)
+            total = cost / scale + prior_cost(x)
+        else:
+            Hs, bs, total = H, b, cost
         step = None
         while lam < 1e6:
-            dx = -torch.linalg.solve(H + lam * torch.diag(torch.diag(H) + 1e-12), b).numpy()
+            dx = -torch.linalg.solve(Hs + lam * torch.diag(torch.diag(Hs) + 1e-12), bs).numpy()
             cn, an, dn = render_at(x + dx)
             rn = (cn - tgt)[m].reshape(-1).double()
-            if float((w * rn * rn).sum()) < cost:
+            if float((w * rn * rn).sum()) / scale + prior_cost(x + dx) < total:
                 step, col, alpha, dep = dx, cn, an, dn
                 lam = max(lam / 10, 1e-7)
                 break
@@ -455,11 +569,14 @@ def _gn_level(g: Gaussians, cam: Camera, tgt: torch.Tensor, T_wc0: np.ndarray, x
     # "improved" (tektite: 7-11 deg corrections accepted at 20-30 % coverage)
     both = (mask0 & (alpha > p.min_alpha)).to(tgt.dtype)
     if float(both.sum()) * level * level < p.min_pixels:
-        return x, loss0, float("inf"), it, pix0, cov_x, aborted
-    return x, float(l1(col0, tgt, both)), float(l1(col, tgt, both)), it, pix0, cov_x, aborted
+        return _Level(x, loss0, float("inf"), it, pix0, cov_x, aborted, hess, infl)
+    return _Level(x, float(l1(col0, tgt, both)), float(l1(col, tgt, both)), it, pix0, cov_x, aborted, hess, infl)
 
 
-def _result(T_cam_world0, T1, E, loss0, loss1, it, pix0, p: TrackParams) -> TrackResult:
+def _result(T_cam_world0, T1, E, loss0, loss1, it, pix0, p: TrackParams, map_mode: bool = False) -> TrackResult:
+    """The outcome of a solve ending at T1. ML: rejected when the photometric loss did not fall; MAP: the
+    prior may hold a frame where its photometry alone would not be, so only the total (LM's) cost must fall,
+    which every accepted LM step ensures."""
     from stages.geometry import se3_log
 
     c0 = -np.asarray(T_cam_world0)[:3, :3].T @ np.asarray(T_cam_world0)[:3, 3]
@@ -472,7 +589,7 @@ def _result(T_cam_world0, T1, E, loss0, loss1, it, pix0, p: TrackParams) -> Trac
     reason = ""
     if loss1 == float("inf"):
         reason = f"fewer than track_min_pixels {p.min_pixels} pixels covered at both the initial and the final pose"
-    elif not math.isfinite(loss1) or loss1 >= loss0:
+    elif not map_mode and (not math.isfinite(loss1) or loss1 >= loss0):
         reason = f"final loss {loss1:.5f} not below initial {loss0:.5f}"
     elif dm > p.max_step_m or ddeg > p.max_step_deg:
         reason = (f"correction {dm:.3f} m / {ddeg:.2f} deg beyond track_max_step_m {p.max_step_m} / "
@@ -494,6 +611,39 @@ def gate(r: TrackResult, T_cam_world0: np.ndarray, sigma_pos_m: float, k: float)
     return replace(r, T_cam_world=np.asarray(T_cam_world0, np.float64), accepted=False,
                    reason=f"correction {r.correction_m:.3f} m beyond track_gate_sigmas {k:g} x the graph's "
                           f"sigma_pos {sigma_pos_m:.3f} m")
+
+
+def screen(r: TrackResult, T_cam_world0: np.ndarray, prior_cov: np.ndarray, floor: np.ndarray, chi2: float,
+           cap_m: float, cap_deg: float) -> TrackResult:
+    """MAP tracking's tests on an accepted solve, in place of the gate: its factor covariance, ``cov_x`` +
+    ``floor`` [n, n] (what the map's own registration error adds, independent of the view), must not be
+    weaker than ``cap_m`` / ``cap_deg`` in any refined direction (a view that says that little would only
+    add an almost empty factor, put where an ill-conditioned solve left it), and the photometric estimate
+    ``x_photo`` must pass the χ² test of its innovation against the graph's marginal ``prior_cov`` [n, n]:
+    d² = μᵀ (Σ_photo + Σ_prior)⁻¹ μ ≤ ``chi2`` (Bar-Shalom et al. 2001, "Estimation with Applications to
+    Tracking and Navigation", Sec. 5.4: the normalised innovation squared), the gross-outlier test of a
+    Kalman update. A frame that fails keeps the graph's pose and gives no factor."""
+    if not r.accepted or r.x_photo is None:
+        return r
+    keep = np.asarray(T_cam_world0, np.float64)
+    if r.cov_x is None or not np.all(np.isfinite(r.cov_x)):
+        return replace(r, T_cam_world=keep, accepted=False,
+                       reason="factor sigma not measured (singular normal matrix at the last linearisation)")
+    C = np.asarray(r.cov_x, np.float64) + np.asarray(floor, np.float64)
+    ti, ri = _DOF_T[r.dof], _DOF_R[r.dof]
+    sd = np.sqrt(np.clip(np.diag(C), 0.0, None))
+    sd_m, sd_deg = float(np.max(sd[list(ti)])), math.degrees(float(np.max(sd[list(ri)])))
+    if sd_m > cap_m or sd_deg > cap_deg:
+        return replace(r, T_cam_world=keep, accepted=False, factor_cov_x=C,
+                       reason=f"factor sigma {sd_m:.3f} m / {sd_deg:.2f} deg beyond splat.factors.sigma_cap_m "
+                              f"{cap_m:g} / sigma_cap_deg {cap_deg:g}: the view carries too little for a factor")
+    mu = np.asarray(r.x_photo, np.float64)
+    d2 = float(mu @ np.linalg.solve(C + np.asarray(prior_cov, np.float64), mu))
+    if d2 > chi2:
+        return replace(r, T_cam_world=keep, accepted=False, factor_cov_x=C, outlier_d2=d2,
+                       reason=f"gross outlier: the photometric estimate is {d2:.1f} (Mahalanobis²) from the graph's "
+                              f"marginal, beyond {chi2:.2f} (splat.track.outlier_p)")
+    return replace(r, factor_cov_x=C, outlier_d2=d2)
 
 
 def _track_adam(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, target: torch.Tensor,
