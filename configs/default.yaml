@@ -103,6 +103,8 @@ graph:                    # GTSAM pose graph: odometry + tag factors, robust ker
   yaw_drift_correction: true  # fit a constant heading drift (z-gyro bias) to the tag
   yaw_drift_min_span_s: 30.0  # [s] detections must span this long to fit the drift
   gap_turn_rate_walk: 0.01    # [rad/s/√s] random walk of the body rates across an IMU gap
+  consider_scale_sigma: 0.02  # [fraction] the odometry's horizontal scale is uncertain by this, unestimated (DVL ±0.4 % + sound speed up to ~3 %): added to the marginals (consider covariance, stages/splat/odom_scale.py); 0 = off
+  consider_heading_sigma_deg: 2.0  # [deg] ... and its heading misalignment (uncalibrated DVL mounts 0.5-2 deg); 0 = off
 
 evaluate_trajectory:      # Trajectory metrics against reference/ and truth/ trajectories.
   max_time_diff_s: 0.02       # [s] a reference row without a matching ``image`` is the frame

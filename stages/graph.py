@@ -89,6 +89,8 @@ class GraphSection(Section):
     yaw_drift_min_span_s: float = Field(30.0, gt=0)    # [s] detections must span this long to fit the drift
     gap_turn_rate_walk: float = Field(0.01, ge=0)      # [rad/s/√s] random walk of the body rates across an IMU gap
                                                        # (turn-rate smoothness factors; 0: none)
+    consider_scale_sigma: float = Field(0.02, ge=0)    # [fraction] the odometry's horizontal scale is uncertain by this, unestimated (DVL ±0.4 % + sound speed up to ~3 %): added to the marginals (consider covariance, stages/splat/odom_scale.py); 0 = off
+    consider_heading_sigma_deg: float = Field(2.0, ge=0)  # [deg] ... and its heading misalignment (uncalibrated DVL mounts 0.5-2 deg); 0 = off
 
 
 @dataclass(frozen=True)

@@ -362,6 +362,30 @@ def test_the_loop_resolve_estimates_the_odometry_heading_the_priors_imply(nav):
     assert rmse(sol.T_world_cam, d.truth_T_world_cam) < rmse(sol_s.T_world_cam, d.truth_T_world_cam)
 
 
+def test_the_consider_covariance_covers_an_unestimated_odometry_scale_and_heading(nav):
+    """stages.splat.odom_scale.consider_covariance (graph.consider_*): an odometry 3 % long and turned by
+    2 deg, which the graph models as white noise: its σ_pos understates the error (position NEES far above
+    its dof 3); with the consider covariance of σ_s 2 %, σ_α 2 deg the NEES comes within [0.5, 2] x 3 (measured
+    96 -> 3.0; an odometry without those errors: 0.68 -> 0.27, conservative), the mean is unchanged, the σ grows most far from the tag, and 0 / 0 adds nothing."""
+    from stages.evaluate_trajectory import nees
+    from stages.splat.odom_scale import consider_covariance, scale_horizontal
+
+    d, _, r = nav
+    T_bad = scale_horizontal(r.T_odom_body, 1.03, np.radians(2.0))
+    build = lambda T: PoseGraph(GraphSection(), T, r.rel_cov, T_BODY_CAM, detections(d))
+    sol = build(T_bad).solve()
+    white = np.mean(nees(sol.T_world_cam, sol.cov, d.truth_T_world_cam).position)
+    cov, sig = consider_covariance(build, T_bad, sol, 0.02, np.radians(2.0))
+    wide = np.mean(nees(sol.T_world_cam, cov, d.truth_T_world_cam).position)
+    assert white > 6.0 and 1.5 <= wide <= 6.0, (white, wide)
+    assert np.all(sig >= sol.sigma_pos_m - 1e-12)
+    far = np.linalg.norm(sol.T_world_cam[:, :2, 3], axis=1)
+    grow = sig - sol.sigma_pos_m
+    assert np.mean(grow[far > np.median(far)]) > np.mean(grow[far <= np.median(far)])
+    same, sig0 = consider_covariance(build, T_bad, sol, 0.0, 0.0)
+    np.testing.assert_array_equal(same, sol.cov)
+
+
 def test_depth_and_gravity_factors_run_and_do_not_hurt(nav):
     d, att, r = nav
     base = PoseGraph(GraphSection(), r.T_odom_body, r.rel_cov, T_BODY_CAM, detections(d)).solve()

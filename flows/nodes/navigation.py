@@ -141,9 +141,18 @@ def graph(out: Path, cfg: graph_alg.GraphSection, ingest: Manifest, ekf: Manifes
           attitude: Manifest) -> dict:
     pg, odo = build_pose_graph(cfg, ingest, ekf, landmark, attitude)
     sol = pg.solve()
+    cov, sigma = sol.cov, sol.sigma_pos_m
+    if cfg.marginals and (cfg.consider_scale_sigma > 0 or cfg.consider_heading_sigma_deg > 0):
+        from stages.splat.odom_scale import consider_covariance
+
+        rel = np.stack(odo["rel_cov_6x6"].map(lambda c: np.asarray(c, float).reshape(6, 6)))
+        cov, sigma = consider_covariance(
+            lambda T: graph_alg.PoseGraph(cfg, T, rel, pg.T_body_cam, pg.det, pg.depth_m, pg.up_in_body, pg.stamp_s,
+                                          pg.segment), poses_of(odo), sol, cfg.consider_scale_sigma,
+            np.radians(cfg.consider_heading_sigma_deg))
     formats.write_table(out / "trajectory.parquet", pd.DataFrame({
         "stamp_s": odo["stamp_s"], "name": odo["name"], **ekf_alg.pose_rows(sol.T_world_cam),
-        "cov_6x6": [c.ravel().tolist() for c in sol.cov], "sigma_pos_m": sol.sigma_pos_m}))
+        "cov_6x6": [c.ravel().tolist() for c in cov], "sigma_pos_m": sigma}))
     fi = pg.det.frame_index
     formats.write_table(out / "tags.parquet", pd.DataFrame({
         "stamp_s": odo["stamp_s"].to_numpy()[fi], "name": odo["name"].to_numpy()[fi],
@@ -155,7 +164,8 @@ def graph(out: Path, cfg: graph_alg.GraphSection, ingest: Manifest, ekf: Manifes
             "iterations": sol.iterations, "anchored": sol.anchored,
             "error_initial": round(sol.error_initial, 3), "error_final": round(sol.error_final, 3),
             "kernel": cfg.robust_kernel, "yaw_drift_radps": round(sol.yaw_drift_radps, 6),
-            "mean_sigma_pos_m": round(float(np.nanmean(sol.sigma_pos_m)), 4),
+            "mean_sigma_pos_m": round(float(np.nanmean(sigma)), 4),
+            "mean_sigma_pos_white_m": round(float(np.nanmean(sol.sigma_pos_m)), 4),
             "imu_segments": len(real), "segment_yaw_drift_radps": [round(s["yaw_drift_radps"], 6) for s in real],
             "segment_anchoring_sightings": [s["anchoring"] for s in real],
             "segment_rejected_sightings": [len(s["rejected_frames"]) for s in segs],

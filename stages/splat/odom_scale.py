@@ -149,3 +149,44 @@ def _with_heading(fit: ScaleFit, error: Callable[[float, float], float], sigma: 
     sf = profile_scale(lambda k: error(k, a), sigma, half_range, min_chi2)
     return replace(sf, evaluations=fit.evaluations + hf.evaluations + sf.evaluations, heading_rad=a,
                    heading_minimum_rad=a_min, heading_chi2=hf.chi2)
+
+
+def consider_covariance(build: Callable[[np.ndarray], "PoseGraph"], T_odom_body: np.ndarray, sol: "GraphSolution",
+                        scale_sigma: float, heading_sigma_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """([N, 6, 6] marginals, [N] σ_pos) of the graph solution ``sol`` with what the odometry's unestimated
+    horizontal scale and heading misalignment (std ``scale_sigma``, ``heading_sigma_rad`` about 1 and 0) do
+    to each pose added: the consider covariance of Schmidt's consider analysis (Schmidt 1966; Tapley,
+    Schutz & Born 2004, "Statistical Orbit Determination", Sec. 6.3). The graph models the odometry's
+    errors as white, so a systematic DVL scale or mount error, which moves every pose coherently, is
+    outside its marginals (tektite: σ_pos about 3× below the error against truth). Each parameter's
+    sensitivity is a central difference of the solved graph, S_k = (X(+σ_k) ⊖ X(−σ_k)) / 2 in each pose's
+    tangent (GTSAM order), the graph ``build(scale_horizontal(T_odom_body, ...))`` warm-started from
+    ``sol``; then Σ_i += Σ_k S_ik S_ikᵀ (the parameters independent). The tag sightings damp S near the tag
+    (the graph re-anchors there), so the added σ grows with the distance travelled since. The mean is
+    left where the graph put it (the nominal calibration); 4 extra solves."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    from stages.geometry import se3_log
+
+    T0 = np.asarray(sol.T_world_cam, np.float64)
+
+    def solve(s: float, a: float) -> np.ndarray:
+        pg = build(scale_horizontal(T_odom_body, s, a))
+        v = gtsam.Values()
+        for i in range(pg.N):
+            v.insert(X(i), gtsam.Pose3(T0[i]))
+        v.insert(L(0), gtsam.Pose3())
+        pg.estimate = v
+        return pg.solve(warm_start=True, marginals=False).T_world_cam
+
+    cov = np.array(sol.cov, np.float64, copy=True)
+    inv0 = np.linalg.inv(T0)
+    for ds, da in ((scale_sigma, 0.0), (0.0, heading_sigma_rad)):
+        if ds <= 0 and da <= 0:
+            continue
+        Tp, Tm = solve(1.0 + ds, da), solve(1.0 - ds, -da)
+        for i in range(len(T0)):
+            xi = 0.5 * (se3_log(inv0[i] @ Tp[i]) - se3_log(inv0[i] @ Tm[i]))
+            cov[i] += np.outer(xi, xi)
+    return cov, np.sqrt(np.trace(cov[:, 3:, 3:], axis1=1, axis2=2))
