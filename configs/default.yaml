@@ -225,6 +225,8 @@ splat:                    # Incremental 3DGS with pose refinement and 3DGS pose 
     sigma_cap_m: 0.25           # [m] measured: a factor weaker than this in a refined translation is not made (the view says too little)
     sigma_cap_deg: 5.0          # [deg] measured: ... or in a refined rotation
   resolve:                  # When and how the loop re-solves the graph with the 3DGS pose factors (paper Sec. III-C).
+    rule: "sigma"               # when to re-solve after a ring: sigma = the paper's rule (frontier σ within `factor` × the seed's) | every = after every ring with new factors | chi2 = when the ring's factors disagree with the graph (their summed normalised innovations beyond the chi2_p quantile; MAP tracking)
+    chi2_p: 0.95                # rule chi2: the quantile of χ²(K·dof) the ring's summed innovations must pass
     factor: 2.0                 # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
     sigma: "current"            # the σ_pos the rule compares: current = the latest solve's marginals (the priors shrink the seed's) | initial = the graph's before the loop (tektite: 0.1702 vs 0.1569 m)
     map_poses: "graph"          # after a re-solve, map a ring at: graph = the re-solved graph's poses, every ring's frames moved with them (demo-hard: loop ATE 0.1274 vs 0.1327 m, held-out PSNR 27.51 vs 26.71 dB) | refined = its tracked poses

@@ -207,3 +207,22 @@ def test_nees_of_consistent_errors_averages_its_dof():
     assert f["graph.nees_pos_dof"] == 3 and f["graph.nees_pose_dof"] == 6 and f["graph.nees_frames"] == K
     bad = nees(T_est[:2], np.full((2, 6, 6), np.nan), T_true[:2]).figures("")
     assert bad["nees_pos"].startswith("n/a")
+
+
+def test_the_chi2_resolve_rule_fires_when_the_factors_disagree_with_the_graph():
+    from stages.splat.config import SplatSection
+    from stages.splat.ring_step import _resolve_reason
+    from stages.splat.rings import factors_disagree
+
+    rng = np.random.default_rng(5)
+    agree = rng.chisquare(3, 40)                      # innovations as the graph's marginals predict
+    assert not factors_disagree(agree, 3, 0.95)[0]
+    assert factors_disagree(4.0 * agree, 3, 0.95)[0]  # σ 2x too small
+    assert factors_disagree(np.array([np.nan]), 3, 0.95) == (False, pytest.approx(np.nan, nan_ok=True))
+    sp = SplatSection(resolve={"rule": "chi2"})
+    assert _resolve_reason(sp, 0.1, 0.01, list(4.0 * agree)).startswith("yes: the ring's factors")
+    assert _resolve_reason(sp, 0.1, 0.01, list(agree)).startswith("no:")
+    assert _resolve_reason(SplatSection(resolve={"rule": "every"}), 0.1, 0.01, []).startswith("yes: every ring")
+    paper = SplatSection(resolve={"rule": "sigma"})
+    assert _resolve_reason(paper, 0.019, 0.01, []).startswith("yes: frontier")
+    assert _resolve_reason(paper, 0.021, 0.01, []).startswith("no: frontier")

@@ -122,6 +122,8 @@ class FactorsSection(Section):
 class ResolveSection(Section):
     """When and how the loop re-solves the graph with the 3DGS pose factors (paper Sec. III-C)."""
 
+    rule: Literal["sigma", "every", "chi2"] = "sigma"  # when to re-solve after a ring: sigma = the paper's rule (frontier σ within `factor` × the seed's) | every = after every ring with new factors | chi2 = when the ring's factors disagree with the graph (their summed normalised innovations beyond the chi2_p quantile; MAP tracking)
+    chi2_p: float = Field(0.95, gt=0, lt=1)      # rule chi2: the quantile of χ²(K·dof) the ring's summed innovations must pass
     factor: float = Field(2.0, gt=0)              # re-solve when frontier mean σ_pos <= this × the seed ring's (paper: 2)
     sigma: Literal["current", "initial"] = "current"  # the σ_pos the rule compares: current = the latest solve's marginals (the priors shrink the seed's) | initial = the graph's before the loop (tektite: 0.1702 vs 0.1569 m)
     map_poses: Literal["refined", "graph"] = "graph"  # after a re-solve, map a ring at: graph = the re-solved graph's poses, every ring's frames moved with them (demo-hard: loop ATE 0.1274 vs 0.1327 m, held-out PSNR 27.51 vs 26.71 dB) | refined = its tracked poses

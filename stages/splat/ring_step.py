@@ -29,7 +29,7 @@ from .frames import Frame
 from .loop import inv, map_params, ring_iteration, seed_map
 from .mapping import BetaWeighting, MapReport, optimise
 from .resolve import GraphProblem, reopt_enabled, resolve_graph, scale_figures
-from .rings import rule_sigmas, should_resolve
+from .rings import factors_disagree, rule_sigmas, should_resolve
 from .state import RingState, heldout_follow, initial_poses_table, set_pose
 from .track import rejection_counts
 from .uncertainty import BetaModel, BetaParams
@@ -153,7 +153,7 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
                                              sp.resolve.sigma)
     solved = {"prior_index": st.prior_index, "prior_T": st.prior_T, "prior_cov": st.prior_cov,
               "estimate": st.estimate, "sigma": st.sigma_pos, "cov": st.cov, "resolves": st.resolves,
-              "resolved": False, "scale": None}
+              "resolved": False, "scale": None, "why": "no: no new factor" if reopt_enabled(sp) else "no: reopt off"}
 
     def resolve(tracks: dict) -> Optional[dict]:
         acc = [f for f in new_frames if tracks[f.name].accepted]
@@ -170,7 +170,9 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
             solved["prior_cov"] = np.concatenate([st.prior_cov, bridge.tracked_prior_covariances(
                 [tracks[f.name].cov_x for f in acc], sp.track.dof, T_acc[:, :3, :3],
                 sp.factors.sigma_rot_rad, sp.factors.sigma_m)])
-        if graph is None or not should_resolve(frontier_sigma, seed_sigma, sp.resolve.factor):
+        why = _resolve_reason(sp, frontier_sigma, seed_sigma, [tracks[f.name].outlier_d2 for f in acc])
+        solved["why"] = why
+        if graph is None or why.startswith("no"):
             return None
         r = resolve_graph(graph(), st.estimate, solved["prior_index"], solved["prior_T"], solved["prior_cov"], sp)
         solved.update(estimate=r.T_world_cam, sigma=r.sigma_pos_m, cov=r.cov, scale=r.scale,
@@ -228,13 +230,31 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
             "mean_correction_deg": round(float(acc["correction_deg"].mean()), 4) if n_acc else None,
             "added": res.added, "gaussians": st.gmap.num, "steps": res.report.steps,
             "mean_l1": round(res.report.mean_l1, 5), "cloned": res.report.cloned, "split": res.report.split,
-            "pruned": res.report.pruned, "resolved": resolved, "frontier_sigma_pos_m": r5(frontier_sigma),
+            "pruned": res.report.pruned, "resolved": resolved, "resolve_reason": solved["why"],
+            "frontier_sigma_pos_m": r5(frontier_sigma),
             "seed_sigma_pos_m": r5(seed_sigma), "priors": int(len(solved["prior_index"])),
             **(scale_figures(solved["scale"], sp) if resolved else {}), **beta_figures(weighting)}
     timings = {**{k: round(v, 3) for k, v in seconds.items()},
                "track_per_frame_s": round(seconds["track_s"] / max(len(new_frames), 1), 4),
                "map_per_step_s": round(seconds["map_s"] / max(res.report.steps, 1), 4)}
     return StepResult(nxt, figs, tdf, timings)
+
+
+def _resolve_reason(sp: SplatSection, frontier_sigma: float, seed_sigma: float, d2: list) -> str:
+    """Whether to re-solve after a ring with new factors, and why ("yes: ..." / "no: ..."), by
+    ``splat.resolve.rule``: sigma (the paper's, Sec. III-C), every ring, or chi2 (the factors disagree with the
+    graph: :func:`stages.splat.rings.factors_disagree`)."""
+    rule = sp.resolve.rule
+    if rule == "every":
+        return "yes: every ring (splat.resolve.rule every)"
+    if rule == "chi2":
+        dof = {"xy_yaw": 3, "xyz_yaw": 4}.get(sp.track.dof, 6)
+        bad, sf = factors_disagree(np.asarray(d2, float), dof, sp.resolve.chi2_p)
+        return (f"{'yes' if bad else 'no'}: the ring's factors' summed innovation has p = {sf:.3g} "
+                f"({'below' if bad else 'not below'} 1 - splat.resolve.chi2_p {1 - sp.resolve.chi2_p:g})")
+    ok = should_resolve(frontier_sigma, seed_sigma, sp.resolve.factor)
+    return (f"{'yes' if ok else 'no'}: frontier σ_pos {frontier_sigma:.4f} m {'within' if ok else 'beyond'} "
+            f"splat.resolve.factor {sp.resolve.factor:g} x the seed's {seed_sigma:.4f} m")
 
 
 def _measured_cov(r, sp: SplatSection) -> Optional[np.ndarray]:

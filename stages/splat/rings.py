@@ -95,6 +95,22 @@ def should_resolve(frontier_sigma_m: float, seed_sigma_m: float, factor: float) 
     return bool(frontier_sigma_m <= factor * seed_sigma_m)
 
 
+def factors_disagree(d2: np.ndarray, dof: int, p: float) -> tuple[bool, float]:
+    """(whether, the statistic's p-value): the χ² rule of re-solving: the ring's K new 3DGS factors' normalised
+    innovations squared ``d2`` [K] (each χ²_dof under the graph's marginals, :func:`stages.splat.track.screen`)
+    summed, Σ d² ~ χ²_{K·dof} when the factors agree with the current graph (the NIS test of Bar-Shalom et al.
+    2001, Sec. 5.4.2, over a batch). The graph needs re-solving when they disagree, sf < 1 − ``p``; factors that
+    agree add information but would not move it much. No finite d² (ML tracking): never."""
+    from scipy.stats import chi2
+
+    d2 = np.asarray(d2, np.float64)
+    d2 = d2[np.isfinite(d2)]
+    if not len(d2):
+        return False, float("nan")
+    sf = float(chi2.sf(float(d2.sum()), dof * len(d2)))
+    return bool(sf < 1.0 - p), sf
+
+
 def rule_sigmas(sigma_current: np.ndarray, sigma_initial: np.ndarray, ring_of: np.ndarray, ring: int,
                 which: str = "current") -> tuple[float, float]:
     """(seed ring's, ring ``ring``'s) mean σ_pos for :func:`should_resolve`. ``current``: the
