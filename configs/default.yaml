@@ -220,6 +220,7 @@ splat:                    # Incremental 3DGS with pose refinement and 3DGS pose 
     sigma_rot_rad: 0.01         # [rad] Σ_3DGS rotation std of a refined-pose prior
     sigma_m: 0.02               # [m] Σ_3DGS translation std of a refined-pose prior (loop ATE at 0.01 / 0.02 / 0.05: tektite 0.161 / 0.169 / 0.192 m, demo 0.0285 / 0.0273 / 0.0255 m)
     sigma: "measured"           # fixed = the σ's above for every prior (paper Eq. 1-2) | tracked = each prior's own covariance from tracking's Gauss-Newton Hessian, scaled so a ring's median frame has the σ's above | measured = tracking's photometric covariance as measured (correlated-pixel sandwich, the graph prior's information left out), floored below; the σ's above only in the directions tracking does not refine (gauss_newton only; stages/splat/bridge.py)
+    floor: "seed"               # measured: the translation floor added to each factor: seed = the seed ring's position σ per axis from the graph's marginals before the loop (the map is registered to the world through the seed's poses, so a pose tracked against it carries their error; at least sigma_floor_m) | fixed = sigma_floor_m
     sigma_floor_m: 0.005        # [m] measured: added in quadrature to each factor's translation σ (the map's own registration error)
     sigma_floor_rad: 0.002      # [rad] measured: ... and to its rotation σ
     sigma_cap_m: 0.25           # [m] measured: a factor weaker than this in a refined translation is not made (the view says too little)

@@ -107,14 +107,15 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
                    T_world_cam_mapped: dict[str, np.ndarray], sp: SplatSection, extent: float, backend: str,
                    progress: Optional[Callable] = None, weights: Weights = None,
                    sigma_pos: Optional[dict[str, float]] = None, prior_cov: Optional[dict[str, np.ndarray]] = None,
-                   resolve: Optional[Callable[[dict[str, TrackResult]], Optional[dict[str, np.ndarray]]]] = None
+                   floor_m: Optional[float] = None, resolve: Optional[Callable[[dict[str, TrackResult]], Optional[dict[str, np.ndarray]]]] = None
                    ) -> RingOutcome:
     """Track, grow and map for one ring. ``new_frames``: the ring's frames (held-out ones
     are tracked only); ``mapped_frames``: the frames of earlier rings, mapped at
     ``T_world_cam_mapped``; ``T_world_cam_init``: the current graph pose of each new frame;
     ``sigma_pos``: its graph position σ [m], for the gate (``track_gate_sigmas``); ``prior_cov``: its graph
     marginal [6, 6] (GTSAM tangent order), the prior of MAP tracking (``splat.track.prior: graph``), which
-    replaces the gate with :func:`stages.splat.track.screen`.
+    replaces the gate with :func:`stages.splat.track.screen`; ``floor_m``: the translation floor of its
+    factors (None: ``splat.factors.sigma_floor_m``).
 
     ``resolve``: called with the tracking results before the map grows; when it returns poses
     (name -> T_world_cam, the pose graph re-solved with the ring's 3DGS priors), the ring's and
@@ -125,7 +126,8 @@ def ring_iteration(gmap: GaussianMap, step: int, ring: int, new_frames: Sequence
     out = RingOutcome()
     g = gmap.detached()
     t0 = time.perf_counter()
-    floor = bridge.floor_cov(sp.track.dof, sp.factors.sigma_floor_m, sp.factors.sigma_floor_rad)
+    floor = bridge.floor_cov(sp.track.dof, sp.factors.sigma_floor_m if floor_m is None else floor_m,
+                             sp.factors.sigma_floor_rad)
     chi2 = outlier_chi2(sp)
     for f in new_frames:
         w = weights.weight(f) if weights is not None and not isinstance(weights, dict) else None

@@ -164,7 +164,7 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
         solved["prior_T"] = np.concatenate([st.prior_T, T_acc])
         if sp.factors.sigma == "measured":
             solved["prior_cov"] = np.concatenate([st.prior_cov, bridge.measured_prior_covariances(
-                [_measured_cov(tracks[f.name], sp) for f in acc], sp.track.dof, T_acc[:, :3, :3],
+                [_measured_cov(tracks[f.name], sp, floor_m) for f in acc], sp.track.dof, T_acc[:, :3, :3],
                 sp.factors.sigma_rot_rad, sp.factors.sigma_m)])
         elif sp.factors.sigma == "tracked":
             solved["prior_cov"] = np.concatenate([st.prior_cov, bridge.tracked_prior_covariances(
@@ -182,10 +182,11 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
         return {f.name: solved["estimate"][f.index] for f in loaded}
 
     prior_cov = {f.name: st.cov[f.index] for f in new_frames} if sp.track.prior == "graph" else None
+    floor_m = factor_floor_m(sp, rings_df)
     res = ring_iteration(st.gmap, st.step, ring, new_frames, mapped_frames, T_init, st.mapped_T(), sp, extent,
                          sp.backend, progress=progress, weights=weighting,
                          sigma_pos={f.name: float(st.sigma_pos[f.index]) for f in new_frames}, prior_cov=prior_cov,
-                         resolve=resolve)
+                         floor_m=floor_m, resolve=resolve)
     poses = st.poses.copy()
     rows = np.array([f.index for f in new_frames], np.int64)
     if len(rows):
@@ -231,6 +232,7 @@ def ring_step(state: RingState, ring: int, rings_df: pd.DataFrame, new_frames: l
             "added": res.added, "gaussians": st.gmap.num, "steps": res.report.steps,
             "mean_l1": round(res.report.mean_l1, 5), "cloned": res.report.cloned, "split": res.report.split,
             "pruned": res.report.pruned, "resolved": resolved, "resolve_reason": solved["why"],
+            "factor_floor_m": r5(floor_m) if sp.factors.sigma == "measured" else None,
             "frontier_sigma_pos_m": r5(frontier_sigma),
             "seed_sigma_pos_m": r5(seed_sigma), "priors": int(len(solved["prior_index"])),
             **(scale_figures(solved["scale"], sp) if resolved else {}), **beta_figures(weighting)}
@@ -257,14 +259,28 @@ def _resolve_reason(sp: SplatSection, frontier_sigma: float, seed_sigma: float, 
             f"splat.resolve.factor {sp.resolve.factor:g} x the seed's {seed_sigma:.4f} m")
 
 
-def _measured_cov(r, sp: SplatSection) -> Optional[np.ndarray]:
+def factor_floor_m(sp: SplatSection, rings_df: pd.DataFrame) -> float:
+    """[m] the translation floor of the measured 3DGS factors (``splat.factors.floor``): seed = the seed ring's
+    position σ per axis, sqrt(mean σ_pos² / 3) over its frames from the graph's marginals before the loop (the
+    rings stage's ``sigma_pos_m``), at least ``sigma_floor_m``. A frame is tracked against a map built at the
+    earlier frames' poses, so its tracked pose shares their error (docs/RESULTS.md, 2026-12-22: the residuals
+    cannot see it); the seed's poses register the map to the world, and the graph's marginals say how well."""
+    if sp.factors.floor != "seed":
+        return sp.factors.sigma_floor_m
+    s = rings_df.loc[rings_df["ring"].to_numpy() == 0, "sigma_pos_m"].to_numpy(float)
+    s = s[np.isfinite(s)]
+    if not len(s):
+        return sp.factors.sigma_floor_m
+    return max(sp.factors.sigma_floor_m, float(np.sqrt(np.mean(s ** 2) / 3.0)))
+
+
+def _measured_cov(r, sp: SplatSection, floor_m: float) -> Optional[np.ndarray]:
     """A frame's measured factor covariance of x: MAP tracking's (floored by its screen), else cov_x floored."""
     if r.factor_cov_x is not None:
         return r.factor_cov_x
     if r.cov_x is None:
         return None
-    return np.asarray(r.cov_x, np.float64) + bridge.floor_cov(sp.track.dof, sp.factors.sigma_floor_m,
-                                                             sp.factors.sigma_floor_rad)
+    return np.asarray(r.cov_x, np.float64) + bridge.floor_cov(sp.track.dof, floor_m, sp.factors.sigma_floor_rad)
 
 
 def _prior_sigmas(index: np.ndarray, T: np.ndarray, cov: np.ndarray) -> dict[int, tuple[float, float]]:
