@@ -158,7 +158,8 @@ def graph_problem(graph_cfg: GraphSection, ingest: Manifest, ekf: Manifest, land
         # each graph from the inputs build_pose_graph read, its odometry's horizontal scale the trial's
         return GraphProblem(lambda T: PoseGraph(graph_cfg, T, rel, pg1.T_body_cam, pg1.det, pg1.depth_m,
                                                 pg1.up_in_body, pg1.stamp_s, pg1.segment),
-                            poses_of(odo), pg1.N)
+                            poses_of(odo), pg1.N, graph_cfg.consider_scale_sigma,
+                            float(np.radians(graph_cfg.consider_heading_sigma_deg)))
     return load
 
 

@@ -16,7 +16,7 @@ from storage.errors import StageError
 
 from . import bridge
 from .config import SplatSection
-from .odom_scale import ScaleFit, solve_scaled
+from .odom_scale import ScaleFit, consider_covariance, scale_horizontal, solve_scaled
 
 logger = logging.getLogger(__name__)
 
@@ -29,6 +29,8 @@ class GraphProblem:
     build: Callable[[np.ndarray], "object"]   # T_odom_body [N, 4, 4] -> stages.graph.PoseGraph
     T_odom_body: np.ndarray                     # [N, 4, 4] the EKF's poses at the frames
     poses: int                                  # N
+    consider_scale_sigma: float = 0.0           # graph.consider_scale_sigma: the re-solve's marginals get the
+    consider_heading_sigma_rad: float = 0.0     # same consider covariance as the graph stage's (odom_scale.py)
 
 
 @dataclass(frozen=True)
@@ -76,7 +78,21 @@ def resolve_graph(problem: GraphProblem, estimate: np.ndarray, prior_index: np.n
         if sp.resolve.odom_heading:
             logger.info("splat: odometry heading %.3f deg (profile minimum %.3f deg, χ² %.2f against 0)",
                         np.degrees(fit.heading_rad), np.degrees(fit.heading_minimum_rad), fit.heading_chi2)
-    return Resolved(sol.T_world_cam, sol.sigma_pos_m, sol.cov, fit)
+    cov, sigma = sol.cov, sol.sigma_pos_m
+    if problem.consider_scale_sigma > 0 or problem.consider_heading_sigma_rad > 0:
+        # the graph stage's consider covariance (stages.splat.odom_scale.consider_covariance), here with the
+        # 3DGS priors in the graph, which damp each pose's sensitivity to the odometry's scale and heading;
+        # taken about the scale / heading the profile chose (a conservative bound when it estimated them)
+        def with_priors(T):
+            pg = problem.build(T)
+            add_priors(pg)
+            return pg
+
+        T_odom = problem.T_odom_body if fit is None else scale_horizontal(problem.T_odom_body, fit.scale,
+                                                                          fit.heading_rad)
+        cov, sigma = consider_covariance(with_priors, T_odom, sol, problem.consider_scale_sigma,
+                                         problem.consider_heading_sigma_rad)
+    return Resolved(sol.T_world_cam, sigma, cov, fit)
 
 
 def scale_figures(fit: Optional[ScaleFit], sp: SplatSection) -> dict:
