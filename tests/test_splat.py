@@ -376,13 +376,13 @@ def test_tracked_sigma_needs_gauss_newton():
 
     from stages.splat.config import SplatSection
 
-    assert SplatSection().factors.sigma == "measured"                     # the default
+    assert SplatSection().factors.sigma == "tracked"                      # the default
     assert SplatSection(factors={"sigma": "fixed"}, track={"optimizer": "adam", "prior": "none"}).track.optimizer == "adam"
     for sigma in ("tracked", "measured"):
         with pytest.raises(ValidationError, match=f"factors.sigma={sigma} needs track.optimizer=gauss_newton"):
             SplatSection(factors={"sigma": sigma}, track={"optimizer": "adam", "prior": "none"})
-    with pytest.raises(ValidationError, match="track.prior=graph .* is gauss_newton's MAP solve"):
-        SplatSection(factors={"sigma": "fixed"}, track={"optimizer": "adam"})
+    with pytest.raises(ValidationError, match="track.prior=graph is gauss_newton's MAP solve"):
+        SplatSection(factors={"sigma": "fixed"}, track={"optimizer": "adam", "prior": "graph"})
 
 
 def test_resolve_rule_fires_only_within_the_factor():

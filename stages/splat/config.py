@@ -47,7 +47,7 @@ class TrackSection(Section):
     lr_trans: float = Field(1e-3, gt=0)        # [m] adam: lr of the translation part (MonoGS: 0.001)
     min_alpha: float = Field(0.95, gt=0, lt=1)  # pixels whose rendered alpha is below this are ignored
     min_pixels: int = Field(500, ge=1)         # fewer opaque pixels than this: no refinement (rejected)
-    min_coverage: float = Field(0.0, ge=0, le=1)  # the map covers less of the frame than this fraction: rejected (prior: none needed 0.25 to stop wrong corrections: tektite 0.1705 vs 0.1569 m with fixed σ's; MAP tracking weighs a sparse view by its own information instead)
+    min_coverage: float = Field(0.25, ge=0, le=1)  # the map covers less of the frame than this fraction: rejected (with factors.sigma tracked, against 0.5 fixed, loop ATE vs truth: tektite 0.0783 vs 0.0869 m, demo 0.0230 vs 0.0273, demo-hard 0.0635 vs 0.0592; with fixed σ's 0.25 lets through wrong corrections: tektite 0.1705 vs 0.1569 m; MAP tracking at 0 refined 103 of 126 demo frames but its poses below 0.15 coverage were 6.6-8.7 cm off against 3.0-3.6 above: docs/RESULTS.md 2026-12-25)
     downscale: int = Field(2, ge=1, le=8)      # coarsest level (gauss_newton: then halved to full resolution; adam: the only one)
     converged: float = Field(1e-4, gt=0)       # stop when a step moves the pose by less than this [m, rad] (MonoGS)
     max_step_m: float = Field(0.5, gt=0)       # [m] a correction larger than this is implausible: rejected
@@ -55,9 +55,9 @@ class TrackSection(Section):
     gate_sigmas: float = Field(3.0, ge=0)      # a correction beyond this many graph σ_pos of the frame is rejected (innovation gate); 0 = off
     jacobian: Literal["render", "image"] = "render"  # gauss_newton: render (forward differences of renders, n + 1 renders per linearisation) | image (image gradient x the rendered depth's pixel flow, no extra render: tektite ring 10 tracked in 30 s instead of 62 s, ending 5 mm farther from the truth)
     abort_factor: float = Field(1.5, ge=0)     # gauss_newton: abandon (reject) a solve once its correction passes this × the largest one that can be accepted (max step, gate); 0 = off, else >= 1 (tektite ring 10: tracking 320 -> 189 s, no frame's outcome changed; 1.2 lost one accepted frame)
-    prior: Literal["graph", "none"] = "graph"  # gauss_newton: graph = MAP tracking, the graph's marginal of the pose as a prior (its Mahalanobis term beside the photometric cost), screened by outlier_p, in place of gate_sigmas | none = maximum likelihood with the gate (the loop before MAP tracking)
-    hac_bandwidth_px: float = Field(16.0, ge=0)  # gauss_newton: [full-resolution px] Bartlett bandwidth of the correlated-pixel correction of the photometric covariance (Newey-West / Conley HAC; 0 = pixels independent)
-    alpha_weight: bool = True                  # gauss_newton: weight each pixel's residuals by its rendered alpha (a partly covered pixel is partly background)
+    prior: Literal["graph", "none"] = "none"   # gauss_newton: none = maximum likelihood with the gate | graph = MAP tracking, the graph's marginal of the pose as a prior (its Mahalanobis term beside the photometric cost), screened by outlier_p, in place of gate_sigmas (with factors.sigma measured: demo 103 of 126 frames refined, not 41, but loop ATE 0.0257 against 0.0230 m; demo-hard 0.051-0.064 against 0.0443 m: docs/RESULTS.md 2026-12-25)
+    hac_bandwidth_px: float = Field(16.0, ge=0)  # gauss_newton, with prior graph or factors.sigma measured: [full-resolution px] Bartlett bandwidth of the correlated-pixel correction of the photometric covariance (Newey-West / Conley HAC; 0 = pixels independent; measured inflation of the noise level on the demo: 30-70)
+    alpha_weight: bool = False                 # gauss_newton: weight each pixel's residuals by its rendered alpha (a partly covered pixel is partly background)
     outlier_p: float = Field(0.999, gt=0, lt=1)  # prior graph: a frame whose photometric estimate is beyond this χ² quantile (its dof) of the graph's marginal gives no factor (gross-outlier test)
 
     @model_validator(mode="after")
@@ -66,7 +66,7 @@ class TrackSection(Section):
             raise ValueError(f"abort_factor {self.abort_factor:g} would abandon solves that can still be "
                              "accepted; use 0 (off) or a factor >= 1 (e.g. 2)")
         if self.prior == "graph" and self.optimizer != "gauss_newton":
-            raise ValueError("track.prior=graph (the default) is gauss_newton's MAP solve (adam takes no prior); set "
+            raise ValueError("track.prior=graph is gauss_newton's MAP solve (adam takes no prior); set "
                              "splat.track.prior=none with splat.track.optimizer=adam")
         if self.jacobian != "render" and self.optimizer != "gauss_newton":
             raise ValueError(f"jacobian={self.jacobian} is gauss_newton's linearisation (adam takes the "
@@ -112,7 +112,7 @@ class FactorsSection(Section):
 
     sigma_rot_rad: float = Field(0.01, gt=0)      # [rad] Σ_3DGS rotation std of a refined-pose prior
     sigma_m: float = Field(0.02, gt=0)            # [m] Σ_3DGS translation std of a refined-pose prior (loop ATE at 0.01 / 0.02 / 0.05: tektite 0.161 / 0.169 / 0.192 m, demo 0.0285 / 0.0273 / 0.0255 m)
-    sigma: Literal["fixed", "tracked", "measured"] = "measured"  # fixed = the σ's above for every prior (paper Eq. 1-2) | tracked = each prior's own covariance from tracking's Gauss-Newton Hessian, scaled so a ring's median frame has the σ's above | measured = tracking's photometric covariance as measured (correlated-pixel sandwich, the graph prior's information left out), floored below; the σ's above only in the directions tracking does not refine (gauss_newton only; stages/splat/bridge.py)
+    sigma: Literal["fixed", "tracked", "measured"] = "tracked"  # fixed = the σ's above for every prior (paper Eq. 1-2) | tracked = each prior's own covariance from tracking's Gauss-Newton Hessian, scaled so a ring's median frame has the σ's above | measured = tracking's photometric covariance as measured (correlated-pixel sandwich, the graph prior's information left out), floored below; the σ's above only in the directions tracking does not refine (gauss_newton only; stages/splat/bridge.py)
     floor: Literal["seed", "fixed"] = "seed"     # measured: the translation floor added to each factor: seed = the seed ring's position σ per axis from the graph's marginals before the loop (the map is registered to the world through the seed's poses, so a pose tracked against it carries their error; at least sigma_floor_m) | fixed = sigma_floor_m
     sigma_floor_m: float = Field(0.005, ge=0)     # [m] measured: added in quadrature to each factor's translation σ (the map's own registration error)
     sigma_floor_rad: float = Field(0.002, ge=0)   # [rad] measured: ... and to its rotation σ

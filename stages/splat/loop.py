@@ -42,8 +42,10 @@ def track_params(sp: SplatSection, backend: str) -> TrackParams:
     return TrackParams(sp.track.iterations, sp.track.lr_rot, sp.track.lr_trans, sp.track.min_alpha,
                        sp.track.min_pixels, sp.track.downscale, sp.track.converged, sp.track.max_step_m,
                        sp.track.max_step_deg, backend, sp.track.optimizer, sp.track.dof, sp.track.min_coverage,
-                       jacobian=sp.track.jacobian, hac_bandwidth_px=sp.track.hac_bandwidth_px,
-                       alpha_weight=sp.track.alpha_weight)
+                       jacobian=sp.track.jacobian, alpha_weight=sp.track.alpha_weight,
+                       # the correlated-pixel sandwich only where its covariance is used as measured
+                       hac_bandwidth_px=(sp.track.hac_bandwidth_px if sp.track.prior == "graph"
+                                         or sp.factors.sigma == "measured" else 0.0))
 
 
 def outlier_chi2(sp: SplatSection) -> float:
