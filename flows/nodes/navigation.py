@@ -173,11 +173,16 @@ def graph(out: Path, cfg: graph_alg.GraphSection, ingest: Manifest, ekf: Manifes
 
 
 # -- evaluate_trajectory ------------------------------------------------------------------
-def per_frame_cov(df: pd.DataFrame, frames: pd.DataFrame) -> np.ndarray:
-    """[F, 6, 6] an estimate's ``cov_6x6`` column over the frames (NaN where missing), as :func:`_per_frame`."""
+def _frame_rows(df: pd.DataFrame, frames: pd.DataFrame) -> np.ndarray:
+    """[F] the row of an estimate ([E], by ``name``) of each frame, NaN where it has none."""
     row = pd.Series(np.arange(len(df)), index=df["name"].astype(str).to_numpy())
     row = row[~row.index.duplicated()]
-    j = row.reindex(frames["name"].astype(str).to_numpy()).to_numpy(float)
+    return row.reindex(frames["name"].astype(str).to_numpy()).to_numpy(float)
+
+
+def per_frame_cov(df: pd.DataFrame, frames: pd.DataFrame) -> np.ndarray:
+    """[F, 6, 6] an estimate's ``cov_6x6`` column over the frames (NaN where missing), as :func:`_per_frame`."""
+    j = _frame_rows(df, frames)
     out = np.full((len(frames), 6, 6), np.nan)
     for k in np.flatnonzero(np.isfinite(j)):
         out[k] = np.asarray(df["cov_6x6"].iloc[int(j[k])], float).reshape(6, 6)
@@ -197,9 +202,7 @@ def graph_nees(traj: pd.DataFrame, frames: pd.DataFrame, fi: np.ndarray, truth_t
 
 def _per_frame(df: pd.DataFrame, frames: pd.DataFrame, xyz: np.ndarray, q_wxyz: np.ndarray):
     """Rows of an estimate ([E] by ``name``) as arrays over the frames ([F, 3], [F, 4]; NaN where missing)."""
-    row = pd.Series(np.arange(len(df)), index=df["name"].astype(str).to_numpy())
-    row = row[~row.index.duplicated()]
-    j = row.reindex(frames["name"].astype(str).to_numpy()).to_numpy(float)
+    j = _frame_rows(df, frames)
     ok = np.isfinite(j)
     X, Q = np.full((len(frames), 3), np.nan), np.full((len(frames), 4), np.nan)
     X[ok], Q[ok] = xyz[j[ok].astype(int)], q_wxyz[j[ok].astype(int)]

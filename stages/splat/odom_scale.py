@@ -95,6 +95,18 @@ def profile_scale(error_at: Callable[[float], float], sigma: float, half_range: 
     return ScaleFit(taken, s_best, f_best, f1, len(seen))
 
 
+def warm_start(pg: "PoseGraph", T_world_cam: np.ndarray) -> None:
+    """Start ``pg``'s next solve at the poses ``T_world_cam`` [N, 4, 4] (the tag L(0) at the world origin)."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    v = gtsam.Values()
+    for i in range(pg.N):
+        v.insert(X(i), gtsam.Pose3(np.asarray(T_world_cam[i], np.float64)))
+    v.insert(L(0), gtsam.Pose3())
+    pg.estimate = v
+
+
 def solve_scaled(build: Callable[[np.ndarray], "PoseGraph"], T_odom_body: np.ndarray, estimate: np.ndarray,
                  add_priors: Callable[["PoseGraph"], None], estimate_scale: bool, sigma: float,
                  half_range: float, min_chi2: float = 0.0, heading_sigma_rad: float = 0.0,
@@ -108,19 +120,12 @@ def solve_scaled(build: Callable[[np.ndarray], "PoseGraph"], T_odom_body: np.nda
     profiled next, at the scale taken, in the same way: f(α) = error(s, α) + ½ (α / σ_α)² over
     ± ``heading_range_rad``, taken when its statistic reaches ``min_chi2``; the scale is then
     searched again at that α."""
-    import gtsam
-    from gtsam.symbol_shorthand import L, X
-
     def graph_at(s: float, a: float = 0.0):
         pg = build(scale_horizontal(T_odom_body, s, a))
         if pg.N != len(estimate):
             raise ValueError(f"solve_scaled: the graph has {pg.N} poses, the estimate {len(estimate)}")
         add_priors(pg)
-        v = gtsam.Values()
-        for i in range(pg.N):
-            v.insert(X(i), gtsam.Pose3(np.asarray(estimate[i], np.float64)))
-        v.insert(L(0), gtsam.Pose3())
-        pg.estimate = v
+        warm_start(pg, estimate)
         return pg
 
     def error(s: float, a: float = 0.0) -> float:
@@ -164,20 +169,13 @@ def consider_covariance(build: Callable[[np.ndarray], "PoseGraph"], T_odom_body:
     ``sol``; then Σ_i += Σ_k S_ik S_ikᵀ (the parameters independent). The tag sightings damp S near the tag
     (the graph re-anchors there), so the added σ grows with the distance travelled since. The mean is
     left where the graph put it (the nominal calibration); 4 extra solves."""
-    import gtsam
-    from gtsam.symbol_shorthand import L, X
-
     from stages.geometry import se3_log
 
     T0 = np.asarray(sol.T_world_cam, np.float64)
 
     def solve(s: float, a: float) -> np.ndarray:
         pg = build(scale_horizontal(T_odom_body, s, a))
-        v = gtsam.Values()
-        for i in range(pg.N):
-            v.insert(X(i), gtsam.Pose3(T0[i]))
-        v.insert(L(0), gtsam.Pose3())
-        pg.estimate = v
+        warm_start(pg, T0)
         return pg.solve(warm_start=True, marginals=False).T_world_cam
 
     cov = np.array(sol.cov, np.float64, copy=True)
