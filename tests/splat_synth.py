@@ -56,3 +56,11 @@ def make_frame(arrays, T_wc: np.ndarray, index: int = 0, ring: int = 0, heldout:
     depth = (out.depth / out.alpha.clamp_min(1e-6)).numpy()
     depth = np.where(out.alpha.numpy() > 0.5, depth, 0.0).astype(np.float32)
     return Frame(index, f"{index:06d}.png", float(index), ring, heldout, out.color.detach().clone(), depth, K)
+
+
+def tracking_scene():
+    """(map arrays, T_world_cam, frame): the tracking tests' textured floor seen from 1.5 m, rendered on cpu."""
+    torch.set_num_threads(2)
+    arr = floor(spacing=0.015, half=1.3, freq=20.0)
+    T = T_world_cam(0.1, 0.2, 1.5)
+    return arr, T, make_frame(arr, T, backend="cpu")

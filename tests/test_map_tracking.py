@@ -18,10 +18,7 @@ from stages.splat.track import (TrackParams, _meat, _pose, photometric_estimate,
 
 @pytest.fixture(scope="module")
 def scene():
-    torch.set_num_threads(2)
-    arr = S.floor(spacing=0.015, half=1.3, freq=20.0)
-    T = S.T_world_cam(0.1, 0.2, 1.5)
-    return arr, T, S.make_frame(arr, T, backend="cpu")
+    return S.tracking_scene()
 
 
 def _noisy(rgb: torch.Tensor, sigma: float, smooth: int = 0, seed: int = 0) -> torch.Tensor:

@@ -25,10 +25,7 @@ LR = LearningRates(1e-3, 5e-3, 5e-2, 2.5e-3)
 
 @pytest.fixture(scope="module")
 def scene():
-    torch.set_num_threads(2)
-    arr = S.floor(spacing=0.015, half=1.3, freq=20.0)
-    T = S.T_world_cam(0.1, 0.2, 1.5)
-    return arr, T, S.make_frame(arr, T, backend="cpu")
+    return S.tracking_scene()
 
 
 def _errors(T_cam_world: np.ndarray, T_world_cam_true: np.ndarray) -> tuple[float, float]:
