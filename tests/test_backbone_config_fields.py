@@ -72,6 +72,19 @@ def test_monodepth_training_knobs_do_not_key_the_pseudo_ground_truth():
         assert monodepth_pseudo_gt.key(base.model_copy(update=change), {}) != k, change
 
 
+def test_how_the_written_maps_are_anchored_does_not_key_training():
+    from flows.nodes.monodepth import monodepth_infer, monodepth_train
+    from stages.monodepth.config import MonodepthSection
+
+    base = MonodepthSection()
+    k_train, k_infer = monodepth_train.key(base, {}), monodepth_infer.key(base, {})
+    for change in ({"reference_anchor": "off"}, {"reference_anchor_min_points": 50}, {"dvl_anchor": False},
+                   {"reference_anchor_max_ratio": 2.0}):
+        assert monodepth_train.key(base.model_copy(update=change), {}) == k_train, change
+        assert monodepth_infer.key(base.model_copy(update=change), {}) != k_infer, change
+    assert monodepth_train.key(base.model_copy(update={"max_epochs": 3}), {}) != k_train
+
+
 def test_the_loop_s_factor_and_tracking_knobs_do_not_key_the_seed():
     """A Table II reopt run, or another Σ_3DGS, reuses the seed map; what shapes it keys it."""
     from flows.nodes.splat import splat_seed

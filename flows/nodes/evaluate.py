@@ -91,6 +91,7 @@ def evaluate_depth(out: Path, cfg, ingest: Manifest, rectify: Manifest, pseudo_g
     Frames: the validation split when monodepth.train fine-tuned, else every frame (none of
     this survey was trained on). The ingest manifest keys truth/ (its ``digests.truth``)."""
     from flows.nodes.monodepth import _plane
+    from stages.monodepth import anchor
     from stages.monodepth import geometry as geo
     from stages.monodepth.metrics import depth_metrics, pooled
 
@@ -119,8 +120,9 @@ def evaluate_depth(out: Path, cfg, ingest: Manifest, rectify: Manifest, pseudo_g
         alt = float(pg.loc[r.name, "dvl_altitude_m"]) if r.name in pg.index else float("nan")
         ev["plane"].append(depth_metrics(_plane(survey, K, w, h, alt), truth))
         ev["model"].append(depth_metrics(depth, truth, mask))
-        if has_model and np.isfinite(r.raw_scale):
-            raw = depth / r.raw_scale                     # written = raw × raw_scale inside the mask
+        if has_model:
+            # written = the raw output with the frame's anchor applied (stages.monodepth.anchor)
+            raw = anchor.unapply(depth, r.anchor_coef, K) if str(r.anchor) != "none" else depth
             ev["model_raw"].append(depth_metrics(raw, truth, mask))
             if np.isfinite(r.anchor_scale):
                 ev["model_dvl_anchor"].append(depth_metrics(raw * r.anchor_scale, truth, mask))

@@ -10,8 +10,10 @@ Three cached stages, wired by :func:`monodepth_stages`:
 - ``monodepth``            metric depth of every crop -> ``depth/<stem>.exr`` (float32 m, 0 =
   invalid), ``mask/<stem>.png`` (255 = valid), ``frames.parquet`` (stamp_s, name, ok, reason,
   depth, mask [paths relative to the artifact: ``manifest.path(row.depth)``], source, raw_scale
-  [written depth = model output × raw_scale; NaN without a metric model], anchor_scale [the DVL
-  anchor's scale, NaN where none]). It never reads truth/: the held-out AbsRel / δ1 against
+  [written depth = model output × raw_scale; NaN without a metric model or where the anchor is a
+  plane], anchor_scale [the DVL anchor's scale, NaN where none], anchor [plane | scale | dvl | none:
+  how the written map was anchored, stages/monodepth/anchor.py], anchor_coef [its four inverse-depth
+  coefficients, which undo it], anchor_points, anchor_sigma_rel, anchor_why). It never reads truth/: the held-out AbsRel / δ1 against
   truth/ are the ``evaluate_depth`` stage's (flows/nodes/evaluate.py).
 """
 from __future__ import annotations
@@ -24,11 +26,13 @@ import pandas as pd
 
 from flows.progress import Progress
 from flows.stage import resolve, stage, submit
+from stages.monodepth import anchor as anch
 from stages.monodepth import encoder as enc
 from stages.monodepth import geometry as geo
 from stages.monodepth import model as mdl
 from stages.monodepth.config import MonodepthSection
 from stages.monodepth.errors import DepthError
+from stages.monodepth.align import reject_sparse_outliers
 from stages.monodepth.pseudo_gt import frame_pseudo_gt, frame_sparse, interpolate_altitude
 from stages.monodepth.reference import image_key, load_sparse, load_trajectory, pose_for_frame
 from stages.monodepth.train import finetune, split_frames
@@ -65,6 +69,29 @@ def _dvl_altitude(ing: IngestArtifact, stamps_s: np.ndarray, min_alt: float) -> 
         return np.full(len(stamps_s), np.nan)
     return interpolate_altitude(stamps_s, dvl["stamp_s"].to_numpy(float), dvl["altitude_m"].to_numpy(float),
                                 dvl["valid"].to_numpy(bool), min_alt)
+
+
+def _reference_anchor(cfg: MonodepthSection, pseudo_gt: Manifest, pg: pd.DataFrame, name: str, raw: np.ndarray,
+                      K: np.ndarray) -> anch.Anchor:
+    """The frame's anchor to the reference points pseudo-GT stored for it (kind "none" when it has
+    none, too few, or the anchor is off: the caller then takes the DVL's)."""
+    if cfg.reference_anchor == "off":
+        return anch.Anchor("none", anch.IDENTITY, 0, float("nan"), "reference_anchor off")
+    if name not in pg.index or not bool(pg.loc[name, "ok"]) or not pg.loc[name, "file"]:
+        why = str(pg.loc[name, "reason"]) if name in pg.index else "no pseudo-GT row"
+        return anch.Anchor("none", anch.IDENTITY, 0, float("nan"), why or "no reference points")
+    z = np.load(pseudo_gt.path(pg.loc[name, "file"]))
+    uv, zs = z["uv"].astype(np.float64), z["z_m"].astype(np.float64)
+    # the same filters as the pseudo-GT's (stages.monodepth.pseudo_gt.frame_pseudo_gt)
+    keep = (zs > cfg.min_depth_m) & (zs < cfg.max_depth_m)
+    uv, zs = uv[keep], zs[keep]
+    if len(zs) >= cfg.min_sparse_points:
+        k = reject_sparse_outliers(uv, zs, cfg.outlier_rel)
+        uv, zs = uv[k], zs[k]
+    return anch.fit(raw, K, uv, zs, kind=cfg.reference_anchor, min_points=cfg.reference_anchor_min_points,
+                    min_scale_points=cfg.reference_anchor_min_scale_points,
+                    min_spread=cfg.reference_anchor_min_spread, max_ratio=cfg.reference_anchor_max_ratio,
+                    huber_k=cfg.align_huber_k)
 
 
 def _plane(survey: IngestedSurvey, K: np.ndarray, w: int, h: int, alt_m: float) -> np.ndarray:
@@ -244,9 +271,13 @@ def _train_arrays(pgt: Manifest, rectify: Manifest, rows: pd.DataFrame, cfg: Mon
 # train_budget_s is a guard (training finishes identically or fails), so it keys nothing
 GUARD_FIELDS = ("train_budget_s",)
 KEYED_FIELDS = tuple(f for f in MonodepthSection.model_fields if f not in GUARD_FIELDS)
+# what only inference reads: changing how the written maps are anchored reuses the trained model
+INFER_FIELDS = ("dvl_anchor", "dvl_anchor_radius_frac", "reference_anchor", "reference_anchor_min_points",
+                "reference_anchor_min_scale_points", "reference_anchor_min_spread", "reference_anchor_max_ratio")
+TRAIN_FIELDS = tuple(f for f in KEYED_FIELDS if f not in INFER_FIELDS)
 
 
-@stage("monodepth.train", version="1", config_fields=KEYED_FIELDS, config_unkeyed=GUARD_FIELDS)
+@stage("monodepth.train", version="1", config_fields=TRAIN_FIELDS, config_unkeyed=GUARD_FIELDS)
 def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, rectify: Manifest,
                     weights_dir: Path | None = None, relative_dir: Path | None = None,
                     encoder_file: Path | None = None) -> dict:
@@ -306,7 +337,7 @@ def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, recti
 
 
 # -- stage 3: inference (no truth/: held-out metrics are evaluate_depth's, flows/nodes/evaluate.py)
-@stage("monodepth", version="2", config_fields=KEYED_FIELDS, config_unkeyed=GUARD_FIELDS)
+@stage("monodepth", version="3", config_fields=KEYED_FIELDS, config_unkeyed=GUARD_FIELDS)
 def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify: Manifest, pseudo_gt: Manifest,
                     train: Manifest) -> dict:
     import time
@@ -331,13 +362,15 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
     (out / "depth").mkdir()
     (out / "mask").mkdir()
     rows = []
-    n_anchored = 0
+    kinds: dict[str, int] = {}
     t_pred, n_pred = 0.0, 0
     with Progress(len(frames), "monodepth") as prog:
         for fr in frames.itertuples(index=False):
             prog.update(1)
             row = {"stamp_s": fr.stamp_s, "name": fr.name, "ok": False, "reason": "", "depth": "", "mask": "",
-                   "source": source, "raw_scale": float("nan"), "anchor_scale": float("nan")}
+                   "source": source, "raw_scale": float("nan"), "anchor_scale": float("nan"), "anchor": "none",
+                   "anchor_coef": list(anch.IDENTITY), "anchor_points": 0, "anchor_sigma_rel": float("nan"),
+                   "anchor_why": ""}
             if not bool(fr.ok):
                 rows.append({**row, "reason": f"rectify: {fr.reason}"})
                 continue
@@ -350,18 +383,25 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
                                       mdl.preprocess(rgb, mdl.input_size(w, h, cfg.input_width))[None], (h, w))[0]
                 t_pred += time.perf_counter() - t0
                 n_pred += 1
-            anchor = geo.dvl_footprint(K, w, h, survey.extrinsic("camera"), survey.extrinsic("dvl"), alt)
+            foot = geo.dvl_footprint(K, w, h, survey.extrinsic("camera"), survey.extrinsic("dvl"), alt)
             if model is not None:
-                depth = out_raw
                 row["raw_scale"] = 1.0
-                if anchor is not None:
-                    s = geo.anchor_scale(out_raw, anchor[0], anchor[1], cfg.dvl_anchor_radius_frac * w)
-                    if np.isfinite(s):
-                        row["anchor_scale"] = float(s)
-                        if cfg.dvl_anchor:
-                            depth = (out_raw * s).astype(np.float32)
-                            row["raw_scale"] = float(s)
-                            n_anchored += 1
+                s_dvl = float("nan")
+                if foot is not None:
+                    s_dvl = geo.anchor_scale(out_raw, foot[0], foot[1], cfg.dvl_anchor_radius_frac * w)
+                    if np.isfinite(s_dvl):
+                        row["anchor_scale"] = float(s_dvl)
+                a = _reference_anchor(cfg, pseudo_gt, pg, fr.name, out_raw, K)
+                if a.kind == "none" and cfg.dvl_anchor and np.isfinite(s_dvl):
+                    a = anch.Anchor("dvl", (1.0 / s_dvl, 0.0, 0.0, 0.0), 1, float("nan"), a.why)
+                depth = anch.apply(out_raw, a.coef, K) if a.kind != "none" else out_raw
+                if a.kind in ("scale", "dvl"):
+                    row["raw_scale"] = 1.0 / a.coef[0]
+                elif a.kind == "plane":
+                    row["raw_scale"] = float("nan")    # not one scale: anchor_coef undoes it
+                row.update(anchor=a.kind, anchor_coef=list(a.coef), anchor_points=a.points,
+                           anchor_sigma_rel=a.sigma_rel, anchor_why=a.why)
+                kinds[a.kind] = kinds.get(a.kind, 0) + 1
             elif rel is not None:
                 # fallback: metric depth = s / disparity with s such that the median matches the DVL plane
                 disp = np.maximum(out_raw, 1e-6)
@@ -382,9 +422,18 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
     figures: dict = {"frames": int(len(df)), "frames_ok": int(df["ok"].sum()) if len(df) else 0,
                      "depth_source": source,
                      "model_source": source if model is not None else "none",
-                     "dvl_anchor": bool(cfg.dvl_anchor and model is not None), "dvl_anchored_frames": n_anchored}
-    if figures["dvl_anchor"]:
-        figures["depth_source"] += f" + per-frame scale anchored to the DVL range ({n_anchored} frames)"
+                     "dvl_anchor": bool(cfg.dvl_anchor and model is not None), "dvl_anchored_frames": kinds.get("dvl", 0),
+                     "reference_anchor": cfg.reference_anchor if model is not None else "off",
+                     "reference_plane_frames": kinds.get("plane", 0), "reference_scale_frames": kinds.get("scale", 0),
+                     "unanchored_frames": kinds.get("none", 0)}
+    if model is not None:
+        parts = [f"{what} ({kinds[k]} frames)" for k, what in
+                 (("plane", "scale and plane fitted to the reference points"), ("scale", "scale from the reference points"),
+                  ("dvl", "scale anchored to the DVL range")) if kinds.get(k)]
+        if parts:
+            figures["depth_source"] += " + per frame: " + ", ".join(parts)
+        sig = df.loc[df["anchor"] == "plane", "anchor_sigma_rel"] if len(df) else pd.Series(dtype=float)
+        figures["reference_anchor_sigma_rel_median"] = round(float(sig.median()), 5) if len(sig) else None
     figures["pseudo_gt_coverage"] = pseudo_gt.figures.get("coverage_mean")
     logger.info("monodepth: %d depth maps (%s)", figures["frames_ok"], source)
     # wall times: recorded beside the figures, never in the digest (flows/stage.py)
