@@ -140,6 +140,7 @@ monodepth:                # Metric depth: pseudo ground truth from the reference
   lr_head_factor: 10.0        # decoder/head lr = this × lr_encoder (DA-V2 metric recipe)
   lr_random_init: 0.0001      # AdamW lr of every parameter of a random-init model (no pretrained features to keep); 1e-3 kills the head's ReLUs within an epoch and the model collapses to a constant map
   weight_decay: 0.01          # AdamW weight decay (DA-V2)
+  train_loss: "anchored"      # anchored: SiLog after anchoring each prediction to its pseudo-GT by a scale and a plane in inverse depth, in closed form, as inference anchors it to the reference points (MiDaS' scale-and-shift-invariant loss with the shift a plane; stages/monodepth/train.py), so the network learns the relief the anchor keeps; silog: SiLog of the raw prediction (DA-V2). Held-out AbsRel of the written maps, silog / anchored: demo 0.0093 / 0.0081, demo-hard 0.0124 / 0.0110 (measured)
   silog_lambda: 0.5           # SiLog variance weight λ (Eigen et al. 2014; DA-V2 uses 0.5)
   val_fraction: 0.2           # fraction of frames held out for validation / evaluation
   split_block_frames: 8       # frames are split in blocks of this many consecutive frames (neighbours overlap)

@@ -5,13 +5,11 @@ run:
 
 monodepth:
   # Fine-tuning runs to max_epochs (the lr decays to 0 over them) or an early stop, never to a
-  # clock (train_budget_s is a guard that fails). 40 epochs: the old 300 s hard stop ended the
-  # demo's training after about 35 of 100 epochs on 2 cores; one epoch took 2.5 to 38 s here
-  # (shared machine), so 40 epochs stay within the 3600 s guard even at 90 s per epoch.
-  max_epochs: 40
+  # clock (train_budget_s is a guard that fails). 8 epochs: with the anchored training loss the
+  # demo's best validation epoch was the 6th of 8, of 15 and of 40, and the held-out AbsRel of
+  # the written maps 0.0081 / 0.0082 / 0.0081 (gain over the DVL plane 61 %), in 38 / 67 / 180 s.
+  max_epochs: 8
 
-# The ReefMapGS loop, kept small for a demo of a few minutes on 2 cores (the defaults in
-# configs/default.yaml are the full recipe).
 splat:
   map:
     iterations_per_frame: 5

@@ -141,3 +141,31 @@ def test_the_monodepth_stage_anchors_to_the_reference_and_keeps_the_raw_output_r
     ev_off = evaluation_depth(ctx, ing, rect, off)["evaluate_depth"].figures
     assert ev_on["absrel_model_raw"] == pytest.approx(ev_off["absrel_model_raw"], abs=2e-4)
     assert ev_on["absrel_model_dvl_anchor"] == pytest.approx(ev_off["absrel_model"], abs=2e-4)
+
+
+def test_the_anchored_training_loss_ignores_scale_and_plane_but_not_relief():
+    """train_loss(anchored): a prediction off by a scale and a plane in inverse depth costs next
+    to nothing (the anchor removes both, as at inference: the scale from the geometric-mean ratio,
+    so not exactly when both are off), a wrong relief still costs, and the loss is differentiable
+    through the closed-form fit."""
+    import torch
+
+    from stages.monodepth.train import silog_loss, train_loss
+
+    H2, W2 = 30, 40
+    v, u = torch.meshgrid(torch.linspace(-0.5, 0.5, H2, dtype=torch.float64),
+                          torch.linspace(-0.5, 0.5, W2, dtype=torch.float64), indexing="ij")
+    relief = 0.05 * torch.sin(u * 20) * torch.cos(v * 15)
+    target = (1.8 + relief)[None].repeat(2, 1, 1)
+    mask = torch.ones_like(target, dtype=torch.bool)
+    mask[1, :5] = False
+    off = 1.0 / (0.7 / target + 0.02 + 0.05 * u - 0.03 * v)      # scale + plane in inverse depth
+    raw = float(silog_loss(off, target, mask, 0.5))
+    assert raw > 0.01 and float(train_loss(off, target, mask, 0.5, anchored=True)) < 0.1 * raw
+    scaled = 1.3 * target                                         # a scale alone: removed exactly
+    assert float(train_loss(scaled, target, mask, 0.5, anchored=True)) < 1e-5
+    flat = torch.full_like(target, 1.8).requires_grad_()          # no relief at all
+    loss = train_loss(flat, target, mask, 0.5, anchored=True)
+    assert float(loss) > 0.005
+    loss.backward()
+    assert torch.isfinite(flat.grad).all() and float(flat.grad.abs().max()) > 0

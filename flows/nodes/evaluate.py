@@ -79,18 +79,20 @@ def _truth_depth(survey: IngestedSurvey, name: str, K_crop: np.ndarray, w: int, 
     return geo.resample_depth(np.load(p).astype(np.float32), survey.meta.camera.K(), K_crop, w, h)
 
 
-DEPTH_METHODS = ("plane", "pseudo_gt", "model", "model_raw", "model_dvl_anchor")
+DEPTH_METHODS = ("plane", "reference_plane", "pseudo_gt", "model", "model_raw", "model_dvl_anchor")
 
 
 @stage("evaluate_depth", version="1")
 def evaluate_depth(out: Path, cfg, ingest: Manifest, rectify: Manifest, pseudo_gt: Manifest, train: Manifest,
                    monodepth: Manifest) -> dict:
     """Held-out AbsRel / δ1 (Eigen et al. 2014) of the written depth maps, the raw and the
-    DVL-anchored model output, the pseudo-GT and the DVL plane baseline against truth/depth.
+    DVL-anchored model output, the pseudo-GT and the DVL plane baseline against truth/depth, and
+    the DVL plane anchored to the reference points as the written maps are, with no network
+    (``reference_plane``: what the network adds is ``absrel_gain_vs_reference_plane``).
 
     Frames: the validation split when monodepth.train fine-tuned, else every frame (none of
     this survey was trained on). The ingest manifest keys truth/ (its ``digests.truth``)."""
-    from flows.nodes.monodepth import _plane
+    from flows.nodes.monodepth import _plane, reference_anchor
     from stages.monodepth import anchor
     from stages.monodepth import geometry as geo
     from stages.monodepth.metrics import depth_metrics, pooled
@@ -104,6 +106,8 @@ def evaluate_depth(out: Path, cfg, ingest: Manifest, rectify: Manifest, pseudo_g
     pg = formats.read_table(pseudo_gt.path("frames.parquet")).set_index("name")
     art = formats.read_table(rectify.path("frames.parquet")).set_index("name")["artifact"]
     has_model = monodepth.figures.get("model_source", "none") != "none"
+    params = monodepth.figures.get("anchor_params")
+    params = params if has_model and params and params.get("kind") != "off" else None
     ev: dict[str, list] = {k: [] for k in DEPTH_METHODS}
     point_err: list[np.ndarray] = []
     for r in md.itertuples(index=False):
@@ -118,7 +122,14 @@ def evaluate_depth(out: Path, cfg, ingest: Manifest, rectify: Manifest, pseudo_g
         mask = formats.read_png(monodepth.path(r.mask)) > 0
         mask = mask[..., 0] if mask.ndim == 3 else mask
         alt = float(pg.loc[r.name, "dvl_altitude_m"]) if r.name in pg.index else float("nan")
-        ev["plane"].append(depth_metrics(_plane(survey, K, w, h, alt), truth))
+        plane = _plane(survey, K, w, h, alt)
+        ev["plane"].append(depth_metrics(plane, truth))
+        if params is not None and (plane > 0).any():
+            # the network's contribution: the DVL plane anchored to the frame's reference points
+            # exactly as the written map is, with no network at all
+            a = reference_anchor(params, pseudo_gt, pg, r.name, plane, K)
+            if a.kind != "none":
+                ev["reference_plane"].append(depth_metrics(anchor.apply(plane, a.coef, K), truth, mask))
         ev["model"].append(depth_metrics(depth, truth, mask))
         if has_model:
             # written = the raw output with the frame's anchor applied (stages.monodepth.anchor)
@@ -144,6 +155,9 @@ def evaluate_depth(out: Path, cfg, ingest: Manifest, rectify: Manifest, pseudo_g
         figures["absrel_gain_vs_plane"] = round(1.0 - figures["absrel_model"] / figures["absrel_plane"], 4)
         if figures["absrel_model_raw"] is not None:
             figures["absrel_gain_raw_vs_plane"] = round(1.0 - figures["absrel_model_raw"] / figures["absrel_plane"], 4)
+    if figures["absrel_model"] is not None and figures["absrel_reference_plane"]:
+        # what the network adds to its anchor: > 0 when the written maps beat the anchored plane
+        figures["absrel_gain_vs_reference_plane"] = round(1.0 - figures["absrel_model"] / figures["absrel_reference_plane"], 4)
     if point_err:
         figures["point_error_median_m"] = round(float(np.median(np.concatenate(point_err))), 4)
     if not ev["model"]:

@@ -71,11 +71,22 @@ def _dvl_altitude(ing: IngestArtifact, stamps_s: np.ndarray, min_alt: float) -> 
                                 dvl["valid"].to_numpy(bool), min_alt)
 
 
-def _reference_anchor(cfg: MonodepthSection, pseudo_gt: Manifest, pg: pd.DataFrame, name: str, raw: np.ndarray,
-                      K: np.ndarray) -> anch.Anchor:
-    """The frame's anchor to the reference points pseudo-GT stored for it (kind "none" when it has
-    none, too few, or the anchor is off: the caller then takes the DVL's)."""
-    if cfg.reference_anchor == "off":
+def anchor_params(cfg: MonodepthSection) -> dict:
+    """The settings of the reference anchor, as recorded in the monodepth figures (evaluate_depth
+    anchors its baseline plane with the same ones)."""
+    return {"kind": cfg.reference_anchor, "min_depth_m": cfg.min_depth_m, "max_depth_m": float(cfg.max_depth_m),
+            "min_sparse_points": cfg.min_sparse_points, "outlier_rel": cfg.outlier_rel,
+            "min_points": cfg.reference_anchor_min_points, "min_scale_points": cfg.reference_anchor_min_scale_points,
+            "min_spread": cfg.reference_anchor_min_spread, "max_ratio": cfg.reference_anchor_max_ratio,
+            "huber_k": cfg.align_huber_k}
+
+
+def reference_anchor(params: dict, pseudo_gt: Manifest, pg: pd.DataFrame, name: str, depth: np.ndarray,
+                     K: np.ndarray) -> anch.Anchor:
+    """The anchor of ``depth`` to the reference points pseudo-GT stored for frame ``name``
+    (``params``: :func:`anchor_params`); kind "none" when it has none, too few, or the anchor is
+    off (the caller then takes the DVL's)."""
+    if params["kind"] == "off":
         return anch.Anchor("none", anch.IDENTITY, 0, float("nan"), "reference_anchor off")
     if name not in pg.index or not bool(pg.loc[name, "ok"]) or not pg.loc[name, "file"]:
         why = str(pg.loc[name, "reason"]) if name in pg.index else "no pseudo-GT row"
@@ -83,15 +94,14 @@ def _reference_anchor(cfg: MonodepthSection, pseudo_gt: Manifest, pg: pd.DataFra
     z = np.load(pseudo_gt.path(pg.loc[name, "file"]))
     uv, zs = z["uv"].astype(np.float64), z["z_m"].astype(np.float64)
     # the same filters as the pseudo-GT's (stages.monodepth.pseudo_gt.frame_pseudo_gt)
-    keep = (zs > cfg.min_depth_m) & (zs < cfg.max_depth_m)
+    keep = (zs > params["min_depth_m"]) & (zs < params["max_depth_m"])
     uv, zs = uv[keep], zs[keep]
-    if len(zs) >= cfg.min_sparse_points:
-        k = reject_sparse_outliers(uv, zs, cfg.outlier_rel)
+    if len(zs) >= params["min_sparse_points"]:
+        k = reject_sparse_outliers(uv, zs, params["outlier_rel"])
         uv, zs = uv[k], zs[k]
-    return anch.fit(raw, K, uv, zs, kind=cfg.reference_anchor, min_points=cfg.reference_anchor_min_points,
-                    min_scale_points=cfg.reference_anchor_min_scale_points,
-                    min_spread=cfg.reference_anchor_min_spread, max_ratio=cfg.reference_anchor_max_ratio,
-                    huber_k=cfg.align_huber_k)
+    return anch.fit(depth, K, uv, zs, kind=params["kind"], min_points=params["min_points"],
+                    min_scale_points=params["min_scale_points"], min_spread=params["min_spread"],
+                    max_ratio=params["max_ratio"], huber_k=params["huber_k"])
 
 
 def _plane(survey: IngestedSurvey, K: np.ndarray, w: int, h: int, alt_m: float) -> np.ndarray:
@@ -314,7 +324,8 @@ def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, recti
                        max_epochs=cfg.max_epochs, patience=cfg.patience_epochs, batch_size=cfg.batch_size,
                        lr_encoder=cfg.lr_encoder, lr_head_factor=cfg.lr_head_factor,
                        lr_random_init=cfg.lr_random_init, weight_decay=cfg.weight_decay,
-                       silog_lambda=cfg.silog_lambda, flip=cfg.flip_augment, seed=cfg.seed, progress=prog)
+                       silog_lambda=cfg.silog_lambda, flip=cfg.flip_augment, seed=cfg.seed, progress=prog,
+                       anchored=cfg.train_loss == "anchored")
     mdl.save(res.model, out / "model")
     formats.write_json(out / "split.json", {
         "train": rows["name"][~val_rows].tolist(), "val": good["name"][val].tolist(), "trained": True,
@@ -326,7 +337,7 @@ def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, recti
         "trained": True, "model_source": source, "train_frames": int((~val_rows).sum()),
         "val_frames": int(val.sum()), "epochs": res.epochs, "steps": res.steps, "stopped": res.stopped,
         "best_val_silog": round(res.best_val_silog, 5),
-        "best_epoch": res.best_epoch, "input_hw": [int(X.shape[2]), int(X.shape[3])],
+        "best_epoch": res.best_epoch, "train_loss": cfg.train_loss, "input_hw": [int(X.shape[2]), int(X.shape[3])],
         "lr_schedule": ("DA-V2: encoder %g, decoder %g, poly 0.9" % (cfg.lr_encoder, cfg.lr_encoder * cfg.lr_head_factor)
                         if pretrained else ("frozen pretrained encoder; decoder %g, poly 0.9" % cfg.lr_random_init
                                             if encoder_file is not None else
@@ -363,6 +374,7 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
     (out / "mask").mkdir()
     rows = []
     kinds: dict[str, int] = {}
+    params = anchor_params(cfg)
     t_pred, n_pred = 0.0, 0
     with Progress(len(frames), "monodepth") as prog:
         for fr in frames.itertuples(index=False):
@@ -391,7 +403,7 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
                     s_dvl = geo.anchor_scale(out_raw, foot[0], foot[1], cfg.dvl_anchor_radius_frac * w)
                     if np.isfinite(s_dvl):
                         row["anchor_scale"] = float(s_dvl)
-                a = _reference_anchor(cfg, pseudo_gt, pg, fr.name, out_raw, K)
+                a = reference_anchor(params, pseudo_gt, pg, fr.name, out_raw, K)
                 if a.kind == "none" and cfg.dvl_anchor and np.isfinite(s_dvl):
                     a = anch.Anchor("dvl", (1.0 / s_dvl, 0.0, 0.0, 0.0), 1, float("nan"), a.why)
                 depth = anch.apply(out_raw, a.coef, K) if a.kind != "none" else out_raw
@@ -424,6 +436,7 @@ def monodepth_infer(out: Path, cfg: MonodepthSection, ingest: Manifest, rectify:
                      "model_source": source if model is not None else "none",
                      "dvl_anchor": bool(cfg.dvl_anchor and model is not None), "dvl_anchored_frames": kinds.get("dvl", 0),
                      "reference_anchor": cfg.reference_anchor if model is not None else "off",
+                     "anchor_params": params,
                      "reference_plane_frames": kinds.get("plane", 0), "reference_scale_frames": kinds.get("scale", 0),
                      "unanchored_frames": kinds.get("none", 0)}
     if model is not None:

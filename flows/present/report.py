@@ -538,6 +538,8 @@ def _depth(ctx: ReportContext) -> Section:
     if ed is not None:
         rows.append(("AbsRel / δ1 (evaluate_depth)", f"{_fmt(ed.figures.get('absrel'))} / "
                                                      f"{_fmt(ed.figures.get('delta1'))}"))
+        rows.append(("AbsRel of the baselines: DVL plane / the plane anchored to the reference points (no network)",
+                     f"{_fmt(ed.figures.get('absrel_plane'))} / {_fmt(ed.figures.get('absrel_reference_plane'))}"))
     return Section(sid, title, _img("img/depth.png", "depth maps") + _kv_table(rows))
 
 

@@ -43,6 +43,7 @@ class MonodepthSection(Section):
     lr_head_factor: float = Field(10.0, gt=0)  # decoder/head lr = this × lr_encoder (DA-V2 metric recipe)
     lr_random_init: float = Field(1e-4, gt=0)  # AdamW lr of every parameter of a random-init model (no pretrained features to keep); 1e-3 kills the head's ReLUs within an epoch and the model collapses to a constant map
     weight_decay: float = Field(0.01, ge=0)  # AdamW weight decay (DA-V2)
+    train_loss: Literal["silog", "anchored"] = "anchored"  # anchored: SiLog after anchoring each prediction to its pseudo-GT by a scale and a plane in inverse depth, in closed form, as inference anchors it to the reference points (MiDaS' scale-and-shift-invariant loss with the shift a plane; stages/monodepth/train.py), so the network learns the relief the anchor keeps; silog: SiLog of the raw prediction (DA-V2). Held-out AbsRel of the written maps, silog / anchored: demo 0.0093 / 0.0081, demo-hard 0.0124 / 0.0110 (measured)
     silog_lambda: float = Field(0.5, ge=0, le=1)  # SiLog variance weight λ (Eigen et al. 2014; DA-V2 uses 0.5)
     val_fraction: float = Field(0.2, gt=0, lt=1)  # fraction of frames held out for validation / evaluation
     split_block_frames: int = Field(8, ge=1)  # frames are split in blocks of this many consecutive frames (neighbours overlap)

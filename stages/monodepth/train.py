@@ -69,6 +69,42 @@ def silog_loss(pred, target, mask, lam: float = 0.5, eps: float = 1e-6):
     return torch.sqrt(torch.clamp((g ** 2).mean() - lam * g.mean() ** 2, min=1e-12))
 
 
+def anchor_like_inference(pred, target, mask, eps: float = 1e-6):
+    """[B, H, W] the prediction anchored to the target as inference anchors it to the reference
+    points (stages/monodepth/anchor.py): per image, a = 1/s with s the geometric-mean ratio
+    target / pred over the mask, then a plane in inverse depth fitted by least squares,
+    1/p' = a/p + b + c u + e v. The plane is linear in the pixel coordinates u, v (here
+    normalised to [-0.5, 0.5]: any affine basis of the pixel grid spans it, so flips change
+    nothing), as in normalised image coordinates. The fit is in closed form and differentiable,
+    as the scale-and-shift-invariant loss of MiDaS (Ranftl et al. 2020, eq. 4-5) with the shift a
+    plane: the loss then measures the relief the network adds, not the plane the anchor replaces.
+    An image with fewer than 16 valid pixels keeps its prediction."""
+    import torch
+
+    B, H, W = pred.shape
+    v, u = torch.meshgrid(torch.linspace(-0.5, 0.5, H, dtype=pred.dtype),
+                          torch.linspace(-0.5, 0.5, W, dtype=pred.dtype), indexing="ij")
+    out = []
+    for i in range(B):
+        m = mask[i]
+        if int(m.sum()) < 16:
+            out.append(pred[i])
+            continue
+        p, t = pred[i].clamp_min(eps), target[i].clamp_min(eps)
+        a = torch.exp(-(torch.log(t[m]) - torch.log(p[m])).mean())
+        A = torch.stack([torch.ones_like(u[m]), u[m], v[m]], -1)            # [n, 3]
+        r = 1.0 / t[m] - a / p[m]
+        coef = torch.linalg.solve(A.T @ A + 1e-9 * torch.eye(3, dtype=A.dtype), A.T @ r)
+        inv = a / p + coef[0] + coef[1] * u + coef[2] * v
+        out.append(1.0 / inv.clamp_min(eps))
+    return torch.stack(out)
+
+
+def train_loss(pred, target, mask, lam: float, anchored: bool):
+    """SiLog of the prediction, anchored first (:func:`anchor_like_inference`) when ``anchored``."""
+    return silog_loss(anchor_like_inference(pred, target, mask) if anchored else pred, target, mask, lam)
+
+
 def split_frames(n: int, val_fraction: float, block: int) -> np.ndarray:
     """[n] bool, True = validation. Consecutive frames overlap, so frames are split in blocks of
     ``block``; every k-th block (k = round(1 / val_fraction)) is held out, starting with block k//2."""
@@ -128,11 +164,14 @@ def encode_variants(model, X, flip: bool, chunk: int = 8) -> dict:
 def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, val: np.ndarray, *,
              pretrained: bool, budget_s: float, max_epochs: int, patience: int, batch_size: int,
              lr_encoder: float, lr_head_factor: float, lr_random_init: float, weight_decay: float,
-             silog_lambda: float, flip: bool, seed: int, progress: ProgressLike | None = None) -> TrainResult:
+             silog_lambda: float, flip: bool, seed: int, progress: ProgressLike | None = None,
+             anchored: bool = False) -> TrainResult:
     """images: [N, 3, H, W] float32 preprocessed; depth_m: [N, H, W] m; mask: [N, H, W] bool;
     val: [N] bool (held-out frames). Returns the model with the best validation SiLog.
 
-    ``budget_s`` [s]: raise TrainingBudgetExceeded when the loop runs longer (checked every step)."""
+    ``budget_s`` [s]: raise TrainingBudgetExceeded when the loop runs longer (checked every step).
+    ``anchored``: the training and validation losses take the prediction anchored to the target
+    first (:func:`anchor_like_inference`), as inference writes it."""
     import torch
 
     torch.manual_seed(seed)
@@ -168,7 +207,7 @@ def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, v
             for i in range(0, len(idx), 8):
                 j = idx[i:i + 8]
                 pred = forward(j)
-                losses.append(float(silog_loss(pred, D[j], M[j], silog_lambda)))
+                losses.append(float(train_loss(pred, D[j], M[j], silog_lambda, anchored)))
                 w.append(len(j))
         return float(np.average(losses, weights=w)) if losses else float("nan")
 
@@ -207,7 +246,7 @@ def finetune(model, images: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, v
             frac = min(1.0, it / total_iters)
             for g in opt.param_groups:
                 g["lr"] = g["lr0"] * (1.0 - frac) ** 0.9      # DA-V2 poly decay
-            loss = silog_loss(forward(j, fh, fv), d, m, silog_lambda)
+            loss = train_loss(forward(j, fh, fv), d, m, silog_lambda, anchored)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
