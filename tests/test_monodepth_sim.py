@@ -46,14 +46,16 @@ def test_demo_finetuned_model_beats_the_dvl_plane(demo):
     from flows.nodes.evaluate import evaluation_depth
     from flows.nodes.monodepth import monodepth_stages
 
-    m = monodepth(ctx, MonodepthSection(max_epochs=40), ing, rect)  # configs/demo.yaml: 40 epochs; the budget is a guard
-    stages = monodepth_stages(ctx, MonodepthSection(max_epochs=40), ing, rect)  # configs/demo.yaml: 40 epochs; the budget is a guard   # cached
+    cfg = MonodepthSection(max_epochs=8)                     # configs/demo.yaml: 8 epochs; the budget is a guard
+    m = monodepth(ctx, cfg, ing, rect)
+    stages = monodepth_stages(ctx, cfg, ing, rect)            # cached
     f = {**m.figures, **evaluation_depth(ctx, ing, rect, stages)["evaluate_depth"].figures}
     print("monodepth figures:", json.dumps(f, indent=1))
     assert f["eval_frames"] >= 10
     assert f["absrel_pseudo_gt"] < f["absrel_plane"]
-    assert f["absrel_gain_vs_plane"] >= 0.30, f        # the written maps (fine-tuned model, DVL-anchored scale)
-    assert f["absrel_model_raw"] < f["absrel_plane"], f  # the raw model alone beats the plane too
+    assert f["absrel_gain_vs_plane"] >= 0.30, f        # the written maps (anchored to the reference points)
+    # the network adds to its anchor: the written maps beat the DVL plane anchored the same way
+    assert f["absrel_gain_vs_reference_plane"] > 0.10, f
     assert np.isfinite(f["point_error_median_m"])
 
 
