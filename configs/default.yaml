@@ -211,6 +211,7 @@ splat:                    # Incremental 3DGS with pose refinement and 3DGS pose 
     lr_colors: 0.0025           # 3DGS feature_lr on the SH DC coefficients
     lambda_ssim: 0.2            # λ1 of paper Eq. 3 (3DGS lambda_dssim = 0.2)
     lambda_depth_tv: 0.1        # λ2 of paper Eq. 3, edge-aware depth smoothness (Godard et al. 2017: 0.1)
+    lambda_depth: 0.0           # weight of a depth term not in paper Eq. 3: the mean relative L1 of the rendered (alpha-normalised) depth against the frame's metric depth map on opaque pixels (MonoGS' RGB-D mapping loss; stages/splat/losses.py); 0 = the paper's loss. Demo, 0 / 1 / 5: DEM RMSE 4.45 / 4.14 / 4.23 cm, held-out PSNR 28.67 / 28.52 / 28.53 dB, loop ATE 2.28 / 2.21 / 2.16 cm (measured)
   densify:                  # 3DGS adaptive density control during mapping: clone, split, prune, opacity reset.
     every: 100                  # clone / split / prune every k mapping steps (3DGS densification_interval)
     grad: 0.0002                # NDC gradient threshold (3DGS densify_grad_threshold)

@@ -489,6 +489,21 @@ def test_losses():
     assert float(depth_tv(ramp, torch.ones(20, 30), a)) > 0
     m = map_loss(a, flat, torch.ones(20, 30), a, 0.2, 0.1)
     assert float(m.total) == pytest.approx(0.0, abs=1e-6) and m.ssim == pytest.approx(1.0)
+    # the optional depth term: relative L1 of the alpha-normalised render on opaque pixels with depth
+    from stages.splat.losses import depth_l1
+
+    alpha = torch.full((20, 30), 0.8)
+    target = torch.full((20, 30), 2.0)
+    target[:, :10] = 0.0                                     # no depth there: not counted
+    rendered = alpha * 2.2                                   # 10 % too far where opaque
+    assert float(depth_l1(rendered, alpha, target)) == pytest.approx(0.1, rel=1e-5)
+    alpha_thin = alpha.clone()
+    alpha_thin[:, 10:] = 0.3                                 # transparent everywhere with depth: nothing
+    assert float(depth_l1(rendered, alpha_thin, target)) == 0.0
+    off = map_loss(a, flat, torch.ones(20, 30), a, 0.2, 0.1, target_depth=target, lambda_depth=0.0)
+    on = map_loss(a, rendered, alpha, a, 0.2, 0.0, target_depth=target, lambda_depth=2.0)
+    assert off.depth == 0.0 and on.depth == pytest.approx(0.1, rel=1e-5)
+    assert float(on.total) == pytest.approx(0.2, rel=1e-4)
 
 
 def test_mapping_lowers_the_loss_and_densify_keeps_rows_consistent(scene):

@@ -86,6 +86,7 @@ class MapSection(Section):
     lr_colors: float = Field(2.5e-3, gt=0)        # 3DGS feature_lr on the SH DC coefficients
     lambda_ssim: float = Field(0.2, ge=0, le=1)   # λ1 of paper Eq. 3 (3DGS lambda_dssim = 0.2)
     lambda_depth_tv: float = Field(0.1, ge=0)     # λ2 of paper Eq. 3, edge-aware depth smoothness (Godard et al. 2017: 0.1)
+    lambda_depth: float = Field(0.0, ge=0)        # weight of a depth term not in paper Eq. 3: the mean relative L1 of the rendered (alpha-normalised) depth against the frame's metric depth map on opaque pixels (MonoGS' RGB-D mapping loss; stages/splat/losses.py); 0 = the paper's loss. Demo, 0 / 1 / 5: DEM RMSE 4.45 / 4.14 / 4.23 cm, held-out PSNR 28.67 / 28.52 / 28.53 dB, loop ATE 2.28 / 2.21 / 2.16 cm (measured)
 
 
 class DensifySection(Section):

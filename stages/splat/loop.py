@@ -30,7 +30,8 @@ logger = logging.getLogger(__name__)
 
 
 def map_params(sp: SplatSection, extent: float, backend: str) -> MapParams:
-    return MapParams(lambda_ssim=sp.map.lambda_ssim, lambda_depth_tv=sp.map.lambda_depth_tv, densify_every=sp.densify.every,
+    return MapParams(lambda_ssim=sp.map.lambda_ssim, lambda_depth_tv=sp.map.lambda_depth_tv,
+                     lambda_depth=sp.map.lambda_depth, densify_every=sp.densify.every,
                      densify_grad=sp.densify.grad, percent_dense=sp.densify.percent_dense, prune_opacity=sp.densify.prune_opacity,
                      prune_screen_frac=sp.densify.prune_screen_frac, opacity_reset_every=sp.densify.opacity_reset_every,
                      opacity_reset_min_visits=sp.densify.opacity_reset_min_visits, new_ring_share=sp.map.new_ring_share,

@@ -1,12 +1,18 @@
 """Losses of the map and of tracking (paper Eq. 3).
 
-L_map = (1 − λ1) · L1 + λ1 · (1 − SSIM) + λ2 · L_depth-TV
+L_map = (1 − λ1) · L1 + λ1 · (1 − SSIM) + λ2 · L_depth-TV [+ λ_d · L_depth]
 
 - L1 and SSIM as 3DGS (Kerbl et al. 2023, ``train.py``: λ1 = 0.2, an 11-px Gaussian
   window, σ 1.5 — pytorch-msssim's ``ssim`` with its defaults);
 - L_depth-TV: the edge-aware smoothness of Godard et al. 2017 ("Unsupervised monocular
   depth estimation with left-right consistency", Eq. 3) on the rendered mean-normalised
   inverse depth: |∂x d*| e^{−|∂x I|} + |∂y d*| e^{−|∂y I|}.
+- L_depth (not in the paper's Eq. 3; ``splat.map.lambda_depth``, 0 = off): the depth term of
+  MonoGS' RGB-D mapping (Matsuki et al. 2024, "Gaussian Splatting SLAM", Sec. 3.3: the L1 of
+  the rendered against the measured depth), here on the rendered depth normalised by its
+  alpha and relative to the frame's metric depth map, |D̂/α − D| / D, over the pixels where
+  the frame has depth and the render is opaque (alpha > 0.5), so it pulls the surfaces onto
+  the depth maps without pushing opacity.
 
 The photometric L1 takes an optional per-pixel weight [H, W] (the uncertainty issue's β
 plugs in there without touching the loop): L1 = Σ w |Î − I| / Σ w over the pixels.
@@ -55,21 +61,40 @@ def depth_tv(depth: torch.Tensor, alpha: torch.Tensor, image: torch.Tensor, min_
     return ((gx * torch.exp(-ix) * mx).sum() + (gy * torch.exp(-iy) * my).sum()) / (mx.sum() + my.sum()).clamp_min(1)
 
 
+def depth_l1(depth: torch.Tensor, alpha: torch.Tensor, target_depth: torch.Tensor, min_alpha: float = 0.5
+             ) -> torch.Tensor:
+    """mean |D̂/α − D| / D over pixels with D > 0 and alpha > ``min_alpha`` (module docstring).
+    depth [H, W] expected depth (not divided by alpha), alpha [H, W], target_depth [H, W] m (0 = none)."""
+    z = depth / alpha.clamp_min(1e-6)
+    ok = (alpha > min_alpha) & (target_depth > 0)
+    if int(ok.sum()) == 0:
+        return depth.sum() * 0.0
+    return ((z[ok] - target_depth[ok]).abs() / target_depth[ok]).mean()
+
+
 class MapLoss(NamedTuple):
     total: torch.Tensor
     l1: float
     ssim: float
     depth_tv: float
+    depth: float = 0.0
 
 
 def map_loss(color: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, target: torch.Tensor,
-             lambda_ssim: float, lambda_depth_tv: float, weight: Optional[torch.Tensor] = None) -> MapLoss:
-    """Paper Eq. 3 on one render. ``weight`` [H, W] weights the L1 term only."""
+             lambda_ssim: float, lambda_depth_tv: float, weight: Optional[torch.Tensor] = None,
+             target_depth: Optional[torch.Tensor] = None, lambda_depth: float = 0.0) -> MapLoss:
+    """Paper Eq. 3 on one render (+ λ_d L_depth when ``lambda_depth`` > 0 and the frame has a
+    depth map). ``weight`` [H, W] weights the L1 term only."""
     a = l1(color, target, weight)
     s = ssim(color, target) if lambda_ssim > 0 else torch.ones((), dtype=color.dtype)
     tv = depth_tv(depth, alpha, target) if lambda_depth_tv > 0 else torch.zeros((), dtype=color.dtype)
     total = (1 - lambda_ssim) * a + lambda_ssim * (1 - s) + lambda_depth_tv * tv
-    return MapLoss(total, float(a.detach()), float(s.detach()), float(tv.detach()))
+    dl = 0.0
+    if lambda_depth > 0 and target_depth is not None:
+        d = depth_l1(depth, alpha, target_depth)
+        total = total + lambda_depth * d
+        dl = float(d.detach())
+    return MapLoss(total, float(a.detach()), float(s.detach()), float(tv.detach()), dl)
 
 
 def psnr(pred: torch.Tensor, target: torch.Tensor) -> float:

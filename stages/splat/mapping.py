@@ -46,6 +46,7 @@ logger = logging.getLogger(__name__)
 class MapParams:
     lambda_ssim: float = 0.2
     lambda_depth_tv: float = 0.1
+    lambda_depth: float = 0.0     # λ_d of the depth term (stages/splat/losses.py; not in paper Eq. 3)
     densify_every: int = 100
     densify_grad: float = 2e-4
     percent_dense: float = 0.01
@@ -154,7 +155,8 @@ def optimise(gmap: GaussianMap, frames: Sequence[Frame], poses_cam_world: dict[s
             w = weights.get(f.name)
         else:
             w = weights.weight(f)
-        loss = map_loss(out.color, out.depth, out.alpha, f.rgb, p.lambda_ssim, p.lambda_depth_tv, w)
+        loss = map_loss(out.color, out.depth, out.alpha, f.rgb, p.lambda_ssim, p.lambda_depth_tv, w,
+                        torch.from_numpy(f.depth_m) if p.lambda_depth > 0 else None, p.lambda_depth)
         gmap.opt.zero_grad(set_to_none=True)
         loss.total.backward()
         stats.update(out, cam, idx)
