@@ -166,6 +166,6 @@ def test_the_anchored_training_loss_ignores_scale_and_plane_but_not_relief():
     assert float(train_loss(scaled, target, mask, 0.5, anchored=True)) < 1e-5
     flat = torch.full_like(target, 1.8).requires_grad_()          # no relief at all
     loss = train_loss(flat, target, mask, 0.5, anchored=True)
-    assert float(loss) > 0.005
+    assert float(loss.detach()) > 0.005
     loss.backward()
     assert torch.isfinite(flat.grad).all() and float(flat.grad.abs().max()) > 0

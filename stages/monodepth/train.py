@@ -84,20 +84,19 @@ def anchor_like_inference(pred, target, mask, eps: float = 1e-6):
     B, H, W = pred.shape
     v, u = torch.meshgrid(torch.linspace(-0.5, 0.5, H, dtype=pred.dtype),
                           torch.linspace(-0.5, 0.5, W, dtype=pred.dtype), indexing="ij")
-    out = []
-    for i in range(B):
-        m = mask[i]
-        if int(m.sum()) < 16:
-            out.append(pred[i])
-            continue
-        p, t = pred[i].clamp_min(eps), target[i].clamp_min(eps)
-        a = torch.exp(-(torch.log(t[m]) - torch.log(p[m])).mean())
-        A = torch.stack([torch.ones_like(u[m]), u[m], v[m]], -1)            # [n, 3]
-        r = 1.0 / t[m] - a / p[m]
-        coef = torch.linalg.solve(A.T @ A + 1e-9 * torch.eye(3, dtype=A.dtype), A.T @ r)
-        inv = a / p + coef[0] + coef[1] * u + coef[2] * v
-        out.append(1.0 / inv.clamp_min(eps))
-    return torch.stack(out)
+    m = mask.to(pred.dtype)                                                  # [B, H, W]
+    n = m.sum((1, 2))                                                        # [B]
+    p, t = pred.clamp_min(eps), target.clamp_min(eps)
+    a = torch.exp(-(m * (torch.log(t) - torch.log(p))).sum((1, 2)) / n.clamp_min(1.0))   # [B]
+    basis = torch.stack([torch.ones_like(u), u, v], -1)                     # [H, W, 3]
+    r = m * (1.0 / t - a[:, None, None] / p)                                 # [B, H, W], 0 off the mask
+    AtA = torch.einsum("bhw,hwi,hwj->bij", m, basis, basis) + 1e-9 * torch.eye(3, dtype=pred.dtype)
+    Atr = torch.einsum("bhw,hwi->bi", r, basis)
+    coef = torch.linalg.solve(AtA, Atr)                                      # [B, 3]
+    inv = a[:, None, None] / p + torch.einsum("bi,hwi->bhw", coef, basis)
+    out = 1.0 / inv.clamp_min(eps)
+    keep = (n < 16)[:, None, None]                                           # too few pixels: as predicted
+    return torch.where(keep, pred, out)
 
 
 def train_loss(pred, target, mask, lam: float, anchored: bool):
