@@ -61,15 +61,10 @@ def apply(depth_m: np.ndarray, coef, K: np.ndarray) -> np.ndarray:
 
 
 def unapply(depth_m: np.ndarray, coef, K: np.ndarray) -> np.ndarray:
-    """The inverse of :func:`apply`: the depth before the anchor (0 where ``depth_m`` is 0)."""
+    """The inverse of :func:`apply`: the depth before the anchor (0 where ``depth_m`` is 0).
+    1/d = (1/d' − b − c x̄ − e ȳ) / a is itself an anchor, of coefficients (1/a, −b/a, −c/a, −e/a)."""
     a, b, c, e = (float(x) for x in coef)
-    H, W = depth_m.shape
-    xb, yb = normalised(K, np.arange(W)[None, :], np.arange(H)[:, None])
-    d = np.asarray(depth_m, np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = (np.where(d > 0, 1.0 / d, np.nan) - b - c * xb - e * yb) / a
-        out = np.where(np.isfinite(inv) & (inv > 0), 1.0 / inv, 0.0)
-    return out.astype(np.float32)
+    return apply(depth_m, (1.0 / a, -b / a, -c / a, -e / a), K)
 
 
 def sample(depth_m: np.ndarray, uv: np.ndarray) -> np.ndarray:
