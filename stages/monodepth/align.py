@@ -58,22 +58,38 @@ def fit_scale_shift(x: np.ndarray, y: np.ndarray, inlier_rel: float = 0.05, rans
         count = int((np.abs(s * x + t - y) < tol).sum())
         if count > best_count:
             best, best_count = (s, t), count
-    s, t = best
+    (s, t), inl, sigma = huber_irls(np.column_stack([x, np.ones_like(x)]), y, np.array(best, np.float64), huber_k,
+                                    irls_iters, solve=lambda w: fit_scale_shift_lstsq(x, y, w))
+    return ScaleShift(float(s), float(t), inl, float(sigma))
+
+
+def huber_irls(A: np.ndarray, y: np.ndarray, x0: np.ndarray, huber_k: float, iters: int, solve=None
+               ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Robust y ≈ A x from x0 by Huber IRLS (Huber 1964: weights min(1, k / |r / σ|), σ = 1.4826
+    MAD of the residuals), residuals beyond 3σ rejected outright (outliers get no vote).
+    ``solve(w)`` gives the weighted least-squares solution (default: numpy's lstsq on √w-scaled
+    rows). Returns (x, inliers [N] = |r| < 3σ, σ)."""
+    x = np.asarray(x0, np.float64)
     sigma = 1.0
-    for _ in range(irls_iters):
-        r = s * x + t - y
+    for _ in range(iters):
+        r = A @ x - y
         sigma = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-9 * float(np.median(np.abs(y))) + 1e-15)
         a = np.abs(r) / (huber_k * sigma)
         w = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
-        w[np.abs(r) > 3.0 * sigma] = 0.0   # hard-reject beyond 3σ (outliers get no vote)
-        s_new, t_new = fit_scale_shift_lstsq(x, y, w)
-        done = abs(s_new - s) <= 1e-10 * abs(s) + 1e-15 and abs(t_new - t) <= 1e-10 * abs(t) + 1e-15
-        s, t = s_new, t_new
+        w[np.abs(r) > 3.0 * sigma] = 0.0
+        if solve is not None:
+            x_new = np.asarray(solve(w), np.float64)
+        elif (w > 0).sum() < A.shape[1]:
+            break                                       # too few votes left for the unknowns
+        else:
+            sw = np.sqrt(w)
+            x_new = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)[0]
+        done = bool(np.all(np.abs(x_new - x) <= 1e-10 * np.abs(x) + 1e-15))
+        x = x_new
         if done:
             break
-    r = s * x + t - y
-    inl = np.abs(r) < 3.0 * sigma
-    return ScaleShift(float(s), float(t), inl, float(sigma))
+    r = A @ x - y
+    return x, np.abs(r) < 3.0 * sigma, sigma
 
 
 class DenseDepth(NamedTuple):

@@ -15,7 +15,7 @@ relief and takes its plane from those measurements:
   (the scale-and-shift alignment of MiDaS, Ranftl et al. 2020 eq. 4, in disparity, with the shift
   a plane instead of a constant). a = 1/s with s the points' median ratio z/d; (b, c, e) fitted
   robustly: Huber IRLS (Huber 1964) with σ from the MAD and a hard 3σ rejection, as
-  :func:`stages.monodepth.align.fit_scale_shift`.
+  :func:`stages.monodepth.align.huber_irls`, the IRLS of the pseudo-GT's scale-shift fit.
 - **scale** (fewer or clustered points): d' = s d, s the median of z_i / d_i (one parameter,
   robust to half the points being outliers).
 - **dvl**: the DVL anchor's scale at the altitude beam's footprint
@@ -30,6 +30,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+
+from stages.monodepth.align import huber_irls
 
 
 class Anchor(NamedTuple):
@@ -75,30 +77,6 @@ def sample(depth_m: np.ndarray, uv: np.ndarray) -> np.ndarray:
     out = np.zeros(len(uv), np.float64)
     out[inside] = depth_m[v[inside], u[inside]]
     return out
-
-
-def _irls(A: np.ndarray, y: np.ndarray, x0: np.ndarray, huber_k: float, iters: int = 30
-          ) -> tuple[np.ndarray, np.ndarray, float]:
-    """Huber IRLS of y ≈ A x from x0, σ = 1.4826 MAD of the residuals, hard 3σ rejection
-    (as stages.monodepth.align.fit_scale_shift). Returns (x, inliers [N], σ)."""
-    x = np.asarray(x0, np.float64)
-    sigma = 1.0
-    for _ in range(iters):
-        r = A @ x - y
-        sigma = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-9 * float(np.median(np.abs(y))) + 1e-15)
-        a = np.abs(r) / (huber_k * sigma)
-        w = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
-        w[np.abs(r) > 3.0 * sigma] = 0.0
-        if (w > 0).sum() < A.shape[1]:
-            break
-        sw = np.sqrt(w)
-        x_new = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)[0]
-        done = np.all(np.abs(x_new - x) <= 1e-10 * (np.abs(x) + 1e-12))
-        x = x_new
-        if done:
-            break
-    r = A @ x - y
-    return x, np.abs(r) < 3.0 * sigma, sigma
 
 
 def _in_bounds(coef: np.ndarray, depth_m: np.ndarray, K: np.ndarray, max_ratio: float) -> bool:
@@ -147,7 +125,7 @@ def fit(depth_m: np.ndarray,  # [H, W] the prediction, 0 = invalid
             # the scale from the median ratio, then the plane: fitting a with the plane would trade
             # one for the other (1/d of a nearly planar prediction is almost collinear with the
             # plane; on the demo a wandered from 0.005 to 1.46, discarding the network's relief)
-            plane, inl, _ = _irls(np.column_stack([np.ones(n), xb, yb]), y - a / d, np.zeros(3), huber_k)
+            plane, inl, _ = huber_irls(np.column_stack([np.ones(n), xb, yb]), y - a / d, np.zeros(3), huber_k, 30)
             coef = np.concatenate([[a], plane])
             if _in_bounds(coef, depth_m, K, max_ratio):
                 rel = (a / d + plane[0] + plane[1] * xb + plane[2] * yb - y) * z
