@@ -7,15 +7,20 @@ Layout::
     runs/<run-id>/plan.json       the stages this run intends to execute, in order
     runs/<run-id>/events.jsonl    one JSON line per stage event (start/done/cached/failed)
     runs/<run-id>/summary.json    written at the end: status + config + dependency versions
+    runs/<run-id>/.journal-reserve  64 KiB kept while the run lives, given up to journal its
+                                  failure events when the disk is full (``append_line``)
     runs/latest                   the id of the newest run
 """
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import os
 import platform
 import re
 import secrets
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -52,12 +57,54 @@ class RunContext:
         event.setdefault("pid", os.getpid())
         line = json.dumps(event, default=str, sort_keys=True) + "\n"
         with _lock:
-            # O_APPEND: whole lines from threads and processes never interleave.
-            fd = os.open(self.run_dir / "events.jsonl", os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            append_line(self.run_dir / "events.jsonl", line.encode(), self.run_dir / JOURNAL_RESERVE)
+
+
+JOURNAL_RESERVE = ".journal-reserve"
+JOURNAL_RESERVE_BYTES = 64 << 10   # room for a few dozen failure events with their tracebacks
+
+
+def append_line(path: Path, data: bytes, reserve: Path | None = None) -> bool:
+    """Append one whole line to a journal, or nothing of it.
+
+    A full disk makes ``write`` short or fail, which would leave a cut line that the next
+    event glues onto. Under an exclusive lock (threads and processes alike), a write that
+    runs out of space is cut back to the journal's old end; the run's reserve file (made by
+    ``new_run``) is then given up and the line written again, so the failure events of a
+    run that filled the disk still reach the journal. Without room even then the event is
+    dropped with a warning on stderr (the store, not the journal, decides what a rerun
+    reuses). Returns whether the line was written."""
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        for attempt in (0, 1):
+            end = os.fstat(fd).st_size
             try:
-                os.write(fd, line.encode())
-            finally:
-                os.close(fd)
+                view = memoryview(data)
+                while view:                     # O_APPEND: every chunk lands at the end
+                    view = view[os.write(fd, view):]
+                return True
+            except OSError as e:
+                if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+                    raise
+                os.ftruncate(fd, end)           # never leave half a line
+                if attempt or reserve is None or not reserve.exists():
+                    break
+                reserve.unlink(missing_ok=True)
+        sys.stderr.write(f"reefmap: no space left to journal an event in {path}; it was dropped\n")
+        return False
+    finally:
+        os.close(fd)
+
+
+def _make_reserve(path: Path, size: int = JOURNAL_RESERVE_BYTES) -> None:
+    """Best effort: a run that starts on an almost full disk simply has no reserve.
+    Random bytes, so a compressing file system cannot store the reserve in nothing."""
+    try:
+        with open(path, "wb") as f:
+            f.write(os.urandom(size))
+    except OSError:
+        path.unlink(missing_ok=True)
 
 
 def new_run(workdir: str | Path, config_yaml: str, plan: Iterable[str], command: list[str],
@@ -70,10 +117,25 @@ def new_run(workdir: str | Path, config_yaml: str, plan: Iterable[str], command:
     (ctx.run_dir / "plan.json").write_text(json.dumps({"stages": list(plan), "command": command,
                                                        "started_s": time.time()}, indent=1))
     (ctx.run_dir / "events.jsonl").touch()
+    _make_reserve(ctx.run_dir / JOURNAL_RESERVE)
+    _drop_stale_reserves(workdir / "runs", keep=ctx.run_dir)
     tmp = workdir / "runs" / f".latest.{os.getpid()}"
     tmp.write_text(run_id)
     os.replace(tmp, workdir / "runs" / "latest")
     return ctx
+
+
+def _drop_stale_reserves(runs: Path, keep: Path) -> None:
+    """The reserves of runs whose process is gone (a kill -9 skips ``finish_run``)."""
+    for r in runs.glob(f"*/{JOURNAL_RESERVE}"):
+        if r.parent == keep:
+            continue
+        try:
+            pid = json.loads((r.parent / "plan.json").read_text()).get("pid")
+        except (OSError, ValueError):
+            pid = None
+        if pid is not None and not pid_alive(int(pid)):
+            r.unlink(missing_ok=True)
 
 
 def latest_run_id(workdir: str | Path) -> str | None:
@@ -189,6 +251,7 @@ def finish_run(ctx: RunContext, state: str, wall_s: float, error: str | None = N
     import yaml
 
     summary_path = ctx.run_dir / "summary.json"
+    (ctx.run_dir / JOURNAL_RESERVE).unlink(missing_ok=True)   # its room is for the summary now
     status = run_status(ctx.workdir, ctx.run_id)
     status.update(state=state, wall_s=round(wall_s, 3))
     if error:

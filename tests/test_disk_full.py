@@ -314,3 +314,48 @@ def test_a_run_that_fills_the_disk_fails_clearly_and_the_rerun_recomputes_only_w
         finished1 = {i for s, i in done1 if s == name}
         assert cached2 == finished1 and done2 == items - finished1, (name, summary["stages"].get(name))
     assert _published_verify(work) == 1 + 3 * 7       # ingest + 6 frames and the aggregate of each imaging stage
+
+
+def test_the_journal_keeps_whole_lines_on_a_full_disk(tmp_path, tmpfs):
+    """A journal on a disk with no room: the run's reserve is given up so the failure event is
+    journalled whole; once the reserve is spent, an event that does not fit is dropped whole
+    (never a cut line that the next event glues onto); finish_run frees the reserve."""
+    from flows import runs
+
+    fs = tmpfs("4m")
+    ctx = new_run(fs / "work", "{}", ["develop"], ["test"])
+    reserve = ctx.run_dir / runs.JOURNAL_RESERVE
+    assert reserve.stat().st_size == runs.JOURNAL_RESERVE_BYTES
+    ctx.log_event(stage="develop", event="start")
+    ballast = _fill(fs, leave=0)
+    while True:                                   # tmpfs counts pages: take the last ones too
+        try:
+            with open(ballast, "ab") as f:
+                f.write(b"\xff" * 512)
+        except OSError:
+            break
+    big = "x" * 9000                               # longer than the journal's last page holds
+    ctx.log_event(stage="develop", event="failed", error="DiskFullError: no space left", traceback=big)
+    assert not reserve.exists()
+    for i in range(40):                            # the reserve's room, then nothing
+        ctx.log_event(stage="develop", event="failed", item=f"f{i}", traceback=big)
+    lines = (ctx.run_dir / "events.jsonl").read_text().splitlines()
+    ev = [json.loads(line) for line in lines]       # every line parses
+    assert [e["event"] for e in ev[:2]] == ["start", "failed"] and ev[1]["traceback"] == big
+    assert 2 < len(ev) < 42                        # some of the 40 fitted in the reserve's room, not all
+    ballast.unlink()
+    ctx.log_event(stage="develop", event="done")
+    assert json.loads((ctx.run_dir / "events.jsonl").read_text().splitlines()[-1])["event"] == "done"
+
+
+def test_a_new_run_drops_the_reserve_of_a_run_that_was_killed(tmp_path):
+    from flows import runs
+
+    dead = new_run(tmp_path / "work", "{}", ["develop"], ["test"])
+    plan = json.loads((dead.run_dir / "plan.json").read_text())
+    (dead.run_dir / "plan.json").write_text(json.dumps(dict(plan, pid=2 ** 22 + 12345)))   # no such process
+    live = new_run(tmp_path / "work", "{}", ["develop"], ["test"])
+    assert not (dead.run_dir / runs.JOURNAL_RESERVE).exists()
+    assert (live.run_dir / runs.JOURNAL_RESERVE).exists()
+    runs.finish_run(live, "done", 1.0)
+    assert not (live.run_dir / runs.JOURNAL_RESERVE).exists()
