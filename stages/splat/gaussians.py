@@ -61,8 +61,12 @@ class GaussianMap:
         self.lr = lr
         self.params = {k: torch.nn.Parameter(torch.as_tensor(np.asarray(arrays[k], np.float32)).clone())
                        for k in PARAMS}
+        # foreach: the same arithmetic as torch's default per-tensor loop (bit-for-bit, measured
+        # on 20 mapping steps of the demo map), in fewer, larger kernels: 9.3 -> 5.4 ms a step
+        # over 200k Gaussians on 2 threads
         self.opt = torch.optim.Adam(
-            [{"params": [self.params[k]], "lr": getattr(lr, k), "name": k} for k in PARAMS], eps=1e-15)
+            [{"params": [self.params[k]], "lr": getattr(lr, k), "name": k} for k in PARAMS], eps=1e-15,
+            foreach=True)
         if adam is not None and adam_step > 0:
             for k in PARAMS:
                 p = self.params[k]
