@@ -18,3 +18,7 @@ splat:
     iterations_per_frame: 2
   densify:
     max_gaussians: 150000
+
+evaluate_render:
+  # every held-out frame (Table II's columns), every 4th training frame (33 of the demo's 131)
+  training_every: 4

@@ -703,3 +703,18 @@ def test_a_ring_is_mapped_at_the_poses_its_resolve_returns(scene):
             np.testing.assert_array_equal(out.T_world_cam["new"], shifted["new"])
             np.testing.assert_array_equal(out.T_world_cam_mapped["old"], shifted["old"])
         assert out.report.steps == 5 and "resolve_s" in out.seconds
+
+
+def test_evaluate_render_samples_training_frames_and_keeps_every_heldout_one():
+    import pandas as pd
+    from stages.splat.evaluate import evaluation_rows
+
+    ring = np.array([-1, 0, 0, 0, 1, 1, 1, 1, 1, 2, 2, -1])
+    held = np.array([0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 1, 0], bool)
+    rdf = pd.DataFrame({"ring": ring, "heldout": held})
+    everything = evaluation_rows(rdf, 1)
+    assert everything.tolist() == [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]          # all in the loop, none outside
+    sampled = evaluation_rows(rdf, 3)
+    assert set(np.flatnonzero(held)) <= set(sampled.tolist())                 # every held-out frame
+    assert sampled.tolist() == [1, 2, 5, 6, 9, 10]                            # training rows 1 3 4 5 7 8 9: 1, 5, 9
+    assert (np.diff(sampled) > 0).all() and evaluation_rows(rdf, 3).tolist() == sampled.tolist()

@@ -20,8 +20,8 @@ from stages import rectify as rect_alg
 from stages.geometry import poses_of
 from stages.rectify import RectifySection
 from stages.splat.config import EvaluateRenderSection, SplatSection, UncertaintySection
-from stages.splat.evaluate import (distractor_figures, evaluate_frames, heldout_track_params, no_heldout_reason,
-                                   render_figures, tracked_figures)
+from stages.splat.evaluate import (distractor_figures, evaluate_frames, evaluation_rows, heldout_track_params,
+                                   no_heldout_reason, render_figures, tracked_figures)
 from stages.splat import lpips as lpips_alg
 from stages.splat.gaussians import GaussianMap
 from stages.splat.ring_step import beta_params
@@ -52,7 +52,7 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
     lp, lp_reason = None, lpips_alg.unavailable(cfg.lpips) or "n/a (no LPIPS weight files given)"
     if lpips_files is not None and cfg.lpips is not None:
         lp, lp_reason = _Timed(lpips_alg.LPIPS(cfg.lpips)), ""
-    frames = load_frames(rdf, np.flatnonzero(rdf["ring"].to_numpy() >= 0), rectify, monodepth, features)
+    frames = load_frames(rdf, evaluation_rows(rdf, cfg.training_every), rectify, monodepth, features)
     if lp is not None and frames and lpips_alg.too_small(cfg.lpips, *frames[0].rgb.shape[:2]):
         lp, lp_reason = None, lpips_alg.too_small(cfg.lpips, *frames[0].rgb.shape[:2])
     masks = distractor_masks(ingest, rectify, [f.name for f in frames])
@@ -69,6 +69,8 @@ def evaluate_render(out: Path, cfg: EvaluateRenderSection, splat: Manifest, ring
     formats.write_table(out / "frames.parquet", df)
     ho = df[df["heldout"]]
     figs = render_figures(df, lp is not None, lp_reason)
+    figs["training_every"] = cfg.training_every
+    figs["training_frames_in_loop"] = int(((rdf["ring"] >= 0) & ~rdf["heldout"].astype(bool)).sum())
     figs.update(tracked_figures(ho, tp, lp is not None, lp_reason, cfg))
     if not len(ho):
         figs["psnr_heldout_db"] = figs["ssim_heldout"] = no_heldout_reason(

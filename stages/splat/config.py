@@ -212,6 +212,7 @@ class EvaluateRenderSection(Section):
     # refined pose: *_heldout_tracked figures, the map's quality apart from the pose error (test-time pose
     # refinement, as BARF / CF-3DGS evaluate novel views)
     track_heldout: bool = True
+    training_every: int = Field(1, ge=1)  # training frames: every k-th in ring order (1 = all); held-out frames: always all
 
     @model_validator(mode="before")
     @classmethod

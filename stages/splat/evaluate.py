@@ -122,6 +122,17 @@ def tracked_row(g, f: Frame, T_cam_world: np.ndarray, bg: torch.Tensor, tp, back
             "tracked_correction_deg": 0.0, "tracked_reason": reason}
 
 
+def evaluation_rows(rings_df: pd.DataFrame, training_every: int) -> np.ndarray:
+    """The rows of ``rings.parquet`` that ``evaluate_render`` renders: every held-out frame and every
+    ``training_every``-th training frame in ring order (the first of each run of k), a sample that
+    depends on the survey alone. Frames outside the loop (ring < 0) are never rendered."""
+    rows = np.flatnonzero(rings_df["ring"].to_numpy() >= 0)
+    held = rings_df["heldout"].to_numpy(bool)[rows]
+    train = rows[~held]
+    keep = np.concatenate([rows[held], train[::training_every]])
+    return np.sort(keep)
+
+
 def render_figures(df: pd.DataFrame, lp_on: bool, lp_reason: str) -> dict:
     """The means over the training and the held-out frames of :func:`evaluate_frames`' table."""
     tr, ho = df[~df["heldout"]], df[df["heldout"]]
