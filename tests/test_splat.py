@@ -718,3 +718,38 @@ def test_evaluate_render_samples_training_frames_and_keeps_every_heldout_one():
     assert set(np.flatnonzero(held)) <= set(sampled.tolist())                 # every held-out frame
     assert sampled.tolist() == [1, 2, 5, 6, 9, 10]                            # training rows 1 3 4 5 7 8 9: 1, 5, 9
     assert (np.diff(sampled) > 0).all() and evaluation_rows(rdf, 3).tolist() == sampled.tolist()
+
+
+@pytest.mark.parametrize("shape", [(180, 320), (98, 168), (11, 40), (23, 11)])
+def test_ssim_matches_pytorch_msssim_in_value_and_gradient(shape):
+    """The fused kernel (stages/render/csrc/ssim_cpu.cpp) against pytorch-msssim's ssim, the
+    definition it replaces on float32 CPU images: value to 1e-6, gradient to 1e-5 of its size."""
+    from pytorch_msssim import ssim as reference
+
+    from stages.render.cpu import load_extension
+    from stages.splat.losses import ssim
+
+    load_extension()
+    gen = torch.Generator().manual_seed(shape[0])
+    x = torch.rand((*shape, 3), generator=gen, requires_grad=True)
+    y = x.detach() * 0.6 + 0.4 * torch.rand((*shape, 3), generator=gen)
+    a = ssim(x, y)
+    (ga,) = torch.autograd.grad(a, x)
+    b = reference(x.permute(2, 0, 1)[None], y.permute(2, 0, 1)[None], data_range=1.0, size_average=True)
+    (gb,) = torch.autograd.grad(b, x)
+    assert abs(float(a) - float(b)) < 1e-6
+    assert float((ga - gb).abs().max()) < 1e-5 * float(gb.abs().max())
+    assert float(ssim(y, y)) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_ssim_without_the_kernel_is_pytorch_msssim():
+    """float64 (or an image smaller than the window) takes pytorch-msssim itself."""
+    from pytorch_msssim import ssim as reference
+
+    from stages.splat.losses import ssim
+
+    gen = torch.Generator().manual_seed(1)
+    x, y = torch.rand((30, 40, 3), generator=gen, dtype=torch.float64), torch.rand((30, 40, 3), generator=gen,
+                                                                                  dtype=torch.float64)
+    assert float(ssim(x, y)) == float(reference(x.permute(2, 0, 1)[None], y.permute(2, 0, 1)[None], data_range=1.0,
+                                                size_average=True))

@@ -31,12 +31,12 @@ from storage.errors import RenderError
 
 from .types import Camera, Projected
 
-__all__ = ["load_extension", "project_cpu", "rasterize_cpu", "kernel_isa"]
+__all__ = ["load_extension", "project_cpu", "rasterize_cpu", "kernel_isa", "ssim_cpu"]
 
 logger = logging.getLogger(__name__)
 
 _CSRC = Path(__file__).parent / "csrc"
-_SOURCES = ("render_cpu.cpp", "raster_kernel.inc")
+_SOURCES = ("render_cpu.cpp", "raster_kernel.inc", "ssim_cpu.cpp")
 # the kernels enter the code fingerprint of every stage that reaches this module (storage/hashing.py)
 __fingerprint_files__ = ("csrc/*.cpp", "csrc/*.inc")
 _lock = threading.Lock()
@@ -82,7 +82,7 @@ def _load():
     t0 = time.perf_counter()
     mod = cpp_extension.load(
         name=name,
-        sources=[str(src / "render_cpu.cpp")],
+        sources=[str(src / "render_cpu.cpp"), str(src / "ssim_cpu.cpp")],
         extra_include_paths=[str(src)],
         # No -march=native and no -ffast-math: wide ISAs only inside the dispatched kernels,
         # exact IEEE semantics (the rounding trick in vexp) and no FMA contraction, so that the
@@ -239,6 +239,25 @@ def rasterize_cpu(proj: Projected, opacities, colors, background, camera: Camera
         _f32(proj.means2d, "means2d"), _f32(proj.conics, "conics"),
         _f32(opacities, "opacities"), _f32(colors, "colors"), _f32(proj.depths, "depths"),
         proj.radii.contiguous(), _f32(background, "background"), camera)
+
+
+class _SSIM(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, y, window):
+        s, mom = load_extension().ssim_forward(x, y, window, _threads())
+        ctx.save_for_backward(x, y, window, mom)
+        return s
+
+    @staticmethod
+    def backward(ctx, g):
+        x, y, window, mom = ctx.saved_tensors
+        return load_extension().ssim_backward(x, y, window, mom, float(g), _threads()), None, None
+
+
+def ssim_cpu(x: torch.Tensor, y: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM of two [H, W, 3] float32 images with the 1-D Gaussian ``window`` [K]
+    (csrc/ssim_cpu.cpp; differentiable in ``x`` only). H, W >= K."""
+    return _SSIM.apply(_f32(x, "ssim x"), _f32(y, "ssim y").detach(), _f32(window, "ssim window"))
 
 
 def main() -> int:

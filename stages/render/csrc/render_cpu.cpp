@@ -575,7 +575,44 @@ std::vector<torch::Tensor> raster_backward(torch::Tensor packed, torch::Tensor s
   return {g_m2, g_con, g_op, g_col, g_z};
 }
 
+// ssim_cpu.cpp
+double ssim_mean(const float* x, const float* y, int H, int W, const float* g, int K, float* mom, int nt);
+void ssim_grad(const float* x, const float* y, int H, int W, const float* g, int K, const float* mom,
+               float grad_out, float* dx, int nt);
+
+static void check_ssim(const torch::Tensor& x, const torch::Tensor& y, const torch::Tensor& g) {
+  check_f32(x, "ssim x");
+  check_f32(y, "ssim y");
+  check_f32(g, "ssim window");
+  TORCH_CHECK(x.dim() == 3 && x.size(2) == 3 && x.sizes() == y.sizes(), "ssim: x, y must be [H, W, 3] alike");
+  TORCH_CHECK(x.size(0) >= g.size(0) && x.size(1) >= g.size(0), "ssim: image smaller than the window");
+}
+
+// (mean SSIM [], the local moments [(H - K + 1) (W - K + 1) 15] for ssim_backward)
+std::vector<torch::Tensor> ssim_forward(torch::Tensor x, torch::Tensor y, torch::Tensor g, int64_t nthreads) {
+  check_ssim(x, y, g);
+  const int K = (int)g.size(0);
+  auto mom = torch::empty({(x.size(0) - K + 1) * (x.size(1) - K + 1) * 15}, x.options());
+  const double s = ssim_mean(x.data_ptr<float>(), y.data_ptr<float>(), (int)x.size(0), (int)x.size(1),
+                             g.data_ptr<float>(), K, mom.data_ptr<float>(), (int)std::max<int64_t>(1, nthreads));
+  return {torch::full({}, s, x.options()), mom};
+}
+
+torch::Tensor ssim_backward(torch::Tensor x, torch::Tensor y, torch::Tensor g, torch::Tensor mom,
+                            double grad_out, int64_t nthreads) {
+  check_ssim(x, y, g);
+  check_f32(mom, "ssim moments");
+  const int K = (int)g.size(0);
+  TORCH_CHECK(mom.numel() == (x.size(0) - K + 1) * (x.size(1) - K + 1) * 15, "ssim: moments of another image");
+  auto dx = torch::empty_like(x);
+  ssim_grad(x.data_ptr<float>(), y.data_ptr<float>(), (int)x.size(0), (int)x.size(1), g.data_ptr<float>(), K,
+            mom.data_ptr<float>(), (float)grad_out, dx.data_ptr<float>(), (int)std::max<int64_t>(1, nthreads));
+  return dx;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("ssim_forward", &ssim_forward, "mean SSIM of two [H, W, 3] float32 images (ssim_cpu.cpp)");
+  m.def("ssim_backward", &ssim_backward, "its gradient in the first image");
   m.def("project_forward", &project_forward);
   m.def("project_backward", &project_backward);
   m.def("raster_forward", &raster_forward);
