@@ -753,3 +753,28 @@ def test_ssim_without_the_kernel_is_pytorch_msssim():
                                                                                   dtype=torch.float64)
     assert float(ssim(x, y)) == float(reference(x.permute(2, 0, 1)[None], y.permute(2, 0, 1)[None], data_range=1.0,
                                                 size_average=True))
+
+
+@pytest.mark.parametrize("max_step_m,max_step_deg", [(0.0, 0.0), (0.3, 8.0)])
+def test_the_view_cone_cull_in_cpp_keeps_what_the_torch_expressions_keep(monkeypatch, max_step_m, max_step_deg):
+    """local_map's one-pass C++ cull (stages/render/csrc/cull_cpu.cpp) against its torch
+    expressions on 60k Gaussians around, behind and beside the camera, large and small."""
+    import stages.splat.track as track
+    from stages.render.cpu import load_extension
+    from stages.render.types import Gaussians
+
+    load_extension()
+    gen = torch.Generator().manual_seed(3)
+    n = 60_000
+    g = Gaussians(torch.randn((n, 3), generator=gen) * torch.tensor([4.0, 4.0, 2.0]),
+                  torch.rand((n, 1), generator=gen) * 5 - 6, None, None)
+    cam = camera_from_K(np.array([[250.0, 0, 160], [0, 250.0, 90], [0, 0, 1]]), 320, 180)
+    for k in range(4):
+        T = np.eye(4)
+        T[:3, 3] = [0.3 * k, -0.2 * k, 1.5 + k]
+        fast = track.local_map(g, cam, T, max_step_m, max_step_deg)
+        with monkeypatch.context() as m:
+            m.setattr(track, "_cull_extension", lambda _g: None)
+            slow = track.local_map(g, cam, T, max_step_m, max_step_deg)
+        assert slow is not None and 0 < len(slow) < n
+        assert torch.equal(fast, slow)

@@ -36,7 +36,7 @@ __all__ = ["load_extension", "project_cpu", "rasterize_cpu", "kernel_isa", "ssim
 logger = logging.getLogger(__name__)
 
 _CSRC = Path(__file__).parent / "csrc"
-_SOURCES = ("render_cpu.cpp", "raster_kernel.inc", "ssim_cpu.cpp")
+_SOURCES = ("render_cpu.cpp", "raster_kernel.inc", "ssim_cpu.cpp", "cull_cpu.cpp")
 # the kernels enter the code fingerprint of every stage that reaches this module (storage/hashing.py)
 __fingerprint_files__ = ("csrc/*.cpp", "csrc/*.inc")
 _lock = threading.Lock()
@@ -82,7 +82,7 @@ def _load():
     t0 = time.perf_counter()
     mod = cpp_extension.load(
         name=name,
-        sources=[str(src / "render_cpu.cpp"), str(src / "ssim_cpu.cpp")],
+        sources=[str(src / n) for n in _SOURCES if n.endswith(".cpp")],
         extra_include_paths=[str(src)],
         # No -march=native and no -ffast-math: wide ISAs only inside the dispatched kernels,
         # exact IEEE semantics (the rounding trick in vexp) and no FMA contraction, so that the

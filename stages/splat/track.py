@@ -240,19 +240,38 @@ def local_map(g: Gaussians, camera: Camera, T_cam_world0: np.ndarray, max_step_m
     # float32 and no trigonometry per Gaussian (a mapping step culls a site-sized map every time):
     # α - asin(r/d) <= lim  <=>  cos α >= cos(lim + β) = cos lim cos β - sin lim sin β, β = asin(r/d)
     # (both angles in [0, π), lim < π/2); the 1e-5 slack keeps float32 rounding on the safe side
+    f = min(camera.fx, camera.fy)
+    cos_lim, sin_lim = math.cos(lim), math.sin(lim)
+    ext = _cull_extension(g)
+    if ext is not None:   # the same test in one C++ pass (stages/render/csrc/cull_cpu.cpp)
+        idx = ext.cone_cull(g.means.detach().contiguous(), g.log_scales.detach().contiguous(), c.tolist(),
+                            axis.tolist(), FOOTPRINT_SIGMAS, math.sqrt(0.3), f, max_step_m, cos_lim, sin_lim,
+                            max(1, torch.get_num_threads()))
+        return None if idx.numel() == g.means.shape[0] else idx
     m = g.means.detach().float()
     v = m - torch.as_tensor(c, dtype=torch.float32)
     d = v.norm(dim=1).clamp_min(1e-9)
     cos_a = (v @ torch.as_tensor(axis, dtype=torch.float32)) / d
-    f = min(camera.fx, camera.fy)
     sigma = g.log_scales.detach().float().exp().reshape(-1)
     r = FOOTPRINT_SIGMAS * (sigma + math.sqrt(0.3) * d / f) + d / f + max_step_m
     sin_b = (r / d).clamp(max=1.0)
     cos_b = (1.0 - sin_b * sin_b).clamp_min(0.0).sqrt()
-    keep = (r >= d) | (cos_a >= math.cos(lim) * cos_b - math.sin(lim) * sin_b - 1e-5)
+    keep = (r >= d) | (cos_a >= cos_lim * cos_b - sin_lim * sin_b - 1e-5)
     if bool(keep.all()):
         return None
     return torch.nonzero(keep).reshape(-1)
+
+
+def _cull_extension(g: Gaussians):
+    """The cpu render extension when it is built and ``g`` is float32 on the CPU, else None."""
+    if g.means.dtype != torch.float32 or g.means.device.type != "cpu" or g.log_scales.dtype != torch.float32:
+        return None
+    try:
+        from stages.render.cpu import load_extension
+
+        return load_extension()
+    except Exception:   # RenderError: no compiler; the torch expressions above do the same
+        return None
 
 
 def _subset(g: Gaussians, idx: torch.Tensor) -> Gaussians:

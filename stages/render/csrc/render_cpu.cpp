@@ -610,7 +610,30 @@ torch::Tensor ssim_backward(torch::Tensor x, torch::Tensor y, torch::Tensor g, t
   return dx;
 }
 
+// cull_cpu.cpp
+int64_t cone_keep(const float* means, const float* log_scales, int64_t n, const float* c, const float* axis,
+                  float k_sigma, float sqrt_lowpass, float f, float max_step_m, float cos_lim, float sin_lim,
+                  uint8_t* keep, int nt);
+
+// indices [M] int64 of the Gaussians inside the view cone (stages.splat.track.local_map)
+torch::Tensor cone_cull(torch::Tensor means, torch::Tensor log_scales, std::vector<double> c,
+                        std::vector<double> axis, double k_sigma, double sqrt_lowpass, double f,
+                        double max_step_m, double cos_lim, double sin_lim, int64_t nthreads) {
+  check_f32(means, "means");
+  check_f32(log_scales, "log_scales");
+  const int64_t n = means.size(0);
+  TORCH_CHECK(means.dim() == 2 && means.size(1) == 3 && log_scales.numel() == n, "cone_cull: [N, 3] and [N, 1]");
+  const float cf[3] = {(float)c[0], (float)c[1], (float)c[2]};
+  const float af[3] = {(float)axis[0], (float)axis[1], (float)axis[2]};
+  auto keep = torch::empty({n}, torch::kUInt8);
+  cone_keep(means.data_ptr<float>(), log_scales.data_ptr<float>(), n, cf, af, (float)k_sigma,
+            (float)sqrt_lowpass, (float)f, (float)max_step_m, (float)cos_lim, (float)sin_lim,
+            keep.data_ptr<uint8_t>(), (int)std::max<int64_t>(1, nthreads));
+  return torch::nonzero(keep).reshape({-1});
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("cone_cull", &cone_cull, "indices of the Gaussians in a view cone (cull_cpu.cpp)");
   m.def("ssim_forward", &ssim_forward, "mean SSIM of two [H, W, 3] float32 images (ssim_cpu.cpp)");
   m.def("ssim_backward", &ssim_backward, "its gradient in the first image");
   m.def("project_forward", &project_forward);

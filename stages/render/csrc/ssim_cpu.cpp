@@ -159,3 +159,4 @@ void ssim_grad(const float* x, const float* y, int H, int W, const float* g, int
     }
   }
 }
+
