@@ -737,7 +737,7 @@ def test_ssim_matches_pytorch_msssim_in_value_and_gradient(shape):
     (ga,) = torch.autograd.grad(a, x)
     b = reference(x.permute(2, 0, 1)[None], y.permute(2, 0, 1)[None], data_range=1.0, size_average=True)
     (gb,) = torch.autograd.grad(b, x)
-    assert abs(float(a) - float(b)) < 1e-6
+    assert abs(float(a.detach()) - float(b.detach())) < 1e-6
     assert float((ga - gb).abs().max()) < 1e-5 * float(gb.abs().max())
     assert float(ssim(y, y)) == pytest.approx(1.0, abs=1e-6)
 
