@@ -31,7 +31,7 @@ from storage.errors import RenderError
 
 from .types import Camera, Projected
 
-__all__ = ["load_extension", "project_cpu", "rasterize_cpu", "kernel_isa", "ssim_cpu"]
+__all__ = ["load_extension", "built_extension", "project_cpu", "rasterize_cpu", "kernel_isa", "ssim_cpu"]
 
 logger = logging.getLogger(__name__)
 
@@ -144,6 +144,15 @@ def _tune_malloc(mod) -> bool:
         logger.debug("glibc malloc: mmap threshold %d MiB, trim threshold %d MiB",
                      MALLOC_MMAP_THRESHOLD >> 20, MALLOC_TRIM_THRESHOLD >> 20)
     return done
+
+
+def built_extension():
+    """The compiled module, or None where it cannot be built (no compiler): for callers with a
+    torch fallback of their own (stages.splat.losses.ssim, stages.splat.track.local_map)."""
+    try:
+        return load_extension()
+    except RenderError:
+        return None
 
 
 def kernel_isa() -> str:

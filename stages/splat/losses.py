@@ -56,13 +56,9 @@ def ssim(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     g = _window()
     if (pred.dtype == torch.float32 and target.dtype == torch.float32 and pred.device.type == "cpu"
             and target.device.type == "cpu" and not target.requires_grad and min(pred.shape[:2]) >= g.numel()):
-        try:
-            from stages.render.cpu import load_extension, ssim_cpu
+        from stages.render.cpu import built_extension, ssim_cpu
 
-            load_extension()
-        except Exception:   # RenderError: no compiler; fall through to pytorch-msssim
-            pass
-        else:
+        if built_extension() is not None:
             return ssim_cpu(pred, target, g)
     from pytorch_msssim import ssim as _ssim
 

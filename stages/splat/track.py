@@ -266,12 +266,9 @@ def _cull_extension(g: Gaussians):
     """The cpu render extension when it is built and ``g`` is float32 on the CPU, else None."""
     if g.means.dtype != torch.float32 or g.means.device.type != "cpu" or g.log_scales.dtype != torch.float32:
         return None
-    try:
-        from stages.render.cpu import load_extension
+    from stages.render.cpu import built_extension
 
-        return load_extension()
-    except Exception:   # RenderError: no compiler; the torch expressions above do the same
-        return None
+    return built_extension()   # None without a compiler: the torch expressions above do the same
 
 
 def _subset(g: Gaussians, idx: torch.Tensor) -> Gaussians:

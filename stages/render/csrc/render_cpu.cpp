@@ -611,9 +611,9 @@ torch::Tensor ssim_backward(torch::Tensor x, torch::Tensor y, torch::Tensor g, t
 }
 
 // cull_cpu.cpp
-int64_t cone_keep(const float* means, const float* log_scales, int64_t n, const float* c, const float* axis,
-                  float k_sigma, float sqrt_lowpass, float f, float max_step_m, float cos_lim, float sin_lim,
-                  uint8_t* keep, int nt);
+void cone_keep(const float* means, const float* log_scales, int64_t n, const float* c, const float* axis,
+               float k_sigma, float sqrt_lowpass, float f, float max_step_m, float cos_lim, float sin_lim,
+               uint8_t* keep, int nt);
 
 // indices [M] int64 of the Gaussians inside the view cone (stages.splat.track.local_map)
 torch::Tensor cone_cull(torch::Tensor means, torch::Tensor log_scales, std::vector<double> c,
