@@ -51,7 +51,7 @@ def ssim(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     float32 CPU images at least as large as the window, with no gradient wanted in ``target``, go
     to the fused kernel of the cpu render extension (:func:`stages.render.cpu.ssim_cpu`, the same
     formula in one pass; held to pytorch-msssim's value and gradient in ``tests/test_splat.py``):
-    320 × 180, forward and backward, 14.9 -> 3.6 ms on 2 threads (measured). Anything else, or
+    320 × 180, forward and backward, 14.5 -> 5.4 ms on 2 threads (measured). Anything else, or
     no extension, takes pytorch-msssim."""
     g = _window()
     if (pred.dtype == torch.float32 and target.dtype == torch.float32 and pred.device.type == "cpu"
