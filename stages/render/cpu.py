@@ -80,7 +80,7 @@ def _load():
     name, build, src = _stage_sources()
     os.environ.setdefault("TORCH_EXTENSIONS_DIR", str(_build_dir()))
     t0 = time.perf_counter()
-    mod = cpp_extension.load(
+    cpp_extension.load(
         name=name,
         sources=[str(src / n) for n in _SOURCES if n.endswith(".cpp")],
         extra_include_paths=[str(src)],
@@ -92,7 +92,11 @@ def _load():
         extra_ldflags=["-fopenmp"],
         build_directory=str(build),
         verbose=False,
+        # the kernels register torch operators (TORCH_LIBRARY), not a pybind11 module: the
+        # library is loaded with torch.ops.load_library and its ops are torch.ops.<name>.<op>
+        is_python_module=False,
     )
+    mod = getattr(torch.ops, name)
     logger.info("cpu render extension %s ready in %.1f s (kernels: %s)", name,
                 time.perf_counter() - t0, mod.get_isa())
     return mod

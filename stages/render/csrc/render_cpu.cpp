@@ -2,7 +2,16 @@
 // hand-written backward of each, for isotropic Gaussians (3DGS, Kerbl et al. 2023).
 // Formulas mirror stages/render/reference.py line by line (the oracle); see there for
 // citations. float32 only; OpenMP over Gaussians / tiles with an explicit thread count.
-#include <torch/extension.h>
+// Only the ATen headers it uses and torch's operator registry, not <torch/extension.h> (the
+// whole C++ frontend plus pybind11): that header alone took 25 s of this file's 32 s compile
+// (measured; g++ -O3, one core), and the build is on every fresh set-up's critical path.
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
+#include <ATen/ops/full.h>
+#include <ATen/ops/nonzero.h>
+#include <ATen/ops/zeros.h>
+#include <torch/library.h>
 #include <omp.h>
 #include <immintrin.h>
 #include <malloc.h>
@@ -112,8 +121,8 @@ ProjCam make_cam(std::vector<double> c) {
   return k;
 }
 
-void check_f32(const torch::Tensor& t, const char* name) {
-  TORCH_CHECK(t.scalar_type() == torch::kFloat32, name, " must be float32, got ",
+void check_f32(const at::Tensor& t, const char* name) {
+  TORCH_CHECK(t.scalar_type() == at::kFloat, name, " must be float32, got ",
               t.scalar_type());
   TORCH_CHECK(t.is_contiguous() && t.device().is_cpu(), name, " must be a contiguous CPU tensor");
 }
@@ -159,8 +168,8 @@ bool tune_malloc(int64_t mmap_threshold, int64_t trim_threshold) {
 // Expressions are written in the same order as reference.project_reference and compiled
 // without FMA contraction, so the two give bit-identical results (the scale^2 = exp(2 ls)
 // is computed by torch in the wrapper for the same reason).
-std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor scale2,
-                                           torch::Tensor R, torch::Tensor t,
+std::vector<at::Tensor> project_forward(at::Tensor means, at::Tensor scale2,
+                                           at::Tensor R, at::Tensor t,
                                            std::vector<double> cam, int64_t nthreads) {
   check_f32(means, "means"); check_f32(scale2, "scale2");
   check_f32(R, "R"); check_f32(t, "t");
@@ -168,10 +177,10 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor sc
   const int64_t N = means.size(0);
   auto opt = means.options();
   // empty, not zeros: torch's fill would be one more (intra-op) parallel region per call
-  auto means2d = torch::empty({N, 2}, opt);
-  auto conics = torch::empty({N, 3}, opt);
-  auto depths = torch::empty({N}, opt);
-  auto radii = torch::empty({N}, opt.dtype(torch::kInt32));
+  auto means2d = at::empty({N, 2}, opt);
+  auto conics = at::empty({N, 3}, opt);
+  auto depths = at::empty({N}, opt);
+  auto radii = at::empty({N}, opt.dtype(at::kInt));
   const float* m = means.data_ptr<float>();
   const float* s2 = scale2.data_ptr<float>();
   const float* r = R.data_ptr<float>();
@@ -192,17 +201,17 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor sc
 }
 
 // Hand-derived chain rule of project_forward (same expression order as reference.py).
-std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor scale2,
-                                            torch::Tensor R, torch::Tensor t,
-                                            std::vector<double> cam, torch::Tensor g_means2d,
-                                            torch::Tensor g_conics, torch::Tensor g_depths,
+std::vector<at::Tensor> project_backward(at::Tensor means, at::Tensor scale2,
+                                            at::Tensor R, at::Tensor t,
+                                            std::vector<double> cam, at::Tensor g_means2d,
+                                            at::Tensor g_conics, at::Tensor g_depths,
                                             int64_t nthreads) {
   check_f32(g_means2d, "g_means2d"); check_f32(g_conics, "g_conics");
   check_f32(g_depths, "g_depths");
   const ProjCam k = make_cam(cam);
   const int64_t N = means.size(0);
-  auto g_means = torch::empty({N, 3}, means.options());
-  auto g_ls = torch::empty({N}, means.options());  // dL / d scale2
+  auto g_means = at::empty({N, 3}, means.options());
+  auto g_ls = at::empty({N}, means.options());  // dL / d scale2
   const float* m = means.data_ptr<float>();
   const float* s2 = scale2.data_ptr<float>();
   const float* r = R.data_ptr<float>();
@@ -224,8 +233,8 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor s
     kern.pbwd(m, s2, r, tt, k, lo, hi, g2, gc, gz, gm, gl, local);
     for (int j = 0; j < 12; ++j) acc[16 * th + j] = local[j];
   }
-  auto g_R = torch::zeros({3, 3}, means.options());
-  auto g_t = torch::zeros({3}, means.options());
+  auto g_R = at::zeros({3, 3}, means.options());
+  auto g_t = at::zeros({3}, means.options());
   float* gR = g_R.data_ptr<float>();
   float* gT = g_t.data_ptr<float>();
   for (int j = 0; j < 12; ++j) {
@@ -273,10 +282,10 @@ static int* radix_sort_depth(uint32_t* key, int* ids, uint32_t* key2, int* ids2,
 }
 
 // Forward rasterisation. Returns color, depth, alpha and the state the backward needs.
-std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor conics,
-                                          torch::Tensor opac, torch::Tensor colors,
-                                          torch::Tensor depths, torch::Tensor radii,
-                                          torch::Tensor bg, int64_t W, int64_t H,
+std::vector<at::Tensor> raster_forward(at::Tensor means2d, at::Tensor conics,
+                                          at::Tensor opac, at::Tensor colors,
+                                          at::Tensor depths, at::Tensor radii,
+                                          at::Tensor bg, int64_t W, int64_t H,
                                           int64_t nthreads) {
   check_f32(means2d, "means2d"); check_f32(conics, "conics"); check_f32(opac, "opacities");
   check_f32(colors, "colors"); check_f32(depths, "depths"); check_f32(bg, "background");
@@ -323,11 +332,11 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
     }
   const int* vis = radix_sort_depth(keyA.get(), idsA.get(), keyB.get(), idsB.get(), V);
   w_b = omp_get_wtime();
-  auto iopt = torch::TensorOptions().dtype(torch::kInt32);
-  auto sorted_ids = torch::empty({V}, iopt);
-  auto packed = torch::empty({V, PK}, means2d.options());
-  auto goff_t = torch::empty({V + 1}, iopt);
-  auto toff_t = torch::empty({n_tiles + 1}, iopt);
+  auto iopt = at::TensorOptions().dtype(at::kInt);
+  auto sorted_ids = at::empty({V}, iopt);
+  auto packed = at::empty({V, PK}, means2d.options());
+  auto goff_t = at::empty({V + 1}, iopt);
+  auto toff_t = at::empty({n_tiles + 1}, iopt);
   int* sid = sorted_ids.data_ptr<int>();
   float* pk = packed.data_ptr<float>();
   int* goff = goff_t.data_ptr<int>();
@@ -336,7 +345,7 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   std::vector<int> thist((size_t)nt * n_tiles, 0);
   std::vector<int64_t> pcnt(nt + 1, 0);
   std::unique_ptr<int[]> npair(new int[std::max(V, 1)]);
-  torch::Tensor tlist_t, gmaj_t;
+  at::Tensor tlist_t, gmaj_t;
   int* tlist = nullptr;
   int* gmaj = nullptr;
   int kmax = 0;
@@ -365,8 +374,8 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
     {
       for (int t = 0; t < nt; ++t) pcnt[t + 1] += pcnt[t];
       const int P = (int)pcnt[nt];
-      tlist_t = torch::empty({P}, iopt);
-      gmaj_t = torch::empty({P}, iopt);
+      tlist_t = at::empty({P}, iopt);
+      gmaj_t = at::empty({P}, iopt);
       tlist = tlist_t.data_ptr<int>();
       gmaj = gmaj_t.data_ptr<int>();
       // tile offsets, and each thread's start inside each tile (thread order = depth order)
@@ -409,18 +418,18 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   const double w_binned = omp_get_wtime();
   // 4. rasterise tiles; keep each tile's 16 block lists (compacted) for the backward.
   auto opt = means2d.options();
-  auto color = torch::empty({H, W, 3}, opt);
-  auto depth = torch::empty({H, W}, opt);
-  auto alpha = torch::empty({H, W}, opt);
-  auto tfin = torch::empty({H, W}, opt);
-  auto last = torch::empty({H, W}, iopt);
+  auto color = at::empty({H, W, 3}, opt);
+  auto depth = at::empty({H, W}, opt);
+  auto alpha = at::empty({H, W}, opt);
+  auto tfin = at::empty({H, W}, opt);
+  auto last = at::empty({H, W}, iopt);
   // Block lists of all tiles, bump-allocated (atomic cursor) in one buffer of BLK_CAP ints
   // per (Gaussian, tile) pair (typically ~3.5 are used). A tile that does not fit goes to
   // its thread's overflow buffer and everything is moved into an exact buffer afterwards
   // (rare). boff[17 j + b]: start of tile j's block b list, boff[17 j + 16]: its end.
   const int64_t cap = BLK_CAP * (int64_t)toff[n_tiles] + 16;
-  auto boff_t = torch::empty({17 * (int64_t)n_tiles}, iopt);
-  auto blk_t = torch::empty({cap}, iopt);
+  auto boff_t = at::empty({17 * (int64_t)n_tiles}, iopt);
+  auto blk_t = at::empty({cap}, iopt);
   float* pc = color.data_ptr<float>();
   float* pd = depth.data_ptr<float>();
   float* pa = alpha.data_ptr<float>();
@@ -468,7 +477,7 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
     }
   }
   if (cursor > cap) {  // overflow: one exact buffer, same offsets
-    auto big = torch::empty({cursor}, iopt);
+    auto big = at::empty({cursor}, iopt);
     int* pb = big.data_ptr<int>();
     std::memcpy(pb, blk, sizeof(int) * cap);
     for (int j = 0; j < n_tiles; ++j)
@@ -485,13 +494,13 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
           blk_t, boff_t};
 }
 
-std::vector<torch::Tensor> raster_backward(torch::Tensor packed, torch::Tensor sorted_ids,
-                                           torch::Tensor toff_t, torch::Tensor tlist_t,
-                                           torch::Tensor gmaj_t, torch::Tensor goff_t,
-                                           torch::Tensor tfin, torch::Tensor last,
-                                           torch::Tensor blk_t, torch::Tensor boff_t,
-                                           torch::Tensor bg, torch::Tensor g_color,
-                                           torch::Tensor g_depth, torch::Tensor g_alpha,
+std::vector<at::Tensor> raster_backward(at::Tensor packed, at::Tensor sorted_ids,
+                                           at::Tensor toff_t, at::Tensor tlist_t,
+                                           at::Tensor gmaj_t, at::Tensor goff_t,
+                                           at::Tensor tfin, at::Tensor last,
+                                           at::Tensor blk_t, at::Tensor boff_t,
+                                           at::Tensor bg, at::Tensor g_color,
+                                           at::Tensor g_depth, at::Tensor g_alpha,
                                            int64_t N, int64_t nthreads) {
   // g_depth / g_alpha may be empty (numel 0): that output got no gradient (zero)
   check_f32(g_color, "grad color"); check_f32(g_depth, "grad depth");
@@ -523,11 +532,11 @@ std::vector<torch::Tensor> raster_backward(torch::Tensor packed, torch::Tensor s
   const float* ptf = tfin.data_ptr<float>();
   const int* plast = last.data_ptr<int>();
   auto opt = packed.options();
-  auto g_m2 = torch::empty({N, 2}, opt);
-  auto g_con = torch::empty({N, 3}, opt);
-  auto g_op = torch::empty({N}, opt);
-  auto g_col = torch::empty({N, 3}, opt);
-  auto g_z = torch::empty({N}, opt);
+  auto g_m2 = at::empty({N, 2}, opt);
+  auto g_con = at::empty({N, 3}, opt);
+  auto g_op = at::empty({N}, opt);
+  auto g_col = at::empty({N, 3}, opt);
+  auto g_z = at::empty({N}, opt);
   float* a2 = g_m2.data_ptr<float>();
   float* ac = g_con.data_ptr<float>();
   float* ao = g_op.data_ptr<float>();
@@ -580,7 +589,7 @@ double ssim_mean(const float* x, const float* y, int H, int W, const float* g, i
 void ssim_grad(const float* x, const float* y, int H, int W, const float* g, int K, const float* mom,
                float grad_out, float* dx, int nt);
 
-static void check_ssim(const torch::Tensor& x, const torch::Tensor& y, const torch::Tensor& g) {
+static void check_ssim(const at::Tensor& x, const at::Tensor& y, const at::Tensor& g) {
   check_f32(x, "ssim x");
   check_f32(y, "ssim y");
   check_f32(g, "ssim window");
@@ -589,22 +598,22 @@ static void check_ssim(const torch::Tensor& x, const torch::Tensor& y, const tor
 }
 
 // (mean SSIM [], the local moments [(H - K + 1) (W - K + 1) 15] for ssim_backward)
-std::vector<torch::Tensor> ssim_forward(torch::Tensor x, torch::Tensor y, torch::Tensor g, int64_t nthreads) {
+std::vector<at::Tensor> ssim_forward(at::Tensor x, at::Tensor y, at::Tensor g, int64_t nthreads) {
   check_ssim(x, y, g);
   const int K = (int)g.size(0);
-  auto mom = torch::empty({(x.size(0) - K + 1) * (x.size(1) - K + 1) * 15}, x.options());
+  auto mom = at::empty({(x.size(0) - K + 1) * (x.size(1) - K + 1) * 15}, x.options());
   const double s = ssim_mean(x.data_ptr<float>(), y.data_ptr<float>(), (int)x.size(0), (int)x.size(1),
                              g.data_ptr<float>(), K, mom.data_ptr<float>(), (int)std::max<int64_t>(1, nthreads));
-  return {torch::full({}, s, x.options()), mom};
+  return {at::full({}, s, x.options()), mom};
 }
 
-torch::Tensor ssim_backward(torch::Tensor x, torch::Tensor y, torch::Tensor g, torch::Tensor mom,
+at::Tensor ssim_backward(at::Tensor x, at::Tensor y, at::Tensor g, at::Tensor mom,
                             double grad_out, int64_t nthreads) {
   check_ssim(x, y, g);
   check_f32(mom, "ssim moments");
   const int K = (int)g.size(0);
   TORCH_CHECK(mom.numel() == (x.size(0) - K + 1) * (x.size(1) - K + 1) * 15, "ssim: moments of another image");
-  auto dx = torch::empty_like(x);
+  auto dx = at::empty_like(x);
   ssim_grad(x.data_ptr<float>(), y.data_ptr<float>(), (int)x.size(0), (int)x.size(1), g.data_ptr<float>(), K,
             mom.data_ptr<float>(), (float)grad_out, dx.data_ptr<float>(), (int)std::max<int64_t>(1, nthreads));
   return dx;
@@ -616,7 +625,7 @@ void cone_keep(const float* means, const float* log_scales, int64_t n, const flo
                uint8_t* keep, int nt);
 
 // indices [M] int64 of the Gaussians inside the view cone (stages.splat.track.local_map)
-torch::Tensor cone_cull(torch::Tensor means, torch::Tensor log_scales, std::vector<double> c,
+at::Tensor cone_cull(at::Tensor means, at::Tensor log_scales, std::vector<double> c,
                         std::vector<double> axis, double k_sigma, double sqrt_lowpass, double f,
                         double max_step_m, double cos_lim, double sin_lim, int64_t nthreads) {
   check_f32(means, "means");
@@ -625,22 +634,24 @@ torch::Tensor cone_cull(torch::Tensor means, torch::Tensor log_scales, std::vect
   TORCH_CHECK(means.dim() == 2 && means.size(1) == 3 && log_scales.numel() == n, "cone_cull: [N, 3] and [N, 1]");
   const float cf[3] = {(float)c[0], (float)c[1], (float)c[2]};
   const float af[3] = {(float)axis[0], (float)axis[1], (float)axis[2]};
-  auto keep = torch::empty({n}, torch::kUInt8);
+  auto keep = at::empty({n}, at::kByte);
   cone_keep(means.data_ptr<float>(), log_scales.data_ptr<float>(), n, cf, af, (float)k_sigma,
             (float)sqrt_lowpass, (float)f, (float)max_step_m, (float)cos_lim, (float)sin_lim,
             keep.data_ptr<uint8_t>(), (int)std::max<int64_t>(1, nthreads));
-  return torch::nonzero(keep).reshape({-1});
+  return at::nonzero(keep).reshape({-1});
 }
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("cone_cull", &cone_cull, "indices of the Gaussians in a view cone (cull_cpu.cpp)");
-  m.def("ssim_forward", &ssim_forward, "mean SSIM of two [H, W, 3] float32 images (ssim_cpu.cpp)");
-  m.def("ssim_backward", &ssim_backward, "its gradient in the first image");
+// Registered as operators of the namespace named by the build (torch.ops.<name>.<op>; the
+// schema is inferred from the C++ signatures).
+TORCH_LIBRARY(TORCH_EXTENSION_NAME, m) {
+  m.def("cone_cull", &cone_cull);  // indices of the Gaussians in a view cone (cull_cpu.cpp)
+  m.def("ssim_forward", &ssim_forward);  // mean SSIM of two [H, W, 3] float32 images (ssim_cpu.cpp)
+  m.def("ssim_backward", &ssim_backward);  // its gradient in the first image
   m.def("project_forward", &project_forward);
   m.def("project_backward", &project_backward);
   m.def("raster_forward", &raster_forward);
   m.def("raster_backward", &raster_backward);
-  m.def("set_isa", &set_isa, "choose kernels: auto | avx512 | avx2 | generic; returns the pick");
+  m.def("set_isa", &set_isa);  // choose kernels: auto | avx512 | avx2 | generic; returns the pick
   m.def("get_isa", &get_isa);
-  m.def("tune_malloc", &tune_malloc, "raise glibc's mmap / trim thresholds (bytes)");
+  m.def("tune_malloc", &tune_malloc);  // raise glibc's mmap / trim thresholds (bytes)
 }
