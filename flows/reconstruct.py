@@ -277,6 +277,7 @@ def _run_locked(survey: Path, workdir: Path, cfg: ReefMapConfig, command: list[s
     flow_fn = reconstruct_flow.with_options(task_runner=task_runner(cfg))
     digests = use_digest_cache(workdir / "cache" / "file-digests.json")
     sources = freeze_code_versions()
+    _prefect.wait_for_early_server()
     try:
         flow_fn(ctx, cfg, str(survey))
     except BaseException as e:

@@ -87,6 +87,9 @@ def _run_holding_lock(args, cfg) -> int:
 
     use_prefect_api(cfg.run.prefect_api)                     # a persistent server, if named
     _configure_prefect(workdir)
+    from flows import _prefect
+
+    _prefect.start_server_early()                            # boots while the pipeline's modules import
     from flows import progress
     from flows.reconstruct import run_reconstruction
 
