@@ -1,5 +1,7 @@
-"""A new workdir's Prefect database starts as a copy of one already at the migration head
-(flows._prefect.seed_database), and only where Prefect's own default database would be made."""
+"""How a run's temporary Prefect server starts: a new workdir's database is a copy of one already
+at the migration head (flows._prefect.seed_database), only where Prefect's own default database
+would be made; and the server boots early, in the background, as the one the flow then uses
+(start_server_early)."""
 import sqlite3
 from contextlib import closing
 
@@ -55,3 +57,48 @@ def test_a_template_that_cannot_be_built_leaves_the_server_to_migrate(tmp_path, 
     home.mkdir()
     assert _prefect.seed_database(home) is False
     assert not (home / "prefect.db").exists()
+
+
+_EARLY = r"""
+import os, sys
+from pathlib import Path
+from flows import _prefect
+_prefect.configure(sys.argv[1])
+assert _prefect.start_server_early() is True
+assert _prefect.start_server_early() is False          # one per process
+_prefect.wait_for_early_server()
+from prefect.server.api.server import SubprocessASGIServer
+server = SubprocessASGIServer()
+assert server.running and server.server_process.poll() is None
+from prefect import flow
+
+@flow
+def one():
+    return 1
+
+assert one() == 1
+# the flow's client used that server: still one server process, a child of this one
+children = [p for p in Path("/proc").iterdir() if p.name.isdigit() and b"uvicorn" in (p / "cmdline").read_bytes()
+            and (p / "stat").read_text().rsplit(")", 1)[1].split()[1] == str(os.getpid())]
+print("servers", len(children))
+"""
+
+
+def test_the_early_server_is_the_one_the_flow_uses(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "REEFMAP_PREFECT_EARLY")}
+    r = subprocess.run([sys.executable, "-c", _EARLY, str(tmp_path / "home")], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "servers 1" in r.stdout
+
+
+@pytest.mark.parametrize("env", ["PREFECT_API_URL", "REEFMAP_PREFECT_EARLY"])
+def test_no_early_server_for_a_persistent_one_or_when_turned_off(monkeypatch, env):
+    monkeypatch.setattr(_prefect, "_early", None)
+    monkeypatch.setenv(env, "0" if env == "REEFMAP_PREFECT_EARLY" else "http://127.0.0.1:1/api")
+    assert _prefect.start_server_early() is False
+    assert _prefect._early is None
