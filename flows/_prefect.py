@@ -157,7 +157,7 @@ def start_server_early() -> bool:
         return False
     from prefect.settings import PREFECT_API_URL, PREFECT_SERVER_EPHEMERAL_ENABLED
 
-    if PREFECT_API_URL.value() or not PREFECT_SERVER_EPHEMERAL_ENABLED.value():
+    if os.environ.get("PREFECT_API_URL") or PREFECT_API_URL.value() or not PREFECT_SERVER_EPHEMERAL_ENABLED.value():
         return False
     reap_orphaned_servers()  # before a new server of this PREFECT_HOME opens its database
     # imported here, in the caller's thread: a module imported by two threads at once can be
