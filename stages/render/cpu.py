@@ -275,7 +275,7 @@ def ssim_cpu(x: torch.Tensor, y: torch.Tensor, window: torch.Tensor) -> torch.Te
 
 def main() -> int:
     """``python -m stages.render.cpu``: build (or find) the extension now, as `make setup`
-    does, so the first render does not wait ~45 s for the compiler. Never fails the
+    does, so the first render does not wait ~15 s for the compiler. Never fails the
     set-up: without a compiler the reference backend is used, and this says so."""
     import sys
 
