@@ -117,6 +117,9 @@ def test_the_monodepth_stage_anchors_to_the_reference_and_keeps_the_raw_output_r
     on = monodepth_stages(ctx, cfg, ing, rect)
     off = monodepth_stages(ctx, cfg.model_copy(update={"reference_anchor": "off"}), ing, rect)
     assert off["monodepth.train"].digest == on["monodepth.train"].digest     # the model is reused
+    # this survey's 56x28 model input is under the default AlexNet encoder's 31 px: random init, said so
+    assert on["monodepth.train"].figures["trained"] is True
+    assert "encoder unavailable" in on["monodepth.train"].figures["model_source"]
     assert off["monodepth"].digest != on["monodepth"].digest
     pg = formats.read_table(on["monodepth.pseudo_gt"].path("frames.parquet")).set_index("name")
     a = formats.read_table(on["monodepth"].path("frames.parquet")).set_index("name")

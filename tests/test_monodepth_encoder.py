@@ -120,7 +120,8 @@ def test_switch_keeps_random_init_and_the_da_v2_path():
     assert isinstance(m, DepthAnythingForDepthEstimation) and source == node.RANDOM_INIT and not pretrained_flag
     # a DA-V2 folder wins over the encoder switch: no encoder file is looked up
     assert node._encoder_file(MonodepthSection(encoder="alex", relative_weights="/nowhere")) == (None, "")
-    assert MonodepthSection().encoder == "random"    # the default: it beat the frozen encoders on the demo
+    # the default: the same AbsRel as random init on the demo and demo-hard, in less training (docs/RESULTS.md)
+    assert MonodepthSection().encoder == "alex"
 
 
 @needs_weights

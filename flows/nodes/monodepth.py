@@ -315,8 +315,14 @@ def monodepth_train(out: Path, cfg: MonodepthSection, pseudo_gt: Manifest, recti
     rows = good[use].reset_index(drop=True)
     val_rows = val[use]
     X, D, M = _train_arrays(pseudo_gt, rectify, rows, cfg)
-    model, source, pretrained = _initial_model(cfg, encoder_file,
-                                               "" if encoder_file is not None else _encoder_file(cfg)[1])
+    why_random = "" if encoder_file is not None else _encoder_file(cfg)[1]
+    if encoder_file is not None and min(X.shape[2:]) < enc.MIN_SIDE[cfg.encoder]:
+        # a small or very wide crop: the encoder's pooling would run out of pixels (EncoderDepth.encode)
+        why_random = (f"the {X.shape[3]}x{X.shape[2]} model input is under the {cfg.encoder} encoder's "
+                      f"{enc.MIN_SIDE[cfg.encoder]} px minimum side (raise monodepth.input_width)")
+        logger.warning("monodepth.train: %s; training the random-init model instead", why_random)
+        encoder_file = None
+    model, source, pretrained = _initial_model(cfg, encoder_file, why_random)
     logger.info("monodepth.train: %d train / %d validation frames at %dx%d, model %s", int((~val_rows).sum()),
                 int(val_rows.sum()), X.shape[3], X.shape[2], source)
     with Progress(cfg.max_epochs, "monodepth.train", unit="epochs") as prog:
