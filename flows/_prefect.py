@@ -43,6 +43,7 @@ def configure(home: str | os.PathLike | None = None) -> Path:
         current = os.environ.get("PREFECT_HOME")
         if current and Path(current) != Path(home):
             logging.getLogger(__name__).debug("prefect already imported with PREFECT_HOME=%s", current)
+    named = home is not None
     if home is None:
         home = os.environ.get("PREFECT_HOME") or Path.home() / ".cache" / "reefmap" / "prefect"
     home = Path(home)
@@ -50,7 +51,8 @@ def configure(home: str | os.PathLike | None = None) -> Path:
     os.environ["PREFECT_HOME"] = str(home)
     for k, v in _QUIET.items():
         os.environ.setdefault(k, v)
-    seed_database(home)
+    if named:  # a run's own home (reefmap commands), not the import-time call of every flows module
+        seed_database(home)
     # asyncio: the temporary server's message consumers are cancelled at interpreter exit
     # and asyncio reports it as an unretrieved exception (seen intermittently here).
     for name in ("prefect", "prefect.events", "prefect._internal", "uvicorn", "httpx", "docket"):
