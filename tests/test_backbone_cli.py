@@ -108,3 +108,29 @@ def test_status_lines_lead_with_each_stage_s_headline_figures():
     assert _line("splat", loop) == ("ate_truth_m=0.02 ate_tag_frame_truth_m=0.12 ate_m=0.03 frames_refined=4 "
                                     "frames_rejected=3 rejected_by=none gaussians=7")
     assert _fmt({}) == "none" and _fmt({"x": list(range(30))}) == "[1 entries]"
+
+
+_FROZEN_AT_EXIT = (
+    "import atexit, gc, sys\n"
+    "from flows.present.cli import main\n"
+    "atexit.register(lambda: print('frozen', gc.get_freeze_count(), flush=True))\n"
+    "sys.argv = ['reefmap', 'status', '--workdir', sys.argv[1]]\n"
+    "sys.exit(main())\n")
+
+
+def test_a_command_leaves_its_heap_out_of_the_exit_collection_and_a_caller_s_heap_alone(tmp_path):
+    """The process's own command (argv None) freezes the heap after it finished, so the interpreter's
+    shutdown collections skip it (seconds on a run's exit); main([...]) from a caller never does."""
+    import gc
+
+    r = subprocess.run([sys.executable, "-c", _FROZEN_AT_EXIT, str(tmp_path / "none")], capture_output=True,
+                       text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    frozen = int(r.stdout.split("frozen")[-1].split()[0])
+    assert frozen > 10_000, r.stdout          # the whole heap: imports alone leave tens of thousands of objects
+
+    from flows.present.cli import main
+
+    before = gc.get_freeze_count()
+    assert main(["status", "--workdir", str(tmp_path / "none")]) == 0
+    assert gc.get_freeze_count() == before
