@@ -16,10 +16,15 @@ def _tables_with_rows(db):
         return {n: con.execute(f'SELECT count(*) FROM "{n}"').fetchone()[0] for n in names}, names
 
 
-def test_a_new_home_gets_a_migrated_empty_database_and_an_existing_one_is_left_alone(tmp_path, monkeypatch):
+@pytest.fixture
+def default_database(monkeypatch):
+    """No setting that makes seed_database stand aside: Prefect's own default database is in use."""
     for k in ("PREFECT_API_URL", "PREFECT_API_DATABASE_CONNECTION_URL", "PREFECT_SERVER_DATABASE_CONNECTION_URL",
               "REEFMAP_PREFECT_SEED"):
         monkeypatch.delenv(k, raising=False)
+
+
+def test_a_new_home_gets_a_migrated_empty_database_and_an_existing_one_is_left_alone(tmp_path, default_database):
     home = tmp_path / "home"
     home.mkdir()
     assert _prefect.seed_database(home) is True
@@ -46,10 +51,7 @@ def test_no_seed_for_a_persistent_server_another_database_or_when_turned_off(tmp
     assert not (tmp_path / "prefect.db").exists()
 
 
-def test_a_template_that_cannot_be_built_leaves_the_server_to_migrate(tmp_path, monkeypatch):
-    for k in ("PREFECT_API_URL", "PREFECT_API_DATABASE_CONNECTION_URL", "PREFECT_SERVER_DATABASE_CONNECTION_URL",
-              "REEFMAP_PREFECT_SEED"):
-        monkeypatch.delenv(k, raising=False)
+def test_a_template_that_cannot_be_built_leaves_the_server_to_migrate(tmp_path, monkeypatch, default_database):
     blocker = tmp_path / "cache"
     blocker.write_text("a file where the template folder should be")
     monkeypatch.setenv("REEFMAP_PREFECT_DB_CACHE", str(blocker))
